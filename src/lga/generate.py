@@ -1,0 +1,58 @@
+"""Generate expert demonstrations with the batched environment, chunk by chunk."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lga import __version__
+from lga.config import EnvConfig, ExpertConfig
+from lga.data import Demonstrations
+from lga.env import NavEnv
+from lga.expert import PDExpert
+from lga.rollout import rollout
+
+CHUNK = 4096  # episodes per batched rollout; fixed so the result never depends on it
+
+
+def chunk_seeds(seed: int, n_chunks: int) -> list[int]:
+    """Independent, reproducible seeds for each chunk of a run seeded with `seed`."""
+    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(n_chunks)]
+
+
+def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | None = None,
+                            expert_config: ExpertConfig | None = None, noise: float | None = None,
+                            progress: bool = False) -> Demonstrations:
+    """M expert episodes, deterministic in `seed`; `noise` overrides the expert's action noise."""
+    env_config = env_config or EnvConfig()
+    expert_config = expert_config or ExpertConfig()
+    if noise is not None:
+        expert_config = replace(expert_config, noise=noise)
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes}: must be at least 1")
+    expert = PDExpert(expert_config)
+    n_chunks = -(-episodes // CHUNK)
+    parts: dict[str, list[np.ndarray]] = {"obs": [], "act": [], "goals": [], "rew": [], "z": []}
+    with tqdm(total=episodes, desc="generating", unit="ep", disable=not progress) as bar:
+        for c, s in enumerate(chunk_seeds(seed, n_chunks)):
+            b = min(CHUNK, episodes - c * CHUNK)
+            env = NavEnv(env_config, batch_size=b, dtype=torch.float32)
+            tr = rollout(env, expert, seed=s, noise=expert_config.noise)
+            parts["obs"].append(tr.observations.numpy())
+            parts["act"].append(tr.actions.numpy())
+            parts["goals"].append(tr.goals.numpy())
+            parts["rew"].append(tr.rewards.numpy())
+            parts["z"].append(tr.assignments.numpy())
+            bar.update(b)
+    metadata = {
+        "env": env_config.to_dict(), "expert": {"name": "PDExpert", **expert_config.to_dict()},
+        "noise": expert_config.noise, "seed": seed, "episodes": episodes,
+        "versions": {"lga": __version__, "torch": torch.__version__, "numpy": np.__version__},
+    }
+    return Demonstrations.from_arrays(
+        observations=np.concatenate(parts["obs"]), actions=np.concatenate(parts["act"]),
+        goals=np.concatenate(parts["goals"]), rewards=np.concatenate(parts["rew"]),
+        assignments=np.concatenate(parts["z"]), metadata=metadata)

@@ -1,0 +1,27 @@
+"""The scripted expert reaches its landmarks and beats an untrained network by far."""
+
+from __future__ import annotations
+
+import torch
+
+from lga.env import NavEnv
+from lga.expert import PDExpert
+from lga.rollout import rollout
+
+
+def test_expert_reaches_assigned_landmarks():
+    tr = rollout(NavEnv(batch_size=4000), PDExpert(), seed=0, noise=0.1)
+    success = (tr.final_distance < 0.1).float().mean().item()
+    assert success > 0.93
+    team = tr.rewards.sum(dim=(1, 2)).mean().item()
+    assert team > -30
+
+
+def test_expert_follows_the_assignment_not_the_nearest_landmark():
+    env = NavEnv(batch_size=1)
+    scene = {"agent_pos": [[0.0, 0.0], [0.6, 0.6], [-0.6, -0.6]],
+             "landmark_pos": [[0.8, -0.8], [-0.8, 0.8], [0.0, 0.9]]}
+    a = rollout(env, PDExpert(), options={**scene, "assignment": [0, 1, 2]})
+    b = rollout(env, PDExpert(), options={**scene, "assignment": [1, 2, 0]})
+    assert (a.final_distance < 0.1).all() and (b.final_distance < 0.1).all()
+    assert torch.linalg.vector_norm(a.positions[0, -1] - b.positions[0, -1], dim=-1).min() > 0.5
