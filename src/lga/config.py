@@ -62,3 +62,75 @@ class ExpertConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Gaussian decoder f_phi(o, g) -> (mu, Sigma): an MLP, Appendix C (2 x 256 hidden units)."""
+
+    hidden: int = 256
+    layers: int = 2
+    covariance: str = "diag"  # "diag" or "full"
+    min_std: float = 0.05  # variance floor: the likelihood cannot collapse onto one action
+
+    def __post_init__(self) -> None:
+        if self.covariance not in ("diag", "full"):
+            raise ValueError(f"covariance={self.covariance!r}: use 'diag' or 'full'")
+        if self.min_std <= 0:
+            raise ValueError(f"min_std={self.min_std}: must be > 0")
+
+
+METHODS = ("bc", "oracle", "lga", "hard-em")
+PRESETS = ("default", "paper")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How one method is trained. `iterations` are EM steps (epochs for bc and oracle)."""
+
+    method: str = "lga"
+    preset: str = "default"
+    iterations: int = 15
+    epochs_per_iteration: int = 2  # M-step length when `tol` is None
+    tol: float | None = None  # paper: repeat M-step epochs until the loss improves by < tol
+    max_epochs_per_iteration: int = 20  # cap on a tol-driven M-step
+    lr: float = 1e-3
+    batch_size: int = 512
+    posterior: str = "episode"  # lga: "step" (eq. 7 per step) or "episode" (tied over an episode)
+    one_goal_per_agent: bool = True  # lga: posterior over injective agent -> goal maps
+    update_prior: bool = False  # lga: M-step for theta; default keeps theta uniform
+    seed: int = 0
+    threads: int = 2  # torch CPU threads, fixed so the same seed gives the same weights
+    device: str = "cpu"
+    model: ModelConfig = ModelConfig()
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method={self.method!r}: choose one of {', '.join(METHODS)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r}: choose one of {', '.join(PRESETS)}")
+        if self.posterior not in ("step", "episode"):
+            raise ValueError(f"posterior={self.posterior!r}: use 'step' or 'episode'")
+        if self.iterations < 1 or self.batch_size < 1:
+            raise ValueError("iterations and batch_size must be at least 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        d["model"] = ModelConfig(**d.get("model", {}))
+        return cls(**d)
+
+
+def preset_config(method: str, preset: str = "default", **overrides: Any) -> TrainConfig:
+    """The training configuration of a named preset; `paper` is Appendix C verbatim."""
+    if preset == "paper":
+        # Appendix C: 200 EM steps, per-step mean-field E-step (7), M-step (8) with Adam at
+        # 5e-4 repeated until the improvement drops below 1e-4.
+        base = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
+                    one_goal_per_agent=False, update_prior=False)
+    else:
+        base = {}
+    return TrainConfig(method=method, preset=preset, **{**base, **overrides})

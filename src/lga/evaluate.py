@@ -1,0 +1,87 @@
+"""Section 4's evaluation: roll policies out on the same episodes and score them.
+
+Normalised reward = (R - R_random) / (R_expert - R_random), with R_random averaged over several
+randomly initialised networks of the policy's shape; the same ratio against a zero-action
+policy is reported beside it as a stricter scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from lga.config import EnvConfig, ModelConfig
+from lga.env import NavEnv
+from lga.expert import PDExpert
+from lga.models import GaussianPolicy
+from lga.rollout import Policy, rollout
+
+N_RANDOM_NETS = 5
+
+
+@dataclass
+class PolicyScore:
+    team_reward: float  # mean over episodes of the summed reward of all agents and steps
+    success: float  # share of agents within success_radius of their landmark at the end
+    final_distance: float  # mean distance to the assigned landmark at the end
+    collisions: float  # colliding agent pairs summed over steps, mean per episode
+
+
+def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int,
+                 assignment: Any = None) -> PolicyScore:
+    """Roll out `episodes` episodes seeded with `seed`; `assignment` [N] re-tasks every episode."""
+    env = NavEnv(env_config, batch_size=episodes)
+    options = None if assignment is None else {"assignment": assignment}
+    tr = rollout(env, policy, seed=seed, options=options)
+    return PolicyScore(
+        team_reward=float(tr.rewards.sum(dim=(1, 2)).mean()),
+        success=float((tr.final_distance < env_config.success_radius).float().mean()),
+        final_distance=float(tr.final_distance.mean()),
+        collisions=float(tr.collisions.sum(dim=(1, 2)).float().mean() / 2),
+    )
+
+
+def random_network(in_dim: int, config: ModelConfig, seed: int) -> GaussianPolicy:
+    """An untrained decoder, initialised from `seed` without touching the global RNG."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return GaussianPolicy(in_dim, config)
+
+
+def normalised(value: float, zero: float, one: float) -> float:
+    return (value - zero) / (one - zero)
+
+
+def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, seed: int = 0,
+             assignment: Any = None) -> dict[str, Any]:
+    """Score the model, the expert, random networks and a zero-action policy on the same episodes."""
+    model = model.cpu().eval()
+    ours = score_policy(model.act, env_config, episodes, seed, assignment)
+    expert = score_policy(PDExpert(), env_config, episodes, seed, assignment)
+    randoms = [score_policy(random_network(model.in_dim, model.config, 10_000 + j).act,
+                            env_config, episodes, seed, assignment) for j in range(N_RANDOM_NETS)]
+    random_reward = float(np.mean([r.team_reward for r in randoms]))
+    zero = score_policy(lambda obs, goal: torch.zeros_like(goal), env_config, episodes, seed, assignment)
+    return {
+        "policy": asdict(ours), "expert": asdict(expert), "zero_action": asdict(zero),
+        "random_init": {"team_reward": random_reward, "networks": N_RANDOM_NETS},
+        "normalised_reward": normalised(ours.team_reward, random_reward, expert.team_reward),
+        "normalised_vs_zero": normalised(ours.team_reward, zero.team_reward, expert.team_reward),
+        "episodes": episodes, "seed": seed,
+    }
+
+
+def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, float]:
+    """Accuracy of the posterior against hidden labels (measurement only).
+
+    lam [M, H, N, K], assignments [M, H, N]. Per step: argmax_k lambda_ik^t == z_i^t. Per episode:
+    the argmax of lambda summed over the episode equals the agent's most frequent true goal.
+    """
+    per_step = float((lam.argmax(-1) == assignments).mean())
+    k = lam.shape[-1]
+    counts = np.stack([(assignments == j).sum(1) for j in range(k)], axis=-1)  # [M, N, K]
+    per_episode = float((lam.sum(1).argmax(-1) == counts.argmax(-1)).mean())
+    return {"acc_step": per_step, "acc_episode": per_episode}

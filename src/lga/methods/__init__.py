@@ -1,0 +1,1 @@
+"""One file per learning method; all train the shared GaussianPolicy through lga.train."""

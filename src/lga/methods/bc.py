@@ -1,0 +1,39 @@
+"""Behaviour cloning, the paper's baseline (Section 4).
+
+Each agent's goal index comes from a uniformly random permutation, drawn once per episode
+and kept fixed; the decoder's mean is fitted by mean squared error.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from lga.env import random_assignment
+from lga.models import GaussianPolicy
+from lga.train import Assignment, TrainingData
+
+
+class BehaviourCloning:
+    name = "bc"
+    loss = "mse"
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.weights: torch.Tensor | None = None
+
+    def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        if self.weights is None:
+            _, n, k = data.shape
+            gen = torch.Generator().manual_seed(self.seed)
+            z = random_assignment(data.n_episodes, n, k, gen)  # [M, N]
+            z = z.repeat_interleave(data.horizon, dim=0)  # [T, N]
+            self.weights = torch.nn.functional.one_hot(z, k).float().to(data.inputs.device)
+        return Assignment(self.weights)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}  # nothing beyond the seed, which rebuilds it
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
