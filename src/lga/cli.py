@@ -6,8 +6,16 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, NoReturn
 
+import torch
+
+from lga.config import METHODS, PRESETS, TrainConfig
 from lga.errors import InputError
+
+if TYPE_CHECKING:
+    from lga.data import Demonstrations
+    from lga.train import Monitor
 
 
 def _positive(name: str) -> Callable[[str], int]:
@@ -48,19 +56,160 @@ def cmd_inspect(args: argparse.Namespace) -> None:
     print(Demonstrations.load(args.file, field="FILE").summary())
 
 
+def label_monitor(demos: Demonstrations) -> Monitor | None:
+    """Assignment accuracy per iteration when the data carries labels (measurement only)."""
+    if demos.hidden_assignments is None:
+        return None
+    from lga.evaluate import assignment_accuracy
+
+    labels = demos.hidden_assignments
+    m, h, n = labels.shape
+
+    def monitor(iteration: int, weights: torch.Tensor) -> dict[str, float]:
+        return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
+
+    return monitor
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    from lga.config import preset_config
+
+    overrides: dict[str, Any] = {"seed": args.seed, "device": args.device}
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
+    try:
+        return preset_config(args.method, args.preset, **overrides)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from lga.data import Demonstrations
+    from lga.train import check_data_fits, read_run_info, resolve_device, train
+
+    resolve_device(args.device)
+    out = Path(args.out)
+    demos = Demonstrations.load(args.data)
+    cfg = train_config(args)
+    if args.resume:
+        if not (out / "checkpoint.pt").is_file():
+            raise InputError(f"--resume {out}: no checkpoint.pt there; start the run without --resume")
+        check_data_fits(read_run_info(out), demos)
+    elif (out / "config.json").exists() and not args.force:
+        raise InputError(f"--out {out}: a run exists there; pass --resume to continue it "
+                         "or --force to replace it")
+    result = train(demos, cfg, run_dir=out, resume=args.resume, monitor=label_monitor(demos),
+                   progress=not args.quiet)
+    last = result.metrics[-1]
+    print(f"trained {cfg.method} ({cfg.preset}) for {len(result.metrics)} iterations into {out}: "
+          + "  ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "iteration"))
+
+
+def parse_assignment(text: str | None, n_goals: int) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        z = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--assignment {text!r}: give goal indices separated by commas, "
+                         "e.g. 2,0,1") from None
+    if len(set(z)) != len(z) or min(z) < 0 or max(z) >= n_goals:
+        raise InputError(f"--assignment {text!r}: need distinct goal indices in [0, {n_goals})")
+    return z
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    import json
+
+    from lga.config import EnvConfig
+    from lga.evaluate import evaluate
+    from lga.train import load_run
+
+    run = load_run(args.run)
+    env_config = EnvConfig(n_agents=run.info["data"]["n_agents"], n_goals=run.info["data"]["n_goals"])
+    z = parse_assignment(args.assignment, env_config.n_goals)
+    if z is not None and len(z) != env_config.n_agents:
+        raise InputError(f"--assignment: give one goal index per agent ({env_config.n_agents})")
+    result = evaluate(run.model, env_config, episodes=args.episodes, seed=args.seed, assignment=z)
+    result["run"] = str(args.run)
+    result["method"] = run.config.method
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return
+    p, e = result["policy"], result["expert"]
+    print(f"{run.config.method} on {args.episodes} episodes (seed {args.seed})"
+          + ("" if z is None else f", assignment {z}"))
+    print(f"  normalised reward {result['normalised_reward']:.3f}   (vs zero action: "
+          f"{result['normalised_vs_zero']:.3f})")
+    print(f"  team reward {p['team_reward']:.2f}   expert {e['team_reward']:.2f}   random-init "
+          f"{result['random_init']['team_reward']:.2f}   "
+          f"zero action {result['zero_action']['team_reward']:.2f}")
+    print(f"  success {p['success']:.3f} (expert {e['success']:.3f})   final distance "
+          f"{p['final_distance']:.3f}   collisions/episode {p['collisions']:.2f}")
+
+
+def cmd_infer(args: argparse.Namespace) -> None:
+    import json
+
+    import numpy as np
+
+    from lga.data import Demonstrations
+    from lga.evaluate import assignment_accuracy
+    from lga.io import atomic_write
+    from lga.methods.lga import posterior_of
+    from lga.train import check_data_fits, load_run
+
+    run = load_run(args.run)
+    demos = Demonstrations.load(args.data)
+    check_data_fits(run.info, demos)
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise InputError(f"--out {out}: file exists; pass --force to overwrite it")
+    lam = posterior_of(run.model, demos, run.config)  # [M, H, N, K]
+    with atomic_write(out) as f:
+        np.savez(f, posterior=lam.astype(np.float32))
+    report: dict[str, Any] = {"out": str(out), "shape": list(lam.shape)}
+    if demos.hidden_assignments is not None:
+        report.update(assignment_accuracy(lam, demos.hidden_assignments))
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"wrote posterior lambda {tuple(lam.shape)} to {out}")
+        if "acc_step" in report:
+            print(f"  assignment accuracy: per step {report['acc_step']:.4f}   "
+                  f"per episode {report['acc_episode']:.4f}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
+    from lga.config import EnvConfig, preset_config
+    from lga.evaluate import evaluate
     from lga.generate import generate_demonstrations
+    from lga.train import train
 
     out = Path(args.out)
     demos = generate_demonstrations(500, seed=0, progress=True)
     path = demos.save(out / "demos.npz")
     print(f"wrote {path}")
     print(demos.summary())
+    for method in ("lga", "bc"):
+        cfg = preset_config(method, seed=0)
+        result = train(demos, cfg, run_dir=out / method, monitor=label_monitor(demos), progress=True)
+        ev = evaluate(result.model, EnvConfig(), episodes=100, seed=12345)
+        acc = result.metrics[-1].get("acc_step", float("nan"))
+        print(f"{method:>4}: normalised reward {ev['normalised_reward']:.3f}  success "
+              f"{ev['policy']['success']:.3f}  assignment accuracy (per step) {acc:.3f}")
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit code 2), like every other bad-input error here."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lga", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    p = Parser(prog="lga", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     g = sub.add_parser("generate", help="write expert demonstrations to a dataset file")
     g.add_argument("--episodes", type=_positive("--episodes"), default=500)
@@ -77,6 +226,36 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("file")
     i.set_defaults(func=cmd_inspect)
 
+    t = sub.add_parser("train", help="train a policy on a dataset")
+    t.add_argument("--method", required=True, choices=METHODS)
+    t.add_argument("--data", required=True)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", required=True, help="run folder")
+    t.add_argument("--preset", default="default", choices=PRESETS)
+    t.add_argument("--iterations", type=_positive("--iterations"), default=None,
+                   help="EM steps (epochs for bc and oracle); default from the preset")
+    t.add_argument("--device", default="cpu")
+    t.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    t.add_argument("--force", action="store_true", help="replace an existing run")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="roll a trained policy out (Section 4 protocol)")
+    e.add_argument("run")
+    e.add_argument("--episodes", type=_positive("--episodes"), default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--assignment", help="re-task: goal index per agent, e.g. 2,0,1")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    f = sub.add_parser("infer", help="write the posterior over goals for every step of a dataset")
+    f.add_argument("run")
+    f.add_argument("--data", required=True)
+    f.add_argument("--out", required=True)
+    f.add_argument("--force", action="store_true")
+    f.add_argument("--json", action="store_true")
+    f.set_defaults(func=cmd_infer)
+
     d = sub.add_parser("demo", help="the main job on an embedded default")
     d.add_argument("--out", default="runs/demo")
     d.set_defaults(func=cmd_demo)
@@ -84,7 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # argparse has printed its one-line error or the help
+        return int(e.code or 0)
     try:
         args.func(args)
     except InputError as e:

@@ -274,3 +274,51 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for a damaged file
         raise InputError(f"{path}: corrupt checkpoint ({type(e).__name__}); retrain the run") from None
+
+
+@dataclass
+class Run:
+    """A trained run loaded from disk."""
+
+    model: GaussianPolicy
+    config: TrainConfig
+    info: dict[str, Any]  # config.json: training config, the data it saw, versions
+
+
+def read_run_info(run_dir: str | Path) -> dict[str, Any]:
+    """RUN/config.json, checked to hold a valid training configuration."""
+    run = Path(run_dir)
+    cfg_path = run / "config.json"
+    if not cfg_path.is_file():
+        raise InputError(f"RUN {run}: no config.json; train it first with `lga train --out {run}`")
+    try:
+        info = json.loads(cfg_path.read_text())
+        TrainConfig.from_dict(info["train"])
+        info["data"]["n_agents"], info["data"]["n_goals"]  # noqa: B018 - presence check
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise InputError(f"RUN {run}: config.json is damaged ({type(e).__name__}); retrain the run") from None
+    return info
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """Load RUN/config.json and RUN/model.pt; a missing or damaged run is an InputError."""
+    run = Path(run_dir)
+    info = read_run_info(run)
+    cfg = TrainConfig.from_dict(info["train"])
+    state = load_checkpoint(run / "model.pt")
+    model = GaussianPolicy(int(state["in_dim"]), cfg.model)
+    try:
+        model.load_state_dict(state["model"])
+    except (RuntimeError, KeyError) as e:
+        raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "
+                         "retrain the run") from None
+    return Run(model=model.eval(), config=cfg, info=info)
+
+
+def check_data_fits(info: dict[str, Any], demos: Demonstrations, field: str = "--data") -> None:
+    """Refuse a dataset whose agents or goals differ from the data the run (config.json) saw."""
+    seen = info["data"]
+    for key, actual in (("n_agents", demos.n_agents), ("n_goals", demos.n_goals)):
+        if seen[key] != actual:
+            raise InputError(f"{field}: the dataset has {key}={actual} but the run was trained with "
+                             f"{seen[key]}; use data of the same shape or train a new run")

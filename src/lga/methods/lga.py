@@ -15,9 +15,11 @@ import itertools
 import math
 from typing import Any
 
+import numpy as np
 import torch
 
 from lga.config import TrainConfig
+from lga.data import Demonstrations
 from lga.models import GaussianPolicy
 from lga.train import Assignment, TrainingData, log_likelihood, uniform_weights
 
@@ -59,7 +61,10 @@ def assignment_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 
 def sinkhorn_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Approximate marginals for large N: Sinkhorn on a K x K matrix padded with dummy agents."""
+    """Approximate marginals for large N: Sinkhorn on a K x K matrix padded with dummy agents.
+
+    Rows sum to one exactly; after SINKHORN_ITERS iterations columns sum to one within ~1e-2.
+    """
     b, n, k = log_joint.shape
     pad = torch.zeros(b, k - n, k, dtype=log_joint.dtype, device=log_joint.device)
     log_p = torch.cat([log_joint, pad], dim=1)  # [B, K, K]
@@ -74,7 +79,13 @@ def sinkhorn_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 
 def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posterior: str,
            one_goal_per_agent: bool) -> tuple[torch.Tensor, float]:
-    """Posterior lambda [T, N, K] from log_lik [T, N, K]; returns (lambda, log evidence)."""
+    """Posterior lambda [T, N, K] from log_lik [T, N, K]; returns (lambda, log evidence).
+
+    Computed in float64: summed over an episode, log-likelihoods reach magnitudes where float32
+    normalisation leaves rows off one by more than 1e-5.
+    """
+    out_dtype = log_lik.dtype
+    log_lik, log_theta = log_lik.double(), log_theta.double()
     t, n, k = log_lik.shape
     if posterior == "episode":
         # One z per (episode, agent): the H per-step likelihoods multiply, theta counts once.
@@ -87,7 +98,7 @@ def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posteri
         lam, log_z = independent_posterior(log_joint)
     if posterior == "episode":
         lam = lam.repeat_interleave(horizon, dim=0)  # [T, N, K]
-    return lam, float(log_z.sum())
+    return lam.to(out_dtype), float(log_z.sum())
 
 
 class LatentGoalAllocation:
@@ -127,3 +138,16 @@ class LatentGoalAllocation:
             (k,), -math.log(k), device=data.inputs.device)
         return e_step(log_likelihood(model, data), log_theta, data.horizon, self.cfg.posterior,
                       self.cfg.one_goal_per_agent)
+
+
+def posterior_of(model: GaussianPolicy, demos: Demonstrations, cfg: TrainConfig) -> np.ndarray:
+    """The E-step posterior lambda [M, H, N, K] of a trained decoder on any dataset.
+
+    Uses the run's posterior settings with a uniform prior; labels are never read.
+    """
+    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device)
+    _, _, k = data.shape
+    log_theta = torch.full((k,), -math.log(k), device=data.inputs.device)
+    lam, _ = e_step(log_likelihood(model, data), log_theta, data.horizon, cfg.posterior,
+                    cfg.one_goal_per_agent)
+    return lam.view(data.n_episodes, data.horizon, *lam.shape[1:]).cpu().numpy()

@@ -1,0 +1,133 @@
+"""Training: LGA recovers planted assignments and beats BC; no label leaks; determinism; resume."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lga.cli import main
+from lga.config import EnvConfig, ModelConfig, preset_config
+from lga.data import Demonstrations
+from lga.evaluate import assignment_accuracy, evaluate, score_policy
+from lga.generate import generate_demonstrations
+from lga.methods.lga import posterior_of
+from lga.train import train
+
+M = 80
+TINY = dict(iterations=6, epochs_per_iteration=3, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64))
+
+
+@pytest.fixture(scope="module")
+def demos() -> Demonstrations:
+    return generate_demonstrations(M, seed=11)
+
+
+def tiny(method: str, **kw):
+    return preset_config(method, **{**TINY, **kw})
+
+
+def weights_bytes(model: torch.nn.Module) -> bytes:
+    return b"".join(p.detach().numpy().tobytes() for p in model.state_dict().values())
+
+
+@pytest.fixture(scope="module")
+def trained(demos):
+    z = demos.hidden_assignments
+    runs = {}
+    for method in ("lga", "bc"):
+        def monitor(it, w):
+            return assignment_accuracy(w.view(M, 25, 3, 3).numpy(), z)
+        runs[method] = train(demos, tiny(method), monitor=monitor)
+    return runs
+
+
+def test_lga_recovers_the_planted_assignment(trained, demos):
+    acc = trained["lga"].metrics[-1]
+    assert acc["acc_step"] > 0.9 and acc["acc_episode"] > 0.9
+    lam = posterior_of(trained["lga"].model, demos, tiny("lga"))
+    assert lam.shape == (M, 25, 3, 3)
+    assert assignment_accuracy(lam, demos.hidden_assignments)["acc_step"] > 0.9
+
+
+def test_lga_beats_bc(trained):
+    scores = {m: evaluate(r.model, EnvConfig(), episodes=200, seed=3) for m, r in trained.items()}
+    assert scores["lga"]["normalised_reward"] > scores["bc"]["normalised_reward"] + 0.2
+    assert scores["lga"]["policy"]["success"] > scores["bc"]["policy"]["success"] + 0.3
+
+
+def test_retasking_follows_the_given_assignment(trained):
+    model = trained["lga"].model
+    for z in ([0, 1, 2], [2, 0, 1]):
+        assert score_policy(model.act, EnvConfig(), 100, seed=5, assignment=z).success > 0.8
+
+
+def test_learners_never_read_the_hidden_assignment(demos):
+    shuffled = dataclasses.replace(demos, hidden_assignments=np.roll(demos.hidden_assignments, 1, axis=-1))
+    for method in ("lga", "bc", "hard-em"):
+        a = train(demos, tiny(method, iterations=2))
+        b = train(shuffled, tiny(method, iterations=2))
+        assert weights_bytes(a.model) == weights_bytes(b.model), method
+    a = train(demos, tiny("oracle", iterations=2))
+    b = train(shuffled, tiny("oracle", iterations=2))
+    assert weights_bytes(a.model) != weights_bytes(b.model)  # the oracle does read them
+
+
+def test_same_seed_same_weights_other_seed_differs(demos):
+    a = train(demos, tiny("lga", iterations=2, seed=4))
+    b = train(demos, tiny("lga", iterations=2, seed=4))
+    c = train(demos, tiny("lga", iterations=2, seed=5))
+    assert weights_bytes(a.model) == weights_bytes(b.model) != weights_bytes(c.model)
+
+
+@pytest.mark.parametrize("method", ["lga", "bc"])
+def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method):
+    cfg = tiny(method, iterations=4, update_prior=True)
+    full = train(demos, cfg, run_dir=tmp_path / "full")
+    train(demos, cfg, run_dir=tmp_path / "cut", stop_after=2)
+    assert not (tmp_path / "cut" / "model.pt").exists()
+    resumed = train(demos, cfg, run_dir=tmp_path / "cut", resume=True)
+    assert weights_bytes(full.model) == weights_bytes(resumed.model)
+    assert [r["objective"] for r in full.metrics] == [r["objective"] for r in resumed.metrics]
+    assert len((tmp_path / "cut" / "metrics.csv").read_text().splitlines()) == 5
+
+
+def test_cli_train_evaluate_infer_and_errors(demos, tmp_path: Path, capsys):
+    data = demos.save(tmp_path / "d.npz")
+    run = tmp_path / "run"
+    assert main(["train", "--method", "bc", "--data", str(data), "--out", str(run),
+                 "--iterations", "2", "--quiet"]) == 0
+    assert {"config.json", "metrics.csv", "checkpoint.pt", "model.pt"} <= {p.name for p in run.iterdir()}
+    model_bytes = (run / "model.pt").read_bytes()
+    capsys.readouterr()
+
+    def fails(argv, needle):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, err
+
+    fails(["train", "--method", "gail", "--data", str(data), "--out", str(run)], "invalid choice")
+    fails(["train", "--method", "bc", "--data", str(data), "--out", str(run)], "--resume")
+    if not torch.cuda.is_available():
+        fails(["train", "--method", "bc", "--data", str(data), "--out", str(tmp_path / "r2"),
+               "--device", "cuda"], "CUDA is not available")
+    other = generate_demonstrations(5, seed=0, env_config=EnvConfig(n_agents=2, n_goals=3))
+    other_path = other.save(tmp_path / "n2.npz")
+    fails(["infer", str(run), "--data", str(other_path), "--out", str(tmp_path / "l.npz")], "n_agents=2")
+    fails(["train", "--method", "bc", "--data", str(other_path), "--out", str(run), "--resume"], "n_agents=2")
+    fails(["evaluate", str(tmp_path / "nothing")], "no config.json")
+    assert (run / "model.pt").read_bytes() == model_bytes
+
+    assert main(["evaluate", str(run), "--episodes", "10", "--json"]) == 0
+    assert '"normalised_reward"' in capsys.readouterr().out
+    fails(["evaluate", str(run), "--assignment", "0,0,1"], "distinct goal indices")
+    assert main(["infer", str(run), "--data", str(data), "--out", str(tmp_path / "lam.npz"), "--json"]) == 0
+    assert '"acc_step"' in capsys.readouterr().out
+    with np.load(tmp_path / "lam.npz", allow_pickle=False) as f:
+        assert f["posterior"].shape == (M, 25, 3, 3)
+
+    (run / "model.pt").write_bytes(model_bytes[: len(model_bytes) // 3])
+    fails(["evaluate", str(run)], "corrupt checkpoint")
