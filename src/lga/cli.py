@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
@@ -180,24 +181,49 @@ def cmd_infer(args: argparse.Namespace) -> None:
                   f"per episode {report['acc_episode']:.4f}")
 
 
-def cmd_demo(args: argparse.Namespace) -> None:
-    from lga.config import EnvConfig, preset_config
-    from lga.evaluate import evaluate
-    from lga.generate import generate_demonstrations
-    from lga.train import train
+def cmd_reproduce(args: argparse.Namespace) -> None:
+    import dataclasses
 
-    out = Path(args.out)
-    demos = generate_demonstrations(500, seed=0, progress=True)
-    path = demos.save(out / "demos.npz")
-    print(f"wrote {path}")
-    print(demos.summary())
-    for method in ("lga", "bc"):
-        cfg = preset_config(method, seed=0)
-        result = train(demos, cfg, run_dir=out / method, monitor=label_monitor(demos), progress=True)
-        ev = evaluate(result.model, EnvConfig(), episodes=100, seed=12345)
-        acc = result.metrics[-1].get("acc_step", float("nan"))
-        print(f"{method:>4}: normalised reward {ev['normalised_reward']:.3f}  success "
-              f"{ev['policy']['success']:.3f}  assignment accuracy (per step) {acc:.3f}")
+    from lga.experiments import QUICK, GridConfig, markdown_table, reproduce, summarise
+
+    if args.workers < 1:
+        raise InputError(f"--workers {args.workers}: must be at least 1")
+    grid = QUICK if args.quick else GridConfig()
+    if args.presets:
+        grid = dataclasses.replace(grid, presets=tuple(args.presets.split(",")))
+    t0 = time.perf_counter()
+    records = reproduce(args.out, grid, backend=args.backend, workers=args.workers,
+                        address=args.address, progress=not args.quiet)
+    print(markdown_table(summarise(records)))
+    print(f"{len(records)} cells in {args.out}/results.csv ({time.perf_counter() - t0:.0f} s this run)")
+    if not args.no_plot:
+        from lga.plots import plot_all
+
+        for path in plot_all(args.out):
+            print(f"wrote {path}")
+
+
+def cmd_plot(args: argparse.Namespace) -> None:
+    from lga.plots import plot_all
+
+    for path in plot_all(args.results, args.out):
+        print(f"wrote {path}")
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from lga.render import render_gif
+    from lga.train import load_run
+
+    run = load_run(args.run)
+    z = parse_assignment(args.assignment, run.info["data"]["n_goals"])
+    render_gif(run.model, args.out, seed=args.seed, options=None if z is None else {"assignment": z})
+    print(f"wrote {args.out}")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    """The main job on its embedded default: the quick grid, its table and the figures."""
+    cmd_reproduce(argparse.Namespace(quick=True, out=args.out, backend="local", workers=args.workers,
+                                     address=None, presets=None, no_plot=False, quiet=False))
 
 
 class Parser(argparse.ArgumentParser):
@@ -256,8 +282,32 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true")
     f.set_defaults(func=cmd_infer)
 
+    r = sub.add_parser("reproduce", help="run the paper's grid (Fig. 2) and write results and figures")
+    r.add_argument("--quick", action="store_true", help="a reduced grid, minutes on a laptop")
+    r.add_argument("--out", required=True, help="results folder; finished cells there are skipped")
+    r.add_argument("--backend", default="local", choices=("local", "ray"))
+    r.add_argument("--workers", type=int, default=1, help="parallel cells (local processes or ray CPUs)")
+    r.add_argument("--address", default=None, help="ray: join this cluster instead of starting one")
+    r.add_argument("--presets", default=None, help="comma-separated, e.g. default,paper")
+    r.add_argument("--no-plot", action="store_true")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_reproduce)
+
+    pl = sub.add_parser("plot", help="draw Fig. 2, Fig. 3 and the assignment figure from a results folder")
+    pl.add_argument("results")
+    pl.add_argument("--out", default=None, help="figure folder (default RESULTS/figures)")
+    pl.set_defaults(func=cmd_plot)
+
+    rd = sub.add_parser("render", help="an animated GIF of one rollout of a trained run")
+    rd.add_argument("run")
+    rd.add_argument("--out", required=True)
+    rd.add_argument("--seed", type=int, default=0)
+    rd.add_argument("--assignment", default=None)
+    rd.set_defaults(func=cmd_render)
+
     d = sub.add_parser("demo", help="the main job on an embedded default")
     d.add_argument("--out", default="runs/demo")
+    d.add_argument("--workers", type=int, default=2)
     d.set_defaults(func=cmd_demo)
     return p
 
