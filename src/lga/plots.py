@@ -1,0 +1,484 @@
+"""The paper's figures from a reproduce results folder (lga.experiments), drawn headless.
+
+- Fig. 2 (`fig2`): normalised episodic reward and per-step assignment accuracy against the
+  number of expert demonstrations, mean and 95 % confidence band over seeds.
+- Fig. 3 (`fig3`): one fixed scene with crossing paths rolled out by the expert, lga and bc.
+- `fig_assignment`: lga's inferred assignment over the steps of one demonstration.
+
+Every figure is drawn on a bare `Figure` with the Agg canvas (no pyplot, no display, no global
+figure state) and saved atomically as PNG and PDF. The `build_*` functions return the Figure
+itself so that tests and notebooks can inspect or restyle it; the others write the files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+import torch
+from matplotlib import patheffects
+from matplotlib.artist import Artist
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch, Rectangle
+
+from lga.config import EnvConfig, TrainConfig
+from lga.data import Demonstrations
+from lga.env import NavEnv
+from lga.errors import InputError
+from lga.experiments import Cell, dataset_path, summarise
+from lga.expert import PDExpert
+from lga.io import atomic_write
+from lga.methods.lga import assignment_posterior, e_step
+from lga.models import GaussianPolicy
+from lga.pettingzoo_env import landmark_color
+from lga.rollout import Policy, Trajectories, rollout
+from lga.train import TrainingData, load_checkpoint, log_likelihood
+
+FORMATS = ("png", "pdf")
+DPI = 150
+# Font sizes chosen so that the figures stay legible when scaled to one column of a paper.
+STYLE: dict[Any, Any] = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 9,
+         "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 12,
+         "axes.spines.top": False, "axes.spines.right": False}
+METHOD_COLORS = {"lga": "tab:blue", "bc": "tab:orange", "hard-em": "tab:green", "oracle": "black"}
+PRESET_COLORS = {("lga", "paper"): "tab:purple"}
+# Reference-line notes: a light box over the CI bands (zorder 1), under the data lines (zorder 2).
+NOTE_BOX = {"facecolor": "white", "edgecolor": "none", "alpha": 0.75, "pad": 1.0}
+# A white outline keeps the red contact crosses apart from a red (landmark 0) path under them.
+CONTACT_HALO = [patheffects.Stroke(linewidth=4, foreground="white"), patheffects.Normal()]
+
+# Fig. 3's scene: agents 0 and 1 start on the left and cross diagonally to the right, while
+# agent 2 crosses both of their paths from the bottom to the top left; no agent's nearest
+# landmark is its own (agent 1's is its farthest). A policy that ignores its goal input drifts
+# toward the wrong landmarks or the middle, and the crossing puts the agents in each other's way.
+FIG3_SCENE: dict[str, list] = {
+    "agent_pos": [[-0.8, 0.6], [-0.8, -0.6], [0.2, -0.9]],
+    "landmark_pos": [[0.7, 0.6], [0.7, -0.6], [-0.6, 0.7]],
+    "assignment": [1, 0, 2],
+}
+
+
+# --------------------------------------------------------------------------------------- common
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    """A bare Figure on the Agg canvas: no pyplot state, no display needed."""
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Figure, out_dir: str | Path, name: str) -> list[Path]:
+    """Write `fig` as out_dir/name.png and out_dir/name.pdf, each atomically; returns the paths.
+
+    The PDF's creation date is left out so that the same figure gives the same bytes.
+    """
+    out = Path(out_dir)
+    paths = []
+    for ext in FORMATS:
+        path = out / f"{name}.{ext}"
+        metadata = {"CreationDate": None} if ext == "pdf" else None
+        with atomic_write(path) as f:
+            fig.savefig(f, format=ext, dpi=DPI, metadata=metadata)
+        paths.append(path)
+    return paths
+
+
+def _rgb(index: int) -> tuple[float, float, float]:
+    """The landmark colour of the PettingZoo renderer (and the GIFs) as matplotlib RGB."""
+    r, g, b = landmark_color(index)
+    return r / 255, g / 255, b / 255
+
+
+def series_label(method: str, preset: str) -> str:
+    """Legend label of one (method, preset): the method alone for the default preset."""
+    return method if preset == "default" else f"{method} ({preset} preset)"
+
+
+def _series_style(method: str, preset: str) -> dict[str, Any]:
+    color = PRESET_COLORS.get((method, preset), METHOD_COLORS.get(method, "tab:gray"))
+    dashed = method == "oracle"
+    return {"color": color, "linestyle": "--" if dashed else "-",
+            "marker": "s" if preset != "default" else "o"}
+
+
+# ---------------------------------------------------------------------------------------- Fig. 2
+
+
+def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
+    """Fig. 2 as a Figure: (a) normalised reward and (b) per-step assignment accuracy vs demos.
+
+    One line per (method, preset), the mean over seeds with its 95 % Student-t band (no band
+    where a point has a single seed); the oracle, which trains on the hidden labels, is dashed.
+    """
+    rows = summarise(list(records))
+    if not rows:
+        raise InputError("fig2: no cell records; run `lga reproduce` first")
+    series: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        series.setdefault((r["method"], r["preset"]), []).append(r)
+    order = {m: i for i, m in enumerate(("lga", "hard-em", "bc", "oracle"))}
+    keys = sorted(series, key=lambda mp: (order.get(mp[0], len(order)), mp[0], mp[1] != "default", mp[1]))
+    counts = sorted({r["n_demos"] for r in rows})
+    seeds = sorted({r["seeds"] for r in rows})
+    seed_text = f"{seeds[0]} seeds" if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]} seeds"
+    n_goals = EnvConfig().n_goals  # lga.experiments.run_cell trains and evaluates on EnvConfig()
+
+    with matplotlib.rc_context(STYLE):
+        fig = _new_figure(10.5, 4.4)
+        ax_r, ax_a = fig.subplots(1, 2)
+        for method, preset in keys:
+            pts = sorted(series[(method, preset)], key=lambda r: r["n_demos"])
+            x = np.array([p["n_demos"] for p in pts], dtype=float)
+            style = _series_style(method, preset)
+            label = series_label(method, preset)
+            for ax, key in ((ax_r, "normalised_reward"), (ax_a, "acc_step")):
+                y = np.array([p[key] for p in pts])
+                ci = np.array([p[key + "_ci"] for p in pts])
+                ax.plot(x, y, label=label, linewidth=2, markersize=5, **style)
+                ok = np.isfinite(ci)
+                if ok.any():
+                    lo, hi = y - ci, y + ci
+                    if key == "acc_step":  # an accuracy lies in [0, 1], whatever t says
+                        lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
+                    ax.fill_between(x[ok], lo[ok], hi[ok], color=style["color"], alpha=0.18, linewidth=0)
+        ax_r.axhline(1.0, color="0.55", linewidth=1, linestyle=":", label="_expert")
+        ax_r.axhline(0.0, color="0.55", linewidth=1, linestyle=":", label="_random")
+        ax_r.annotate("expert = 1", (1.0, 1.0), xycoords=("axes fraction", "data"), ha="right",
+                      va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
+        ax_r.annotate("random-init network = 0", (1.0, 0.0), xycoords=("axes fraction", "data"),
+                      ha="right", va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
+        ax_a.axhline(1.0 / n_goals, color="0.55", linewidth=1, linestyle=":", label="_chance")
+        ax_a.annotate(f"chance = 1/{n_goals}", (1.0, 1.0 / n_goals), xycoords=("axes fraction", "data"),
+                      ha="right", va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
+        ax_r.set_title("(a) normalised episodic reward")
+        ax_r.set_ylabel("normalised episodic reward\n(random-init network = 0, expert = 1)")
+        ax_a.set_title("(b) assignment accuracy of the training posterior")
+        ax_a.set_ylabel("assignment accuracy per step\n(share of (step, agent) pairs)")
+        ax_a.set_ylim(-0.02, 1.05)
+        for ax in (ax_r, ax_a):
+            ax.set_xlabel("number of expert demonstrations (episodes)")
+            ax.set_xticks(counts)
+            ax.grid(True, alpha=0.3)
+        handles, labels = ax_r.get_legend_handles_labels()
+        if ax_r.collections:  # no band where every point has a single seed
+            handles.append(Patch(color="0.5", alpha=0.18))
+            labels.append("95 % CI over seeds")
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 6), frameon=False)
+        fig.suptitle(f"Fig. 2: imitation quality vs number of demonstrations (mean over {seed_text})")
+    return fig
+
+
+def fig2(records: Iterable[dict[str, Any]], out_dir: str | Path) -> list[Path]:
+    """Write Fig. 2 (see `build_fig2`) as out_dir/fig2.png and fig2.pdf; returns the paths."""
+    return save_figure(build_fig2(records), out_dir, "fig2")
+
+
+# ---------------------------------------------------------------------------------------- models
+
+
+def model_path(results_dir: str | Path, method: str, n_demos: int, seed: int,
+               preset: str = "default") -> Path:
+    """RESULTS_DIR/models/<cell>.pt of one grid cell."""
+    return Path(results_dir) / "models" / f"{Cell(method, preset, n_demos, seed).id}.pt"
+
+
+def model_counts(results_dir: str | Path, method: str, seed: int, preset: str = "default") -> set[int]:
+    """The demonstration counts for which RESULTS_DIR/models holds a model of (method, preset, seed)."""
+    pattern = re.compile(rf"^{re.escape(method)}-{re.escape(preset)}-n(\d+)-s{seed}$")
+    folder = Path(results_dir) / "models"
+    found = (pattern.match(p.stem) for p in folder.glob("*.pt")) if folder.is_dir() else iter(())
+    return {int(m.group(1)) for m in found if m}
+
+
+def load_cell_model(results_dir: str | Path, method: str, n_demos: int, seed: int,
+                    preset: str = "default", what: str = "plot") -> GaussianPolicy:
+    """The trained decoder of one cell; a missing or unfit checkpoint is an InputError naming it."""
+    path = model_path(results_dir, method, n_demos, seed, preset)
+    if not path.is_file():
+        raise InputError(f"{what}: model {path.name} ({method}, {preset} preset, {n_demos} demos, "
+                         f"seed {seed}) is missing from {path.parent}; run `lga reproduce --out "
+                         f"{results_dir}` to train it")
+    state = load_checkpoint(path)
+    try:
+        cfg = TrainConfig.from_dict(state["train"])
+        model = GaussianPolicy(int(state["in_dim"]), cfg.model)
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise InputError(f"{what}: {path} is not a reproduce checkpoint ({type(e).__name__}); "
+                         "re-run the cell") from None
+    return model.eval()
+
+
+def _train_config(results_dir: str | Path, method: str, n_demos: int, seed: int) -> TrainConfig:
+    return TrainConfig.from_dict(load_checkpoint(model_path(results_dir, method, n_demos, seed))["train"])
+
+
+def _largest_count(results_dir: str | Path, methods: Sequence[str], seed: int, what: str) -> int:
+    common = set.intersection(*(model_counts(results_dir, m, seed) for m in methods))
+    if not common:
+        folder = Path(results_dir) / "models"
+        if len(methods) == 1:
+            raise InputError(f"{what}: no {methods[0]} model (default preset, seed {seed}) in {folder}; "
+                             f"run `lga reproduce --out {results_dir}` first")
+        have = "; ".join(f"{m}: {sorted(model_counts(results_dir, m, seed)) or 'none'}" for m in methods)
+        raise InputError(f"{what}: no demonstration count has a model of each of {', '.join(methods)} "
+                         f"(default preset, seed {seed}) in {folder} (counts found: {have}); "
+                         f"run `lga reproduce --out {results_dir}` first")
+    return max(common)
+
+
+# ---------------------------------------------------------------------------------------- Fig. 3
+
+
+def scene_rollout(policy: Policy, scene: dict[str, Any] | None = None,
+                  env_config: EnvConfig | None = None) -> Trajectories:
+    """One deterministic episode of `scene` (reset options; FIG3_SCENE by default)."""
+    env = NavEnv(env_config or EnvConfig(), batch_size=1)
+    return rollout(env, policy, seed=0, options=scene or FIG3_SCENE)
+
+
+def _draw_scene(ax: Axes, tr: Trajectories, config: EnvConfig) -> dict[str, float]:
+    """Paths, starts, end discs, landmarks and contacts of episode 0 of `tr`; returns its scores."""
+    pos = tr.positions[0].double().numpy()  # [H + 1, N, 2]
+    goals = tr.goals[0, 0].double().numpy()  # [K, 2]
+    z = tr.assignments[0, 0].numpy()  # [N]
+    hits = tr.collisions[0].numpy()  # [H, N]
+    a = config.arena
+    ax.add_patch(Rectangle((-a, -a), 2 * a, 2 * a, fill=False, edgecolor="0.8", linestyle="--",
+                           linewidth=1))
+    for i in range(pos.shape[1]):
+        c = _rgb(int(z[i]))
+        ax.plot(pos[:, i, 0], pos[:, i, 1], "-", color=c, linewidth=2, alpha=0.9, zorder=2)
+        ax.plot(pos[:, i, 0], pos[:, i, 1], ".", color=c, markersize=3, zorder=2)
+        ax.plot(*pos[0, i], "o", markersize=9, markerfacecolor="white", markeredgecolor=c,
+                markeredgewidth=2, zorder=4)
+        ax.annotate(f"A{i}", pos[0, i], xytext=(-8, 7), textcoords="offset points", ha="right",
+                    fontsize=9, color=c, fontweight="bold")
+        ax.add_patch(Circle(tuple(pos[-1, i]), config.agent_radius, facecolor=c, alpha=0.3,
+                            edgecolor=c, zorder=3))
+        t_hit = np.nonzero(hits[:, i] > 0)[0]
+        if len(t_hit):
+            p = pos[t_hit + 1, i]  # collisions[t] is measured on the positions after step t
+            ax.plot(p[:, 0], p[:, 1], "x", color="red", markersize=7, markeredgewidth=2, zorder=5,
+                    path_effects=CONTACT_HALO)
+    for k, g in enumerate(goals):
+        ax.plot(*g, "*", markersize=17, color=_rgb(k), markeredgecolor="black", markeredgewidth=0.8,
+                zorder=6)
+        ax.annotate(f"L{k}", g, xytext=(8, -12), textcoords="offset points", fontsize=9,
+                    fontweight="bold", color=_rgb(k))
+    final = tr.final_distance[0].double().numpy()
+    # contact_steps: (agent pair, step) contacts; each pair is counted once per step.
+    return {"final_distance": float(final.mean()), "contact_steps": float(hits.sum() / 2),
+            "reached": float((final < config.success_radius).sum())}
+
+
+def build_fig3(results_dir: str | Path, n_demos: int | None = None, seed: int = 0,
+               scene: dict[str, Any] | None = None) -> Figure:
+    """Fig. 3 as a Figure: FIG3_SCENE rolled out by (a) the expert, (b) lga and (c) bc.
+
+    The models are RESULTS_DIR/models/{lga,bc}-default-n<n_demos>-s<seed>.pt; `n_demos`
+    defaults to the largest count that has both. Each agent's path takes the colour of its
+    assigned landmark (the same colours as the GIFs of lga.render).
+    """
+    what = "fig3"
+    if n_demos is None:
+        n_demos = _largest_count(results_dir, ("lga", "bc"), seed, what)
+    models = {m: load_cell_model(results_dir, m, n_demos, seed, what=what) for m in ("lga", "bc")}
+    config = EnvConfig()
+    policies: list[tuple[str, Policy]] = [
+        ("(a) expert (PD controller)", PDExpert()),
+        ("(b) lga (latent goal allocation)", models["lga"].act),
+        ("(c) bc (random goal labels)", models["bc"].act)]
+    trajectories = [(title, scene_rollout(p, scene, config)) for title, p in policies]
+    everything = np.concatenate([np.concatenate([tr.positions[0].reshape(-1, 2).numpy(),
+                                                 tr.goals[0, 0].numpy()]) for _, tr in trajectories])
+    lo = min(float(everything.min()) - 0.25, -config.arena - 0.1)
+    hi = max(float(everything.max()) + 0.25, config.arena + 0.1)
+
+    with matplotlib.rc_context(STYLE):
+        fig = _new_figure(13.0, 6.1)
+        axes = fig.subplots(1, 3, sharex=True, sharey=True)
+        for ax, (title, tr) in zip(axes, trajectories, strict=True):
+            s = _draw_scene(ax, tr, config)
+            n = tr.positions.shape[2]
+            ax.set_title(f"{title}\nmean final distance {s['final_distance']:.2f} world units,\n"
+                         f"{s['reached']:.0f}/{n} within {config.success_radius:g} of their landmark, "
+                         f"{s['contact_steps']:.0f} agent-pair contacts", fontsize=10)
+            ax.set_xlim(lo, hi)
+            ax.set_ylim(lo, hi)
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (world units)")
+            ax.grid(True, alpha=0.25)
+        axes[0].set_ylabel("y (world units)")
+        proxies = [
+            Line2D([], [], color="0.3", linewidth=2, marker=".", label="path (colour of assigned landmark)"),
+            Line2D([], [], linestyle="", marker="o", markerfacecolor="white", markeredgecolor="0.3",
+                   markeredgewidth=2, markersize=9, label="start (A = agent)"),
+            Patch(facecolor="0.3", alpha=0.3, edgecolor="0.3",
+                  label=f"end (agent body, radius {config.agent_radius:g})"),
+            Line2D([], [], linestyle="", marker="*", color="0.5", markeredgecolor="black", markersize=14,
+                   label="landmark (L)"),
+            Line2D([], [], linestyle="", marker="x", color="red", markeredgewidth=2, markersize=7,
+                   label="in contact with another agent"),
+            Line2D([], [], color="0.8", linestyle="--", label="start area"),
+        ]
+        fig.legend(handles=proxies, loc="outside lower center", ncol=3, frameon=False)
+        fig.suptitle(f"Fig. 3: one scene with crossing paths, {config.horizon} steps; learners trained "
+                     f"on {n_demos} demonstrations (seed {seed})")
+    return fig
+
+
+def fig3(results_dir: str | Path, out_dir: str | Path, n_demos: int | None = None,
+         seed: int = 0) -> list[Path]:
+    """Write Fig. 3 (see `build_fig3`) as out_dir/fig3.png and fig3.pdf; returns the paths."""
+    return save_figure(build_fig3(results_dir, n_demos, seed), out_dir, "fig3")
+
+
+# ------------------------------------------------------------------------------ assignment figure
+
+
+def assignment_over_time(model: GaussianPolicy, episode: Demonstrations,
+                         one_goal_per_agent: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step and cumulative posteriors over goals for a one-episode dataset  ([H, N, K] each).
+
+    Per step: eq. (7) at step t alone with a uniform prior. Cumulative: the evidence of steps
+    1..t summed (goals do not move within an episode), plus the uniform prior, normalised per
+    agent or, with `one_goal_per_agent`, over injective agent -> goal maps.
+    """
+    data = TrainingData.from_demonstrations(episode.unlabeled())
+    _, _, k = data.shape
+    log_lik = log_likelihood(model, data).double()  # [H, N, K]
+    log_theta = torch.full((k,), -math.log(k), dtype=torch.float64)
+    step, _ = e_step(log_lik, log_theta, data.horizon, posterior="step", one_goal_per_agent=False)
+    cumulative = log_lik.cumsum(0) + log_theta
+    if one_goal_per_agent:
+        cum, _ = assignment_posterior(cumulative)
+    else:
+        cum = torch.softmax(cumulative, dim=-1)
+    return step.numpy(), cum.numpy()
+
+
+def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 0,
+                         one_goal_per_agent: bool | None = None) -> Figure:
+    """lga's posterior lambda_k over the steps of one demonstration, one subplot per agent.
+
+    Uses RESULTS_DIR/data/seed<seed>.npz and the lga model of that seed trained on the most
+    demonstrations. `one_goal_per_agent` constrains the cumulative posterior; by default it
+    follows the model's training configuration. The true goal (the evaluation-only label of the
+    dataset) is the shaded background.
+    """
+    what = "fig_assignment"
+    results = Path(results_dir)
+    n_demos = _largest_count(results, ("lga",), seed, what)
+    model = load_cell_model(results, "lga", n_demos, seed, what=what)
+    if one_goal_per_agent is None:
+        one_goal_per_agent = _train_config(results, "lga", n_demos, seed).one_goal_per_agent
+    path = dataset_path(results, seed)
+    demos = Demonstrations.load(path, field=f"{what}: dataset")
+    if not 0 <= episode < demos.n_episodes:
+        raise InputError(f"{what}: episode={episode}, but {path} has episodes 0..{demos.n_episodes - 1}")
+    if demos.hidden_assignments is None:
+        raise InputError(f"{what}: {path} has no assignments to compare with; use a generated dataset")
+    cut = slice(episode, episode + 1)
+    one = replace(demos, observations=demos.observations[cut], actions=demos.actions[cut],
+                  goals=demos.goals[cut], rewards=None, hidden_assignments=demos.hidden_assignments[cut])
+    step, cum = assignment_over_time(model, one, one_goal_per_agent)
+    truth = demos.hidden_assignments[episode]  # [H, N]
+    h, n, k = step.shape
+    t = np.arange(1, h + 1)
+    cum_name = "cumulative, steps 1..t" + (" (one goal per agent)" if one_goal_per_agent else "")
+
+    with matplotlib.rc_context(STYLE):
+        fig = _new_figure(9.0, 2.3 * n + 1.4)
+        axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+        for i, ax in enumerate(axes):
+            start = 0
+            for s in range(1, h + 1):  # shade each run of steps with the same true goal
+                if s == h or truth[s, i] != truth[start, i]:
+                    ax.axvspan(start + 0.5, s + 0.5, color=_rgb(int(truth[start, i])), alpha=0.13,
+                               linewidth=0)
+                    start = s
+            for g in range(k):
+                c = _rgb(g)
+                ax.plot(t, step[:, i, g], ":", marker="o", markersize=3, linewidth=1.2, color=c)
+                ax.plot(t, cum[:, i, g], "-", linewidth=2.4, color=c)
+            ok_step = int((step[:, i].argmax(-1) == truth[:, i]).sum())
+            ok_cum = int((cum[:, i].argmax(-1) == truth[:, i]).sum())
+            goals_text = ", ".join(f"L{g}" for g in dict.fromkeys(truth[:, i].tolist()))
+            ax.set_title(f"agent {i}: true goal {goals_text}; argmax correct at {ok_step}/{h} steps "
+                         f"(per step), {ok_cum}/{h} (cumulative)", loc="left")
+            ax.set_ylim(-0.04, 1.04)
+            ax.set_xlim(0.5, h + 0.5)
+            ax.set_ylabel(r"posterior $\lambda_k$")
+            ax.grid(True, alpha=0.3)
+        axes[-1].set_xlabel(f"time step t of the demonstration (1..{h})")
+        handles: list[Artist] = [Line2D([], [], color="0.2", linestyle=":", marker="o", markersize=3,
+                          label="per step, eq. (7) at t alone"),
+                   Line2D([], [], color="0.2", linewidth=2.4, label=cum_name)]
+        handles += [Line2D([], [], color=_rgb(g), linewidth=2.4, label=f"goal L{g}") for g in range(k)]
+        handles.append(Patch(color="0.5", alpha=0.25, label="shading: true goal (evaluation label)"))
+        fig.legend(handles=handles, loc="outside lower center", ncol=3, frameon=False)
+        fig.suptitle(f"lga's inferred goal assignment over one demonstration\n(episode {episode} of "
+                     f"data/seed{seed}.npz; model trained on {n_demos} demonstrations, seed {seed})")
+    return fig
+
+
+def fig_assignment(results_dir: str | Path, out_dir: str | Path, seed: int = 0,
+                   episode: int = 0) -> list[Path]:
+    """Write the assignment figure (see `build_fig_assignment`) as fig_assignment.png / .pdf."""
+    return save_figure(build_fig_assignment(results_dir, seed, episode), out_dir, "fig_assignment")
+
+
+# -------------------------------------------------------------------------------------------- all
+
+
+def read_results(results_dir: str | Path) -> list[dict[str, Any]]:
+    """The cell records of RESULTS_DIR/results.json; a missing or damaged table is an InputError."""
+    table = Path(results_dir) / "results.json"
+    if not table.is_file():
+        raise InputError(f"{table}: not found; run `lga reproduce --out {results_dir}` first")
+    try:
+        records = json.loads(table.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{table}: not valid JSON ({type(e).__name__}); re-run `lga reproduce` "
+                         "to rebuild it from the cell records") from None
+    if not isinstance(records, list) or not records:
+        raise InputError(f"{table}: holds no cell records; run `lga reproduce --out {results_dir}`")
+    return records
+
+
+def plot_all(results_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Fig. 2, Fig. 3 and the assignment figure of a results folder; returns the files written.
+
+    `out_dir` defaults to RESULTS_DIR/figures. Fig. 2 needs only results.json (an InputError if
+    it is missing); the others need models and data and are skipped, with a note on stderr,
+    when those are missing. They use seed 0, or the smallest seed of the records.
+    """
+    results = Path(results_dir)
+    records = read_results(results)
+    out = Path(out_dir) if out_dir is not None else results / "figures"
+    paths = fig2(records, out)
+    seeds = sorted({int(r["seed"]) for r in records})
+    seed = 0 if 0 in seeds else seeds[0]
+    others: list[tuple[str, Callable[[], list[Path]]]] = [
+        ("fig3", lambda: fig3(results, out, seed=seed)),
+        ("fig_assignment", lambda: fig_assignment(results, out, seed=seed))]
+    for name, make in others:
+        try:
+            paths += make()
+        except InputError as e:
+            reason = str(e).removeprefix(f"{name}: ")
+            print(f"note: skipped {name}: {reason}", file=sys.stderr)
+    return paths
