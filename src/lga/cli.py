@@ -189,8 +189,27 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     if args.workers < 1:
         raise InputError(f"--workers {args.workers}: must be at least 1")
     grid = QUICK if args.quick else GridConfig()
+    changes: dict[str, Any] = {}
     if args.presets:
-        grid = dataclasses.replace(grid, presets=tuple(args.presets.split(",")))
+        changes["presets"] = tuple(args.presets.split(","))
+        bad = [p for p in changes["presets"] if p not in PRESETS]
+        if bad:
+            raise InputError(f"--presets: unknown {bad}; choose from {', '.join(PRESETS)}")
+    if args.methods:
+        changes["methods"] = tuple(args.methods.split(","))
+        bad = [m for m in changes["methods"] if m not in METHODS]
+        if bad:
+            raise InputError(f"--methods: unknown {bad}; choose from {', '.join(METHODS)}")
+    for key in ("demos", "seeds"):
+        text = getattr(args, key)
+        if text:
+            try:
+                changes[key] = tuple(int(v) for v in text.split(","))
+            except ValueError:
+                raise InputError(f"--{key} {text!r}: give integers separated by commas") from None
+    if any(n < 1 for n in changes.get("demos", ())):
+        raise InputError("--demos: every count must be at least 1")
+    grid = dataclasses.replace(grid, **changes)
     t0 = time.perf_counter()
     records = reproduce(args.out, grid, backend=args.backend, workers=args.workers,
                         address=args.address, progress=not args.quiet)
@@ -223,7 +242,8 @@ def cmd_render(args: argparse.Namespace) -> None:
 def cmd_demo(args: argparse.Namespace) -> None:
     """The main job on its embedded default: the quick grid, its table and the figures."""
     cmd_reproduce(argparse.Namespace(quick=True, out=args.out, backend="local", workers=args.workers,
-                                     address=None, presets=None, no_plot=False, quiet=False))
+                                     address=None, presets=None, methods=None, demos=None, seeds=None,
+                                     no_plot=False, quiet=False))
 
 
 class Parser(argparse.ArgumentParser):
@@ -289,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=1, help="parallel cells (local processes or ray CPUs)")
     r.add_argument("--address", default=None, help="ray: join this cluster instead of starting one")
     r.add_argument("--presets", default=None, help="comma-separated, e.g. default,paper")
+    r.add_argument("--methods", default=None, help="comma-separated subset of the methods")
+    r.add_argument("--demos", default=None, help="comma-separated demonstration counts")
+    r.add_argument("--seeds", default=None, help="comma-separated seeds")
     r.add_argument("--no-plot", action="store_true")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_reproduce)
