@@ -11,7 +11,7 @@ from lga.config import ModelConfig
 from lga.experiments import GridConfig, done_cells, reproduce, summarise
 
 TINY = GridConfig(methods=("bc", "lga"), demos=(20, 30), seeds=(0, 1), eval_episodes=10,
-                  overrides=dict(iterations=2, epochs_per_iteration=1, batch_size=256,
+                  overrides=dict(iterations=2, steps_per_iteration=20, batch_size=256,
                                  model=ModelConfig(hidden=32)))
 VOLATILE = {"train_seconds", "git_commit"}
 

@@ -36,7 +36,7 @@ from lga.plots import (
 from lga.render import render_gif
 
 GRID = GridConfig(methods=("bc", "lga", "oracle"), demos=(20, 40), seeds=(0, 1), eval_episodes=10,
-                  overrides=dict(iterations=2, epochs_per_iteration=1, batch_size=256,
+                  overrides=dict(iterations=2, steps_per_iteration=20, batch_size=256,
                                  model=ModelConfig(hidden=32)))
 MIN_PX = 300
 

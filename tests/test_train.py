@@ -18,7 +18,7 @@ from lga.methods.lga import posterior_of
 from lga.train import train
 
 M = 80
-TINY = dict(iterations=6, epochs_per_iteration=3, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64))
+TINY = dict(iterations=6, steps_per_iteration=80, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64))
 
 
 @pytest.fixture(scope="module")

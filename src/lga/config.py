@@ -90,8 +90,8 @@ class TrainConfig:
 
     method: str = "lga"
     preset: str = "default"
-    iterations: int = 15
-    epochs_per_iteration: int = 2  # M-step length when `tol` is None
+    iterations: int = 10
+    steps_per_iteration: int = 200  # M-step length (Adam updates) when `tol` is None
     tol: float | None = None  # paper: repeat M-step epochs until the loss improves by < tol
     max_epochs_per_iteration: int = 20  # cap on a tol-driven M-step
     lr: float = 1e-3
@@ -111,8 +111,8 @@ class TrainConfig:
             raise ValueError(f"preset={self.preset!r}: choose one of {', '.join(PRESETS)}")
         if self.posterior not in ("step", "episode"):
             raise ValueError(f"posterior={self.posterior!r}: use 'step' or 'episode'")
-        if self.iterations < 1 or self.batch_size < 1:
-            raise ValueError("iterations and batch_size must be at least 1")
+        if self.iterations < 1 or self.batch_size < 1 or self.steps_per_iteration < 1:
+            raise ValueError("iterations, steps_per_iteration and batch_size must be at least 1")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -7,10 +7,24 @@ Native action: a 2-D force command u in [-1, 1]^2. mpe2's continuous action is
 a = [no_op, left, right, down, up] in [0, 1]^5 with force (a[2] - a[1], a[4] - a[3]) * 5, so
 u corresponds exactly to a = [0, max(-u_x, 0), max(u_x, 0), max(-u_y, 0), max(u_y, 0)]
 (`to_mpe2_action`). Actions outside [-1, 1] are clipped, as mpe2's ClipOutOfBoundsWrapper does.
+
+Implementation notes (speed at large B). The public layout [B, N, 2] has a tiny innermost
+dimension, and torch kernels that broadcast or gather across it run many times slower than
+plain elementwise kernels on contiguous data. `NavEnv` therefore does the pairwise work on a
+batch-last scratch copy of the positions, [N, 2, B], where every pair quantity is a row of
+length B, and only over the N (N-1) / 2 unordered pairs i < j. Moves of whole (x, y) pairs in
+the public layout (the goal gather, the observation) go through a view in which one element
+spans one pair (`_xy_words`), which is pure data movement and bit exact. The pair geometry of
+the positions a step produces is kept for the next step's contact forces, for as long as the
+state holds that very tensor unmodified (checked through its version counter). The arithmetic
+is the dense formulation's, elementwise in the same order, so for N <= 4 every output is bit
+for bit what it gives; for N >= 5 the contact forces are summed in increasing j (mpe2's order)
+where torch's reduction used another order, which can change the last bit.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,10 +71,15 @@ def other_agent_index(n_agents: int) -> torch.Tensor:
     return torch.stack([idx[idx != i] for i in range(n_agents)])
 
 
+@functools.lru_cache(maxsize=32)
+def _cached_other_agent_index(n_agents: int, device: torch.device) -> torch.Tensor:
+    """`other_agent_index(n_agents)` on `device`, built once (private and read only)."""
+    return other_agent_index(n_agents).to(device)
+
+
 def observe(pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
     """o_i = (own velocity, own position, other agents' positions relative to i)  [B, N, obs_dim]."""
-    n = pos.shape[1]
-    others = other_agent_index(n).to(pos.device)  # [N, N-1]
+    others = _cached_other_agent_index(pos.shape[1], pos.device)  # [N, N-1]
     rel = pos[:, others, :] - pos[:, :, None, :]  # [B, N, N-1, 2]
     return torch.cat([vel, pos, rel.flatten(2)], dim=-1)
 
@@ -103,6 +122,31 @@ def random_assignment(batch: int, n_agents: int, n_goals: int,
     return torch.argsort(keys, dim=1)[:, :n_agents]
 
 
+# For each float element size, a dtype one element of which spans exactly an (x, y) pair.
+_XY_WORD = {2: torch.int32, 4: torch.complex64, 8: torch.complex128}
+
+
+def _xy_words(x: torch.Tensor) -> torch.Tensor:
+    """View (x, y) pairs [..., 2] as words [..., 1], one word per pair (a copy only when x's
+    strides do not allow a view).
+
+    Only for moving data (cat, gather, copy): no arithmetic is ever done on the words, so the
+    floats travel bit for bit, and those kernels then move whole pairs instead of looping over a
+    trailing dimension of size 2, which is many times slower. `x.view(dtype)` turns the words
+    back into floats [..., 2]. Autograd does not pass through such views: see `_tracks_grad`.
+    """
+    word = _XY_WORD[x.element_size()]
+    try:
+        return x.view(word)
+    except RuntimeError:  # e.g. a transposed tensor, or odd strides on a size-1 dimension
+        return x.clone(memory_format=torch.contiguous_format).view(word)
+
+
+def _tracks_grad(*tensors: torch.Tensor) -> bool:
+    """Whether autograd records operations on any of `tensors` (then `_xy_words` is avoided)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 class NavEnv:
     """B parallel episodes of N agents navigating to K landmarks, one landmark per agent."""
 
@@ -118,6 +162,23 @@ class NavEnv:
         self._state: NavState | None = None
         n = self.config.n_agents
         self._eye = torch.eye(n, dtype=torch.bool, device=self.device)
+        # The P = N (N-1) / 2 unordered agent pairs (first[p], second[p]), first < second.
+        first, second = torch.triu_indices(n, n, offset=1)
+        self._first = first.to(self.device)  # [P]
+        self._second = second.to(self.device)  # [P]
+        # Agent i's m-th other agent j (increasing j: the observation order) forms the pair
+        # partner[i (N-1) + m], of which i is the first agent if i < j, else the second.
+        pair_of = {(int(i), int(j)): p for p, (i, j) in enumerate(zip(first, second, strict=True))}
+        others = [(i, j) for i in range(n) for j in range(n) if j != i]
+        self._partner = torch.tensor([pair_of[min(i, j), max(i, j)] for i, j in others],
+                                     device=self.device)  # [N (N-1)]
+        is_first = torch.tensor([1.0 if i < j else -1.0 for i, j in others], dtype=dtype)
+        # side[s] [N (N-1), 1, 1]: s where agent i is the pair's first agent, -s where second
+        self._side = {s: (s * is_first).view(-1, 1, 1).to(self.device) for s in (1, -1)}
+        self._zero = torch.zeros((), dtype=dtype, device=self.device)  # softplus(x) = logaddexp(0, x)
+        # (pos, its version, delta, dist): the pair geometry of the last positions this env
+        # produced, reused while the state still holds exactly that tensor, unmodified.
+        self._geometry: tuple[torch.Tensor, int, torch.Tensor, torch.Tensor] | None = None
 
     @property
     def state(self) -> NavState:
@@ -140,6 +201,7 @@ class NavEnv:
 
         options may fix "agent_pos" [N, 2] or [B, N, 2], "landmark_pos" [K, 2] or [B, K, 2],
         and "assignment" [N] or [B, N]; anything not given is drawn from the seeded generator.
+        The returned goals are a copy: changing them does not change the environment.
         """
         cfg = self.config
         b, n, k = self.batch_size, cfg.n_agents, cfg.n_goals
@@ -172,42 +234,111 @@ class NavEnv:
                     f"options['assignment'] must give each agent a distinct goal index in [0, {k})")
         vel = torch.zeros_like(pos)
         self._state = NavState(pos=pos, vel=vel, goals=goals, assignment=assignment, t=0)
-        return observe(pos, vel), goals.clone()
+        delta, dist = self._pair_geometry(pos)
+        self._remember_geometry(pos, delta, dist)
+        return self._observe(pos, vel, delta), goals.clone()
 
     def contact(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Pairwise offsets p_i - p_j [B, N, N, 2] and distances [B, N, N] (diagonal set to inf)."""
+        """Pairwise offsets p_i - p_j [B, N, N, 2] and distances [B, N, N] (diagonal set to inf).
+
+        The dense form, for inspection; `step` uses the faster per-pair `_pair_geometry`.
+        """
         delta = pos[:, :, None, :] - pos[:, None, :, :]
         dist = torch.sqrt(torch.sum(delta * delta, dim=-1))
         return delta, dist.masked_fill(self._eye, float("inf"))
 
     def collisions(self, pos: torch.Tensor) -> torch.Tensor:
         """Number of other agents overlapping each agent (distance < sum of radii)  [B, N]."""
-        _, dist = self.contact(pos)
-        return (dist < 2 * self.config.agent_radius).sum(dim=-1)
+        _, dist = self._pair_geometry(pos)
+        return self._collisions(dist)
+
+    def _pair_geometry(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Offsets p_i - p_j [P, 2, B] and distances [P, B] of the pairs i < j; pos [B, N, 2].
+
+        Batch-last, so every later pair operation is an elementwise kernel over rows of length B.
+        The distance is mpe2's sqrt(dx^2 + dy^2) (not hypot, which may round differently).
+        """
+        c = self._geometry
+        if c is not None and c[0] is pos and not pos.is_inference() and c[1] == pos._version:
+            return c[2], c[3]
+        pos_t = pos.permute(1, 2, 0).contiguous()  # [N, 2, B]
+        delta = pos_t.index_select(0, self._first) - pos_t.index_select(0, self._second)
+        sq = delta * delta
+        dist = torch.sqrt(sq[:, 0] + sq[:, 1])  # [P, B]
+        return delta, dist
+
+    def _remember_geometry(self, pos: torch.Tensor, delta: torch.Tensor,
+                           dist: torch.Tensor) -> None:
+        """Keep pos's pair geometry for the next step (inference tensors have no version)."""
+        self._geometry = None if pos.is_inference() else (pos, pos._version, delta, dist)
+
+    def _per_agent(self, pair_values: torch.Tensor, sign: int) -> torch.Tensor:
+        """Per-pair values v_p [P, 2, B] -> [N, N-1, 2, B]: for agent i and its m-th other agent
+        j, sign * v_p if i is the pair's first agent, -sign * v_p if its second (exact)."""
+        n = self.config.n_agents
+        signed = pair_values.index_select(0, self._partner) * self._side[sign]
+        return signed.view(n, n - 1, *pair_values.shape[1:])
+
+    def _collisions(self, dist: torch.Tensor) -> torch.Tensor:
+        """Contact counts [B, N] long from the pair distances [P, B]."""
+        n = self.config.n_agents
+        close = dist < 2 * self.config.agent_radius  # [P, B]
+        hits = close.index_select(0, self._partner).view(n, n - 1, -1).sum(dim=1)  # [N, B]
+        return hits.t().contiguous()
+
+    def _observe(self, pos: torch.Tensor, vel: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """`observe(pos, vel)` [B, N, D], with the relative positions p_j - p_i taken from the
+        pair offsets delta = p_i - p_j [P, 2, B] (the negation is exact)."""
+        if _tracks_grad(pos, vel):
+            return observe(pos, vel)
+        b, n = pos.shape[:2]
+        rel = self._per_agent(delta, -1).permute(3, 0, 1, 2)  # [B, N, N-1, 2]: p_j - p_i
+        rel = rel.reshape(b, n, 2 * (n - 1))  # the one copy to the public layout
+        words = torch.cat([_xy_words(vel), _xy_words(pos), _xy_words(rel)], dim=2)  # [B, N, N+1]
+        return words.view(pos.dtype)  # [B, N, D]
 
     def step(self, action: torch.Tensor) -> StepResult:
-        """Advance every episode by one step with force commands action [B, N, 2]."""
+        """Advance every episode by one step with force commands action [B, N, 2].
+
+        The returned tensors are new (none aliases the state); `goals` is a copy of the state's.
+        """
         cfg = self.config
         s = self.state
         if s.t >= cfg.horizon:
             raise RuntimeError(f"episode is over after {cfg.horizon} steps; call reset()")
+        n = cfg.n_agents
         u = torch.clamp(action.to(device=self.device, dtype=self.dtype), -1.0, 1.0) * cfg.sensitivity
-        # mpe2 World.apply_environment_force: softplus penetration between every agent pair.
-        delta, dist = self.contact(s.pos)
+        # mpe2 World.apply_environment_force: softplus penetration between every agent pair, with
+        # equal and opposite forces on the two agents (f_ji = -f_ij exactly).
+        delta, dist = self._pair_geometry(s.pos)  # [P, 2, B], [P, B]
         k = cfg.contact_margin
-        x = -(dist - 2 * cfg.agent_radius) / k
-        penetration = torch.logaddexp(torch.zeros_like(x), x) * k  # [B, N, N]; 0 on the diagonal
-        f_contact = cfg.contact_force * delta / dist.unsqueeze(-1) * penetration.unsqueeze(-1)
-        force = u + f_contact.sum(dim=2)  # [B, N, 2]
+        x = (2 * cfg.agent_radius - dist) / k  # = -(dist - 2 r) / k exactly
+        penetration = torch.logaddexp(self._zero, x) * k  # [P, B]
+        f_pair = cfg.contact_force * delta / dist[:, None] * penetration[:, None]  # [P, 2, B] on i
+        f_other = self._per_agent(f_pair, 1)  # [N, N-1, 2, B]: force on i from each other j
+        f_contact = f_other[:, 0]
+        for m in range(1, n - 1):  # summed in increasing j, as mpe2 does; no reduction kernel
+            f_contact = f_contact + f_other[:, m]  # [N, 2, B]
+        force = u + f_contact.permute(2, 0, 1)  # [B, N, 2]
         # mpe2 World.integrate_state: the position moves with the previous velocity.
         pos = s.pos + s.vel * cfg.dt
         vel = s.vel * (1 - cfg.damping) + (force / cfg.mass) * cfg.dt
         s.pos, s.vel, s.t = pos, vel, s.t + 1
-        hits = self.collisions(pos)  # [B, N]
-        dist_goal = torch.linalg.vector_norm(pos - assigned_goal(s.goals, s.assignment), dim=-1)
-        reward = -dist_goal - cfg.collision_penalty * hits.to(self.dtype)
-        return StepResult(obs=observe(pos, vel), goals=s.goals.clone(), reward=reward,
+        delta, dist = self._pair_geometry(pos)
+        self._remember_geometry(pos, delta, dist)
+        hits = self._collisions(dist)  # [B, N]
+        reward = -self._goal_distance(s) - cfg.collision_penalty * hits.to(self.dtype)
+        return StepResult(obs=self._observe(pos, vel, delta), goals=s.goals.clone(), reward=reward,
                           collisions=hits, done=s.t >= cfg.horizon)
+
+    def _goal_distance(self, s: NavState) -> torch.Tensor:
+        """|p_i - G_{z_i}| [B, N]; the same as `goal_distance`, with a gather of whole pairs."""
+        if _tracks_grad(s.goals):
+            goal = assigned_goal(s.goals, s.assignment)
+        else:
+            words = torch.gather(_xy_words(s.goals), 1, s.assignment.unsqueeze(-1))  # [B, N, 1]
+            goal = words.view(s.goals.dtype)  # [B, N, 2] = assigned_goal(goals, assignment)
+        return torch.linalg.vector_norm(s.pos - goal, dim=-1)
 
     def goal_distance(self) -> torch.Tensor:
         """Distance of each agent to its assigned landmark now  [B, N]."""

@@ -220,14 +220,20 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: str = "local",
     bar = tqdm(total=len(grid.cells()), initial=len(grid.cells()) - len(todo), desc="cells",
                unit="cell", disable=not progress)
 
+    remaining = list(todo)  # in submission order: the first `workers` of them are running
+
+    def show(last: str = "") -> None:
+        running = ", ".join(c.id for c in remaining[:max(workers, 1)])
+        bar.set_postfix_str(f"running {running}" + (f" | last {last}" if last else ""))
+
     def on_done(cell: Cell, record: dict[str, Any]) -> None:
+        remaining.remove(cell)
         bar.update(1)
-        bar.set_postfix_str(f"last {cell.id}: norm {record['normalised_reward']:.3f}")
+        show(f"{cell.id}: norm {record['normalised_reward']:.3f}")
         write_tables(results)
 
     if todo:
-        more = f" (+{workers - 1} in parallel)" if workers > 1 else ""
-        bar.set_postfix_str(f"running {todo[0].id}{more}")
+        show()
     if backend == "local":
         _run_local(results, grid, todo, workers, on_done)
     elif backend == "ray":

@@ -13,7 +13,7 @@ import io
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -103,10 +103,12 @@ def _loss(model: GaussianPolicy, kind: str, x: torch.Tensor, a: torch.Tensor,
 
 def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Tensor, data: TrainingData,
            kind: str, cfg: TrainConfig, generator: torch.Generator) -> tuple[float, int]:
-    """Fit the decoder to weighted (step, agent, goal) rows; returns (objective, epochs run).
+    """Fit the decoder to weighted (step, agent, goal) rows; returns (objective, Adam updates).
 
     M-step, eq. (8): minimise sum_{t,i,k} lambda_ik^t (-log N(a_i^t; mu_ik^t, Sigma_ik^t)).
-    With `cfg.tol` set, epochs repeat until the full objective improves by less than tol.
+    By default an M-step is a fixed number of minibatch updates, so a cell costs the same at
+    any dataset size; with `cfg.tol` set (the paper), whole epochs repeat until the full
+    objective improves by less than tol.
     """
     t, n, k = data.shape
     w = weights.flatten()
@@ -121,24 +123,38 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
                       * w[s:s + CHUNK].sum()) for s in range(0, len(x), CHUNK)]
             return float(torch.stack(parts).sum() / w.sum())
 
-    epochs = cfg.epochs_per_iteration if cfg.tol is None else cfg.max_epochs_per_iteration
-    previous = objective() if cfg.tol is not None else math.inf
-    ran = 0
-    for _ in range(epochs):
-        order = torch.randperm(len(x), generator=generator).to(x.device)
-        for s in range(0, len(x), cfg.batch_size):
-            b = order[s:s + cfg.batch_size]
-            loss = _loss(model, kind, x[b], a[b], w[b])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        ran += 1
-        if cfg.tol is not None:
-            current = objective()
-            if previous - current < cfg.tol:
-                return current, ran
-            previous = current
-    return (objective() if cfg.tol is None else previous), ran
+    def update(b: torch.Tensor) -> torch.Tensor:
+        loss = _loss(model, kind, x[b], a[b], w[b])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.detach()
+
+    def batches() -> Iterator[torch.Tensor]:
+        """Minibatch indices, epoch after epoch, each epoch a fresh permutation."""
+        while True:
+            order = torch.randperm(len(x), generator=generator).to(x.device)
+            for s in range(0, len(x), cfg.batch_size):
+                yield order[s:s + cfg.batch_size]
+
+    if cfg.tol is None:
+        # The objective reported is the mean minibatch loss of this M-step: a full pass over
+        # the data would cost as much as the E-step itself.
+        stream = batches()
+        losses = torch.stack([update(next(stream)) for _ in range(cfg.steps_per_iteration)])
+        return float(losses.mean()), cfg.steps_per_iteration
+    previous, ran = objective(), 0
+    per_epoch = -(-len(x) // cfg.batch_size)
+    for _ in range(cfg.max_epochs_per_iteration):
+        stream = batches()
+        for _ in range(per_epoch):
+            update(next(stream))
+        ran += per_epoch
+        current = objective()
+        if previous - current < cfg.tol:
+            return current, ran
+        previous = current
+    return previous, ran
 
 
 def make_method(cfg: TrainConfig, demos: Demonstrations) -> Method:
@@ -217,9 +233,9 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
     for it in bar:
         # E-step (or the fixed assignment of bc / oracle), then M-step.
         assignment = method.assign(model, data, it)
-        objective, epochs = m_step(model, opt, assignment.weights, data, method.loss, cfg, generator)
+        objective, steps = m_step(model, opt, assignment.weights, data, method.loss, cfg, generator)
         row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
-               "m_epochs": epochs, "seconds": round(time.perf_counter() - t0, 3)}
+               "m_steps": steps, "seconds": round(time.perf_counter() - t0, 3)}
         if monitor is not None:
             row.update(monitor(it, assignment.weights))
         metrics.append(row)
