@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 import torch
 
-from lga.config import METHODS, PRESETS, TrainConfig
+from lga.config import METHODS, PRESETS, ModelConfig, TrainConfig
 from lga.errors import InputError
 
 if TYPE_CHECKING:
@@ -78,6 +78,12 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     overrides: dict[str, Any] = {"seed": args.seed, "device": args.device}
     if args.iterations is not None:
         overrides["iterations"] = args.iterations
+    if args.posterior is not None:
+        overrides["posterior"] = args.posterior
+    if args.constraint is not None:
+        overrides["one_goal_per_agent"] = args.constraint == "one-goal-per-agent"
+    if args.covariance is not None:
+        overrides["model"] = ModelConfig(covariance=args.covariance)
     try:
         return preset_config(args.method, args.preset, **overrides)
     except ValueError as e:
@@ -280,6 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="default", choices=PRESETS)
     t.add_argument("--iterations", type=_positive("--iterations"), default=None,
                    help="EM steps (epochs for bc and oracle); default from the preset")
+    t.add_argument("--posterior", choices=("step", "episode"), default=None,
+                   help="lga: E-step per step (eq. 7) or tied over each episode")
+    t.add_argument("--constraint", choices=("one-goal-per-agent", "none"), default=None,
+                   help="lga: restrict the posterior to injective agent -> goal maps")
+    t.add_argument("--covariance", choices=("diag", "full"), default=None)
     t.add_argument("--device", default="cpu")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run")
     t.add_argument("--force", action="store_true", help="replace an existing run")

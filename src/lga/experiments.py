@@ -74,7 +74,7 @@ class GridConfig:
                              **self.overrides)
 
 
-QUICK = GridConfig(demos=(100, 500), seeds=(0, 1), eval_episodes=100)
+QUICK = GridConfig(demos=(100, 500), seeds=(0, 1, 2), eval_episodes=100)
 
 
 def git_commit() -> str:
