@@ -111,12 +111,8 @@ def measure(name: str, batch_size: int, run: EpisodeRunner, target_s: float,
     return m
 
 
-def navenv_runner(batch_size: int, seed: int) -> EpisodeRunner:
-    env = NavEnv(EnvConfig(n_agents=N_AGENTS, n_goals=N_AGENTS, horizon=HORIZON),
-                 batch_size=batch_size, dtype=torch.float32)
-    gen = torch.Generator().manual_seed(seed)
-    actions = [torch.rand(batch_size, N_AGENTS, 2, generator=gen) * 2 - 1 for _ in range(HORIZON)]
-    env.reset(seed=seed)
+def replay(env: Any, actions: list[Any]) -> EpisodeRunner:
+    """Whole episodes: reset, then the pre-drawn actions, one per step (for any env with reset/step)."""
 
     def run(n_episodes: int) -> None:
         for _ in range(n_episodes):
@@ -125,6 +121,15 @@ def navenv_runner(batch_size: int, seed: int) -> EpisodeRunner:
                 env.step(a)
 
     return run
+
+
+def navenv_runner(batch_size: int, seed: int) -> EpisodeRunner:
+    env = NavEnv(EnvConfig(n_agents=N_AGENTS, n_goals=N_AGENTS, horizon=HORIZON),
+                 batch_size=batch_size, dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+    actions = [torch.rand(batch_size, N_AGENTS, 2, generator=gen) * 2 - 1 for _ in range(HORIZON)]
+    env.reset(seed=seed)
+    return replay(env, actions)
 
 
 def mpe2_runner(seed: int) -> EpisodeRunner:
@@ -135,14 +140,7 @@ def mpe2_runner(seed: int) -> EpisodeRunner:
     agents = list(env.agents)
     rng = np.random.default_rng(seed)
     actions = [{a: rng.random(5, dtype=np.float32) for a in agents} for _ in range(HORIZON)]
-
-    def run(n_episodes: int) -> None:
-        for _ in range(n_episodes):
-            env.reset()
-            for a in actions:
-                env.step(a)
-
-    return run
+    return replay(env, actions)
 
 
 def jaxmarl_runner(batch_size: int, seed: int) -> EpisodeRunner:
