@@ -7,16 +7,10 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
-
-import torch
+from typing import Any, NoReturn
 
 from lga.config import METHODS, PRESETS, ModelConfig, TrainConfig
 from lga.errors import InputError
-
-if TYPE_CHECKING:
-    from lga.data import Demonstrations
-    from lga.train import Monitor
 
 
 def _positive(name: str) -> Callable[[str], int]:
@@ -57,21 +51,6 @@ def cmd_inspect(args: argparse.Namespace) -> None:
     print(Demonstrations.load(args.file, field="FILE").summary())
 
 
-def label_monitor(demos: Demonstrations) -> Monitor | None:
-    """Assignment accuracy per iteration when the data carries labels (measurement only)."""
-    if demos.hidden_assignments is None:
-        return None
-    from lga.evaluate import assignment_accuracy
-
-    labels = demos.hidden_assignments
-    m, h, n = labels.shape
-
-    def monitor(iteration: int, weights: torch.Tensor) -> dict[str, float]:
-        return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
-
-    return monitor
-
-
 def train_config(args: argparse.Namespace) -> TrainConfig:
     from lga.config import preset_config
 
@@ -92,6 +71,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 
 def cmd_train(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
+    from lga.evaluate import label_monitor
     from lga.train import check_data_fits, read_run_info, resolve_device, train
 
     resolve_device(args.device)

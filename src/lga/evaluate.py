@@ -14,10 +14,12 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig, ModelConfig
+from lga.data import Demonstrations
 from lga.env import NavEnv
 from lga.expert import PDExpert
 from lga.models import GaussianPolicy
 from lga.rollout import Policy, rollout
+from lga.train import Monitor
 
 N_RANDOM_NETS = 5
 
@@ -85,3 +87,17 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, f
     counts = np.stack([(assignments == j).sum(1) for j in range(k)], axis=-1)  # [M, N, K]
     per_episode = float((lam.sum(1).argmax(-1) == counts.argmax(-1)).mean())
     return {"acc_step": per_step, "acc_episode": per_episode}
+
+
+def label_monitor(demos: Demonstrations) -> Monitor | None:
+    """A training monitor reporting assignment accuracy per iteration, when the data carries
+    labels. The labels go to the measurement only; the learner never sees them."""
+    labels = demos.hidden_assignments
+    if labels is None:
+        return None
+    m, h, n = labels.shape
+
+    def monitor(iteration: int, weights: torch.Tensor) -> dict[str, float]:
+        return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
+
+    return monitor

@@ -30,7 +30,7 @@ from lga import __version__
 from lga.config import EnvConfig, TrainConfig, preset_config
 from lga.data import Demonstrations
 from lga.errors import InputError
-from lga.evaluate import assignment_accuracy, evaluate
+from lga.evaluate import evaluate, label_monitor
 from lga.generate import generate_demonstrations
 from lga.io import atomic_write
 from lga.train import save_checkpoint, train
@@ -107,15 +107,8 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
     root = Path(results)
     demos = Demonstrations.load(dataset_path(root, cell.seed)).subset(cell.n_demos)
     cfg = grid.train_config(cell)
-    labels = demos.hidden_assignments
-    assert labels is not None
-    m, h, n = labels.shape
-
-    def monitor(iteration: int, weights: torch.Tensor) -> dict[str, float]:
-        return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
-
     t0 = time.perf_counter()
-    result = train(demos, cfg, monitor=monitor)
+    result = train(demos, cfg, monitor=label_monitor(demos))
     train_seconds = time.perf_counter() - t0
     ev = evaluate(result.model, EnvConfig(), episodes=grid.eval_episodes, seed=EVAL_SEED)
     save_checkpoint(root / "models" / f"{cell.id}.pt",
@@ -130,7 +123,7 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
         "expert_team_reward": ev["expert"]["team_reward"], "expert_success": ev["expert"]["success"],
         "random_team_reward": ev["random_init"]["team_reward"],
         "zero_team_reward": ev["zero_action"]["team_reward"],
-        "acc_step": last["acc_step"], "acc_episode": last["acc_episode"],
+        "acc_step": last.get("acc_step", float("nan")), "acc_episode": last.get("acc_episode", float("nan")),
         "iterations": len(result.metrics), "train_seconds": round(train_seconds, 2),
         "git_commit": git_commit(),
         "versions": json.dumps({"lga": __version__, "torch": torch.__version__, "numpy": np.__version__,
