@@ -184,7 +184,6 @@ Monitor = Callable[[int, torch.Tensor], dict[str, float]]
 class TrainResult:
     model: GaussianPolicy
     metrics: list[dict[str, float]]
-    method: Method
 
 
 def resolve_device(device: str) -> torch.device:
@@ -251,7 +250,7 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
             break
     if run is not None and (stop_after is None or len(metrics) >= cfg.iterations):
         save_checkpoint(run / "model.pt", {"model": model.state_dict(), "in_dim": model.in_dim})
-    return TrainResult(model=model, metrics=metrics, method=method)
+    return TrainResult(model=model, metrics=metrics)
 
 
 def write_config(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:

@@ -32,10 +32,6 @@ def injective_maps(n: int, k: int) -> torch.Tensor:
     return torch.tensor(list(itertools.permutations(range(k), n)), dtype=torch.long)
 
 
-def n_injective_maps(n: int, k: int) -> int:
-    return math.perm(k, n)
-
-
 def independent_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-agent softmax over goals: log_joint [..., N, K] -> (lambda, log normaliser [...])."""
     log_z = torch.logsumexp(log_joint, dim=-1)  # [..., N]
@@ -50,7 +46,7 @@ def assignment_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.T
     sums at most one) with the mean-field bound as the normaliser.
     """
     b, n, k = log_joint.shape
-    if n_injective_maps(n, k) <= MAX_EXACT_MAPS:
+    if math.perm(k, n) <= MAX_EXACT_MAPS:
         maps = injective_maps(n, k).to(log_joint.device)  # [P, N]
         score = log_joint[:, torch.arange(n, device=log_joint.device), maps].sum(-1)  # [B, P]
         log_z = torch.logsumexp(score, dim=1)  # [B]
