@@ -12,6 +12,7 @@ import torch
 from lga.cli import main
 from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data import Demonstrations
+from lga.errors import InputError
 from lga.evaluate import assignment_accuracy, evaluate, score_policy
 from lga.generate import generate_demonstrations
 from lga.methods.lga import posterior_of
@@ -93,6 +94,8 @@ def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method):
     assert weights_bytes(full.model) == weights_bytes(resumed.model)
     assert [r["objective"] for r in full.metrics] == [r["objective"] for r in resumed.metrics]
     assert len((tmp_path / "cut" / "metrics.csv").read_text().splitlines()) == 5
+    with pytest.raises(InputError, match="--data differs"):
+        train(demos.subset(M - 1), cfg, run_dir=tmp_path / "cut", resume=True)
 
 
 def test_cli_train_evaluate_infer_and_errors(demos, tmp_path: Path, capsys):

@@ -215,9 +215,11 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
     if run is not None:
         if resume:
             state = load_checkpoint(run / "checkpoint.pt")
-            saved = json.loads((run / "config.json").read_text())["train"]
-            if TrainConfig.from_dict(saved) != cfg:
+            info = read_run_info(run)
+            if TrainConfig.from_dict(info["train"]) != cfg:
                 raise InputError(f"--resume {run}: the run was started with another configuration")
+            if info["data"]["sha256"] != checksum(demos.unlabeled().arrays()):
+                raise InputError(f"--resume {run}: --data differs from the dataset the run started on")
             model.load_state_dict(state["model"])
             opt.load_state_dict(state["optimizer"])
             generator.set_state(state["generator"])
