@@ -312,7 +312,10 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
         info = json.loads(cfg_path.read_text())
         TrainConfig.from_dict(info["train"])
         info["data"]["n_agents"], info["data"]["n_goals"]  # noqa: B018 - presence check
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+    except TypeError as e:  # a field this version's TrainConfig does not have, or lacks
+        raise InputError(f"RUN {run}: config.json was written by another lga version ({e}); "
+                         "retrain the run with this version") from None
+    except (json.JSONDecodeError, KeyError, ValueError) as e:
         raise InputError(f"RUN {run}: config.json is damaged ({type(e).__name__}); retrain the run") from None
     return info
 
