@@ -182,7 +182,7 @@ def gif_frames(path: Path) -> list[Image.Image]:
 
 
 def test_render_gif_model(results: Path, tmp_path: Path) -> None:
-    model = load_cell_model(results, "lga", 40, 0)
+    model, _ = load_cell_model(results, "lga", 40, 0)
     out = render_gif(model, tmp_path / "episode.gif", seed=3)
     assert out == tmp_path / "episode.gif"
     frames = gif_frames(out)

@@ -135,11 +135,12 @@ class Demonstrations:
         """The same data without the hidden assignment: what every non-oracle learner gets."""
         return replace(self, hidden_assignments=None)
 
-    def subset(self, episodes: int) -> Demonstrations:
-        """The first `episodes` episodes."""
-        if not 1 <= episodes <= self.n_episodes:
-            raise InputError(f"episodes={episodes}: the dataset has {self.n_episodes}")
-        cut = slice(0, episodes)
+    def subset(self, episodes: int, start: int = 0) -> Demonstrations:
+        """`episodes` consecutive episodes from episode `start` (by default the first ones)."""
+        if not (1 <= episodes and 0 <= start and start + episodes <= self.n_episodes):
+            raise InputError(f"episodes {start}..{start + episodes - 1}: the dataset has "
+                             f"{self.n_episodes} (0..{self.n_episodes - 1})")
+        cut = slice(start, start + episodes)
         return replace(
             self, observations=self.observations[cut], actions=self.actions[cut],
             goals=self.goals[cut],

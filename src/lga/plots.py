@@ -17,7 +17,6 @@ import math
 import re
 import sys
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -203,8 +202,9 @@ def model_counts(results_dir: str | Path, method: str, seed: int, preset: str = 
 
 
 def load_cell_model(results_dir: str | Path, method: str, n_demos: int, seed: int,
-                    preset: str = "default", what: str = "plot") -> GaussianPolicy:
-    """The trained decoder of one cell; a missing or unfit checkpoint is an InputError naming it."""
+                    preset: str = "default", what: str = "plot") -> tuple[GaussianPolicy, TrainConfig]:
+    """The trained decoder of one cell and its training configuration, from one read of its
+    checkpoint; a missing or unfit checkpoint is an InputError naming it."""
     path = model_path(results_dir, method, n_demos, seed, preset)
     if not path.is_file():
         raise InputError(f"{what}: model {path.name} ({method}, {preset} preset, {n_demos} demos, "
@@ -218,11 +218,7 @@ def load_cell_model(results_dir: str | Path, method: str, n_demos: int, seed: in
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise InputError(f"{what}: {path} is not a reproduce checkpoint ({type(e).__name__}); "
                          "re-run the cell") from None
-    return model.eval()
-
-
-def _train_config(results_dir: str | Path, method: str, n_demos: int, seed: int) -> TrainConfig:
-    return TrainConfig.from_dict(load_checkpoint(model_path(results_dir, method, n_demos, seed))["train"])
+    return model.eval(), cfg
 
 
 def _largest_count(results_dir: str | Path, methods: Sequence[str], seed: int, what: str) -> int:
@@ -295,7 +291,7 @@ def build_fig3(results_dir: str | Path, n_demos: int | None = None, seed: int = 
     what = "fig3"
     if n_demos is None:
         n_demos = _largest_count(results_dir, ("lga", "bc"), seed, what)
-    models = {m: load_cell_model(results_dir, m, n_demos, seed, what=what) for m in ("lga", "bc")}
+    models = {m: load_cell_model(results_dir, m, n_demos, seed, what=what)[0] for m in ("lga", "bc")}
     config = EnvConfig()
     policies: list[tuple[str, Policy]] = [
         ("(a) expert (PD controller)", PDExpert()),
@@ -382,18 +378,16 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
     what = "fig_assignment"
     results = Path(results_dir)
     n_demos = _largest_count(results, ("lga",), seed, what)
-    model = load_cell_model(results, "lga", n_demos, seed, what=what)
+    model, cfg = load_cell_model(results, "lga", n_demos, seed, what=what)
     if one_goal_per_agent is None:
-        one_goal_per_agent = _train_config(results, "lga", n_demos, seed).one_goal_per_agent
+        one_goal_per_agent = cfg.one_goal_per_agent
     path = dataset_path(results, seed)
     demos = Demonstrations.load(path, field=f"{what}: dataset")
     if not 0 <= episode < demos.n_episodes:
         raise InputError(f"{what}: episode={episode}, but {path} has episodes 0..{demos.n_episodes - 1}")
     if demos.hidden_assignments is None:
         raise InputError(f"{what}: {path} has no assignments to compare with; use a generated dataset")
-    cut = slice(episode, episode + 1)
-    one = replace(demos, observations=demos.observations[cut], actions=demos.actions[cut],
-                  goals=demos.goals[cut], rewards=None, hidden_assignments=demos.hidden_assignments[cut])
+    one = demos.subset(1, start=episode)
     step, cum = assignment_over_time(model, one, one_goal_per_agent)
     truth = demos.hidden_assignments[episode]  # [H, N]
     h, n, k = step.shape
