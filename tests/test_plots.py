@@ -26,11 +26,11 @@ from lga.plots import (
     FIG3_SCENE,
     build_fig2,
     build_fig3,
+    cell_runs,
     fig2,
     fig3,
     fig_assignment,
-    load_cell_model,
-    model_counts,
+    load_cell_run,
     plot_all,
 )
 from lga.render import render_gif
@@ -126,22 +126,23 @@ def test_fig3_scene_is_valid() -> None:
 
 
 def test_fig3_default_count_is_largest(results: Path) -> None:
-    assert model_counts(results, "lga", 0) == {20, 40}
+    assert set(cell_runs(results, "lga", 0)) == {20, 40}
     assert "40 demonstrations" in build_fig3(results).get_suptitle()
 
 
 def test_fig3_missing_model(results: Path, tmp_path: Path) -> None:
-    with pytest.raises(InputError, match=r"lga-default-n999-s0\.pt"):
+    with pytest.raises(InputError, match=r"no finished lga run \(default preset, 999 demos, seed 0\)"):
         fig3(results, tmp_path, n_demos=999)
     partial = tmp_path / "partial"
     shutil.copytree(results, partial)
-    for path in (partial / "models").glob("bc-*.pt"):
+    for path in (partial / "runs").glob("bc-*/model.pt"):
         path.unlink()
     with pytest.raises(InputError, match="bc"):
         fig3(partial, tmp_path)
-    (partial / "models" / "lga-default-n20-s0.pt").write_bytes(b"not a checkpoint")
+    model = cell_runs(partial, "lga", 0)[20] / "model.pt"
+    model.write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="corrupt"):
-        load_cell_model(partial, "lga", 20, 0)
+        load_cell_run(partial, "lga", 20, 0)
 
 
 def test_fig_assignment_files(results: Path, tmp_path: Path) -> None:
@@ -182,7 +183,7 @@ def gif_frames(path: Path) -> list[Image.Image]:
 
 
 def test_render_gif_model(results: Path, tmp_path: Path) -> None:
-    model, _ = load_cell_model(results, "lga", 40, 0)
+    model = load_cell_run(results, "lga", 40, 0).model
     out = render_gif(model, tmp_path / "episode.gif", seed=3)
     assert out == tmp_path / "episode.gif"
     frames = gif_frames(out)

@@ -1,45 +1,78 @@
-"""The `lga` command line: generate, inspect, train, evaluate, infer, demo."""
+"""The `lga` command line: generate, inspect, train, evaluate, infer, reproduce, plot, render, demo.
+
+The options of each verb are derived from the configuration dataclasses (lga.options), so
+every field has its help text and default. Bad input is one line on stderr and exit code 2.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from lga.config import METHODS, PRESETS, ModelConfig, TrainConfig
+import torch
+
+from lga.config import (
+    METHODS,
+    PRESETS,
+    EnvConfig,
+    ExpertConfig,
+    TrainConfig,
+    default_threads,
+    preset_config,
+)
 from lga.errors import InputError
+from lga.options import add_fields, apply, given
+
+# TrainConfig fields that are not the method's settings: set per verb, not by the grid.
+RUN_FIELDS = ("method", "preset", "seed", "threads", "device")
 
 
-def _positive(name: str) -> Callable[[str], int]:
+def _int_at_least(name: str, low: int) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be at least 1, got {value}")
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{name} must be at least {low}, got {value}")
         return value
     return parse
 
 
+def _threads(args: argparse.Namespace) -> int:
+    threads = args.threads if args.threads is not None else default_threads()
+    torch.set_num_threads(threads)
+    return threads
+
+
+def check_new_file(path: Path, force: bool, field: str = "--out") -> None:
+    """Refuse to replace an existing file unless --force; a folder is never replaced."""
+    if path.is_dir():
+        raise InputError(f"{field} {path}: is a folder; give a file name")
+    if path.exists() and not force:
+        raise InputError(f"{field} {path}: file exists; pass --force to overwrite it")
+
+
+# ----------------------------------------------------------------------------------------- verbs
+
+
 def cmd_generate(args: argparse.Namespace) -> None:
-    from lga.config import EnvConfig
     from lga.generate import generate_demonstrations
 
+    _threads(args)
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise InputError(f"--out {out}: file exists; pass --force to overwrite it")
-    if args.noise < 0:
-        raise InputError(f"--noise {args.noise}: must be >= 0 (standard deviation of action noise)")
-    try:
-        env_config = EnvConfig(n_agents=args.agents, n_goals=args.goals)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    check_new_file(out, args.force)
+    env_config = apply(EnvConfig(), given(args, EnvConfig))
+    expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
+    if expert_config.noise < 0:
+        raise InputError(f"--noise {expert_config.noise}: must be >= 0 (std of the action noise)")
     demos = generate_demonstrations(args.episodes, seed=args.seed, env_config=env_config,
-                                    noise=args.noise, progress=not args.quiet)
+                                    expert_config=expert_config, progress=not args.quiet)
     demos.save(out, force=True)
     print(f"wrote {out}")
     print(demos.summary())
@@ -52,37 +85,31 @@ def cmd_inspect(args: argparse.Namespace) -> None:
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
-    from lga.config import preset_config
-
-    overrides: dict[str, Any] = {"seed": args.seed, "device": args.device}
-    if args.iterations is not None:
-        overrides["iterations"] = args.iterations
-    if args.posterior is not None:
-        overrides["posterior"] = args.posterior
-    if args.constraint is not None:
-        overrides["one_goal_per_agent"] = args.constraint == "one-goal-per-agent"
-    if args.covariance is not None:
-        overrides["model"] = ModelConfig(covariance=args.covariance)
-    try:
-        return preset_config(args.method, args.preset, **overrides)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    """The preset's configuration with every option the user gave applied on top."""
+    base = preset_config(args.method, args.preset)
+    changes = given(args, TrainConfig, skip=("method", "preset"))
+    changes["threads"] = _threads(args)
+    return apply(base, changes)
 
 
 def cmd_train(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
     from lga.evaluate import label_monitor
-    from lga.train import check_data_fits, read_run_info, resolve_device, train
+    from lga.runs import CHECKPOINT, CONFIG, check_data_fits, read_run_info
+    from lga.train import resolve_device, train
 
-    resolve_device(args.device)
-    out = Path(args.out)
-    demos = Demonstrations.load(args.data)
     cfg = train_config(args)
+    resolve_device(cfg.device)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: is a file; give a folder for the run")
+    demos = Demonstrations.load(args.data)
     if args.resume:
-        if not (out / "checkpoint.pt").is_file():
-            raise InputError(f"--resume {out}: no checkpoint.pt there; start the run without --resume")
+        if not (out / CHECKPOINT).is_file():
+            raise InputError(f"--resume {out}: no checkpoint.pt there; start the run without --resume"
+                             + (" (pass --force to replace what is there)" if out.exists() else ""))
         check_data_fits(read_run_info(out), demos)
-    elif (out / "config.json").exists() and not args.force:
+    elif (out / CONFIG).exists() and not args.force:
         raise InputError(f"--out {out}: a run exists there; pass --resume to continue it "
                          "or --force to replace it")
     result = train(demos, cfg, run_dir=out, resume=args.resume, monitor=label_monitor(demos),
@@ -92,7 +119,7 @@ def cmd_train(args: argparse.Namespace) -> None:
           + "  ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "iteration"))
 
 
-def parse_assignment(text: str | None, n_goals: int) -> list[int] | None:
+def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int] | None:
     if text is None:
         return None
     try:
@@ -102,26 +129,25 @@ def parse_assignment(text: str | None, n_goals: int) -> list[int] | None:
                          "e.g. 2,0,1") from None
     if len(set(z)) != len(z) or min(z) < 0 or max(z) >= n_goals:
         raise InputError(f"--assignment {text!r}: need distinct goal indices in [0, {n_goals})")
+    if len(z) != n_agents:
+        raise InputError(f"--assignment {text!r}: give one goal index per agent ({n_agents})")
     return z
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
-    import json
-
-    from lga.config import EnvConfig
     from lga.evaluate import evaluate
-    from lga.train import load_run
+    from lga.runs import load_run, run_env
 
+    _threads(args)
     run = load_run(args.run)
-    env_config = EnvConfig(n_agents=run.info["data"]["n_agents"], n_goals=run.info["data"]["n_goals"])
-    z = parse_assignment(args.assignment, env_config.n_goals)
-    if z is not None and len(z) != env_config.n_agents:
-        raise InputError(f"--assignment: give one goal index per agent ({env_config.n_agents})")
-    result = evaluate(run.model, env_config, episodes=args.episodes, seed=args.seed, assignment=z)
+    env_config, expert_config = run_env(run, builtin=args.builtin_env)
+    z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
+    result = evaluate(run.model, env_config, episodes=args.episodes, seed=args.seed, assignment=z,
+                      expert_config=expert_config)
     result["run"] = str(args.run)
     result["method"] = run.config.method
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(result, indent=2, allow_nan=False))
         return
     p, e = result["policy"], result["expert"]
     print(f"{run.config.method} on {args.episodes} episodes (seed {args.seed})"
@@ -136,22 +162,20 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def cmd_infer(args: argparse.Namespace) -> None:
-    import json
-
     import numpy as np
 
     from lga.data import Demonstrations
     from lga.evaluate import assignment_accuracy
     from lga.io import atomic_write
     from lga.methods.lga import posterior_of
-    from lga.train import check_data_fits, load_run
+    from lga.runs import check_data_fits, load_run
 
+    _threads(args)
     run = load_run(args.run)
     demos = Demonstrations.load(args.data)
     check_data_fits(run.info, demos)
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise InputError(f"--out {out}: file exists; pass --force to overwrite it")
+    check_new_file(out, args.force)
     lam = posterior_of(run.model, demos, run.config)  # [M, H, N, K]
     with atomic_write(out) as f:
         np.savez(f, posterior=lam.astype(np.float32))
@@ -159,7 +183,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
     if demos.hidden_assignments is not None:
         report.update(assignment_accuracy(lam, demos.hidden_assignments))
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps(report, indent=2, allow_nan=False))
     else:
         print(f"wrote posterior lambda {tuple(lam.shape)} to {out}")
         if "acc_step" in report:
@@ -167,35 +191,27 @@ def cmd_infer(args: argparse.Namespace) -> None:
                   f"per episode {report['acc_episode']:.4f}")
 
 
-def cmd_reproduce(args: argparse.Namespace) -> None:
+def grid_config(args: argparse.Namespace) -> Any:
     import dataclasses
 
-    from lga.experiments import QUICK, GridConfig, markdown_table, reproduce, summarise
+    from lga.experiments import QUICK, GridConfig
 
-    if args.workers < 1:
-        raise InputError(f"--workers {args.workers}: must be at least 1")
-    grid = QUICK if args.quick else GridConfig()
-    changes: dict[str, Any] = {}
-    if args.presets:
-        changes["presets"] = tuple(args.presets.split(","))
-        bad = [p for p in changes["presets"] if p not in PRESETS]
-        if bad:
-            raise InputError(f"--presets: unknown {bad}; choose from {', '.join(PRESETS)}")
-    if args.methods:
-        changes["methods"] = tuple(args.methods.split(","))
-        bad = [m for m in changes["methods"] if m not in METHODS]
-        if bad:
-            raise InputError(f"--methods: unknown {bad}; choose from {', '.join(METHODS)}")
-    for key in ("demos", "seeds"):
-        text = getattr(args, key)
-        if text:
-            try:
-                changes[key] = tuple(int(v) for v in text.split(","))
-            except ValueError:
-                raise InputError(f"--{key} {text!r}: give integers separated by commas") from None
-    if any(n < 1 for n in changes.get("demos", ())):
-        raise InputError("--demos: every count must be at least 1")
-    grid = dataclasses.replace(grid, **changes)
+    base = QUICK if args.quick else GridConfig()
+    changes = given(args, GridConfig, skip=("overrides",))
+    overrides = given(args, TrainConfig, skip=RUN_FIELDS)
+    if overrides:
+        model = overrides.pop("model", None)
+        if model:
+            overrides["model"] = apply(TrainConfig().model, model)
+        changes["overrides"] = overrides
+        apply(TrainConfig(), overrides)  # refuse a bad value before anything is written
+    return apply(dataclasses.replace(base), changes)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> None:
+    from lga.experiments import markdown_table, reproduce, summarise
+
+    grid = grid_config(args)
     t0 = time.perf_counter()
     records = reproduce(args.out, grid, backend=args.backend, workers=args.workers,
                         address=args.address, progress=not args.quiet)
@@ -217,19 +233,26 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
 def cmd_render(args: argparse.Namespace) -> None:
     from lga.render import render_gif
-    from lga.train import load_run
+    from lga.runs import load_run, run_env
 
+    _threads(args)
     run = load_run(args.run)
-    z = parse_assignment(args.assignment, run.info["data"]["n_goals"])
-    render_gif(run.model, args.out, seed=args.seed, options=None if z is None else {"assignment": z})
-    print(f"wrote {args.out}")
+    env_config, _ = run_env(run, builtin=args.builtin_env, what="render")
+    z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    render_gif(run.model, out, seed=args.seed, env_config=env_config,
+               options=None if z is None else {"assignment": z})
+    print(f"wrote {out}")
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
     """The main job on its embedded default: the quick grid, its table and the figures."""
-    cmd_reproduce(argparse.Namespace(quick=True, out=args.out, backend="local", workers=args.workers,
-                                     address=None, presets=None, methods=None, demos=None, seeds=None,
-                                     no_plot=False, quiet=False))
+    cmd_reproduce(build_parser().parse_args(
+        ["reproduce", "--quick", "--out", args.out, "--workers", str(args.workers)]))
+
+
+# ---------------------------------------------------------------------------------------- parser
 
 
 class Parser(argparse.ArgumentParser):
@@ -239,19 +262,32 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _threads_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=_int_at_least("--threads", 1), default=None,
+                   help="torch CPU threads (default: OMP_NUM_THREADS if set, else 1; "
+                        f"now {default_threads()})")
+
+
+def _builtin_env_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--builtin-env", action="store_true",
+                   help="use lga's navigation env (with the run's N and K) for a run whose data came "
+                        "from elsewhere")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="lga", description=__doc__)
+    p = Parser(prog="lga", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     g = sub.add_parser("generate", help="write expert demonstrations to a dataset file")
-    g.add_argument("--episodes", type=_positive("--episodes"), default=500)
-    g.add_argument("--agents", type=int, default=3)
-    g.add_argument("--goals", type=int, default=3)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--noise", type=float, default=0.1)
-    g.add_argument("--out", required=True)
+    g.add_argument("--episodes", type=_int_at_least("--episodes", 1), default=500,
+                   help="number of demonstrations M (default: 500)")
+    g.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="dataset seed (default: 0)")
+    g.add_argument("--out", required=True, help="dataset file to write (.npz)")
     g.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    _threads_option(g)
+    add_fields(g.add_argument_group("environment"), EnvConfig)
+    add_fields(g.add_argument_group("expert"), ExpertConfig)
     g.set_defaults(func=cmd_generate)
 
     i = sub.add_parser("inspect", help="print a summary of a dataset file")
@@ -259,69 +295,75 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_inspect)
 
     t = sub.add_parser("train", help="train a policy on a dataset")
-    t.add_argument("--method", required=True, choices=METHODS)
-    t.add_argument("--data", required=True)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--method", required=True, choices=METHODS, help="learning method")
+    t.add_argument("--preset", default="default", choices=PRESETS,
+                   help="named defaults the options below change (default: default; paper = Appendix C)")
+    t.add_argument("--data", required=True, help="dataset file (lga generate, or your own)")
     t.add_argument("--out", required=True, help="run folder")
-    t.add_argument("--preset", default="default", choices=PRESETS)
-    t.add_argument("--iterations", type=_positive("--iterations"), default=None,
-                   help="EM steps (epochs for bc and oracle); default from the preset")
-    t.add_argument("--posterior", choices=("step", "episode"), default=None,
-                   help="lga: E-step per step (eq. 7) or tied over each episode")
-    t.add_argument("--constraint", choices=("one-goal-per-agent", "none"), default=None,
-                   help="lga: restrict the posterior to injective agent -> goal maps")
-    t.add_argument("--covariance", choices=("diag", "full"), default=None)
-    t.add_argument("--device", default="cpu")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run")
     t.add_argument("--force", action="store_true", help="replace an existing run")
-    t.add_argument("--quiet", action="store_true")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    _threads_option(t)
+    add_fields(t.add_argument_group("training (defaults of the default preset)"), TrainConfig,
+               skip=("method", "preset", "threads"), also=("paper preset", preset_config("lga", "paper")))
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="roll a trained policy out (Section 4 protocol)")
-    e.add_argument("run")
-    e.add_argument("--episodes", type=_positive("--episodes"), default=100)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("run", help="run folder")
+    e.add_argument("--episodes", type=_int_at_least("--episodes", 1), default=100,
+                   help="evaluation episodes (default: 100)")
+    e.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="episode seed (default: 0)")
     e.add_argument("--assignment", help="re-task: goal index per agent, e.g. 2,0,1")
-    e.add_argument("--json", action="store_true")
+    e.add_argument("--json", action="store_true", help="print the full result as JSON")
+    _builtin_env_option(e)
+    _threads_option(e)
     e.set_defaults(func=cmd_evaluate)
 
     f = sub.add_parser("infer", help="write the posterior over goals for every step of a dataset")
-    f.add_argument("run")
-    f.add_argument("--data", required=True)
-    f.add_argument("--out", required=True)
-    f.add_argument("--force", action="store_true")
-    f.add_argument("--json", action="store_true")
+    f.add_argument("run", help="run folder")
+    f.add_argument("--data", required=True, help="dataset file")
+    f.add_argument("--out", required=True, help="file for lambda [M, H, N, K] (.npz)")
+    f.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    f.add_argument("--json", action="store_true", help="print the report as JSON")
+    _threads_option(f)
     f.set_defaults(func=cmd_infer)
 
+    from lga.experiments import GridConfig
+
     r = sub.add_parser("reproduce", help="run the paper's grid (Fig. 2) and write results and figures")
-    r.add_argument("--quick", action="store_true", help="a reduced grid, minutes on a laptop")
     r.add_argument("--out", required=True, help="results folder; finished cells there are skipped")
-    r.add_argument("--backend", default="local", choices=("local", "ray"))
-    r.add_argument("--workers", type=int, default=1, help="parallel cells (local processes or ray CPUs)")
+    r.add_argument("--quick", action="store_true",
+                   help="a reduced grid, minutes on a laptop (100 and 500 demos, seeds 0,1,2)")
+    r.add_argument("--backend", default="local", choices=("local", "ray"), help="(default: local)")
+    r.add_argument("--workers", type=_int_at_least("--workers", 1), default=1,
+                   help="parallel cells, local processes or ray CPUs (default: 1)")
     r.add_argument("--address", default=None, help="ray: join this cluster instead of starting one")
-    r.add_argument("--presets", default=None, help="comma-separated, e.g. default,paper")
-    r.add_argument("--methods", default=None, help="comma-separated subset of the methods")
-    r.add_argument("--demos", default=None, help="comma-separated demonstration counts")
-    r.add_argument("--seeds", default=None, help="comma-separated seeds")
-    r.add_argument("--no-plot", action="store_true")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--no-plot", action="store_true", help="skip the figures")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_fields(r.add_argument_group("grid"), GridConfig, skip=("overrides",))
+    add_fields(r.add_argument_group("training of every cell (defaults of the cell's preset)"),
+               TrainConfig, skip=RUN_FIELDS, also=("paper preset", preset_config("lga", "paper")))
     r.set_defaults(func=cmd_reproduce)
 
     pl = sub.add_parser("plot", help="draw Fig. 2, Fig. 3 and the assignment figure from a results folder")
-    pl.add_argument("results")
+    pl.add_argument("results", help="results folder of lga reproduce")
     pl.add_argument("--out", default=None, help="figure folder (default RESULTS/figures)")
     pl.set_defaults(func=cmd_plot)
 
     rd = sub.add_parser("render", help="an animated GIF of one rollout of a trained run")
-    rd.add_argument("run")
-    rd.add_argument("--out", required=True)
-    rd.add_argument("--seed", type=int, default=0)
-    rd.add_argument("--assignment", default=None)
+    rd.add_argument("run", help="run folder")
+    rd.add_argument("--out", required=True, help="GIF file to write")
+    rd.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="scene seed (default: 0)")
+    rd.add_argument("--assignment", default=None, help="re-task: goal index per agent, e.g. 2,0,1")
+    rd.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    _builtin_env_option(rd)
+    _threads_option(rd)
     rd.set_defaults(func=cmd_render)
 
-    d = sub.add_parser("demo", help="the main job on an embedded default")
-    d.add_argument("--out", default="runs/demo")
-    d.add_argument("--workers", type=int, default=2)
+    d = sub.add_parser("demo", help="the main job on an embedded default (the quick grid)")
+    d.add_argument("--out", default="runs/demo", help="results folder (default: runs/demo)")
+    d.add_argument("--workers", type=_int_at_least("--workers", 1), default=2,
+                   help="parallel cells (default: 2)")
     d.set_defaults(func=cmd_demo)
     return p
 

@@ -1,28 +1,48 @@
-"""Configuration dataclasses: the one place where every default lives."""
+"""Configuration dataclasses: every default of the environment, the expert, the decoder and
+training, each field documented where it is declared (the CLI's --help is built from these).
+
+Grid-level settings live with the grid (`lga.experiments.GridConfig`); the named training
+presets are `preset_config`.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+import os
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+MethodName = Literal["bc", "oracle", "lga", "hard-em"]
+PresetName = Literal["default", "paper"]
+Posterior = Literal["step", "episode"]
+Covariance = Literal["diag", "full"]
+Device = Literal["cpu", "cuda"]
+
+METHODS: tuple[MethodName, ...] = ("bc", "oracle", "lga", "hard-em")
+PRESETS: tuple[PresetName, ...] = ("default", "paper")
+
+
+def opt(default: Any, help: str, flag: str | None = None) -> Any:
+    """A dataclass field with its help text (and, optionally, a CLI flag other than its name)."""
+    return field(default=default, metadata={"help": help, "flag": flag})
 
 
 @dataclass(frozen=True)
 class EnvConfig:
     """Goal-conditioned cooperative navigation; physics constants are mpe2 1.1.1 simple_spread_v3."""
 
-    n_agents: int = 3
-    n_goals: int = 3
-    horizon: int = 25
-    dt: float = 0.1
-    damping: float = 0.25
-    mass: float = 1.0
-    sensitivity: float = 5.0  # mpe2 scales the physical action by 5 (agent.accel is None)
-    agent_radius: float = 0.15
-    contact_force: float = 100.0
-    contact_margin: float = 1e-3
-    arena: float = 1.0  # starts are uniform in [-arena, arena]^2
-    collision_penalty: float = 1.0  # reward lost per other agent in contact
-    success_radius: float = 0.1  # "reached" means within this distance at the last step
+    n_agents: int = opt(3, "number of agents N", flag="agents")
+    n_goals: int = opt(3, "number of landmarks K (K >= N)", flag="goals")
+    horizon: int = opt(25, "steps per episode H")
+    dt: float = opt(0.1, "physics time step (mpe2)")
+    damping: float = opt(0.25, "velocity damping per step (mpe2)")
+    mass: float = opt(1.0, "agent mass (mpe2)")
+    sensitivity: float = opt(5.0, "force per unit of action (mpe2 scales the action by 5)")
+    agent_radius: float = opt(0.15, "agent radius; contact below twice this distance (mpe2)")
+    contact_force: float = opt(100.0, "contact force constant (mpe2)")
+    contact_margin: float = opt(1e-3, "contact softness (mpe2)")
+    arena: float = opt(1.0, "starts and landmarks are uniform in [-arena, arena]^2")
+    collision_penalty: float = opt(1.0, "reward lost per other agent in contact")
+    success_radius: float = opt(0.1, "'reached' means within this distance at the last step")
 
     def __post_init__(self) -> None:
         if self.n_agents < 2:
@@ -51,14 +71,14 @@ class ExpertConfig:
     """Scripted PD expert with short-range repulsion; gains chosen by a grid search on
     success rate and collisions (see DESIGN.md)."""
 
-    kp: float = 8.0
-    kd: float = 2.0
-    repulse_radius: float = 0.7
-    repulse_gain: float = 1.5
-    settle_radius: float = 0.2  # avoidance fades out this close to the agent's own landmark
-    contact_range: float = 0.4  # neighbours closer than this push the settling point away
-    settle_shift: float = 0.09  # how far off its landmark a crowded agent may settle
-    noise: float = 0.1  # std of Gaussian noise added to the demonstrated action
+    kp: float = opt(8.0, "expert: gain on the offset to the landmark")
+    kd: float = opt(2.0, "expert: gain on the velocity")
+    repulse_radius: float = opt(0.7, "expert: other agents closer than this push it away")
+    repulse_gain: float = opt(1.5, "expert: strength of that push")
+    settle_radius: float = opt(0.2, "expert: avoidance fades out this close to its own landmark")
+    contact_range: float = opt(0.4, "expert: neighbours closer than this push the settling point away")
+    settle_shift: float = opt(0.09, "expert: how far off its landmark a crowded agent may settle")
+    noise: float = opt(0.1, "std of Gaussian noise added to the demonstrated action")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -68,41 +88,50 @@ class ExpertConfig:
 class ModelConfig:
     """Gaussian decoder f_phi(o, g) -> (mu, Sigma): an MLP, Appendix C (2 x 256 hidden units)."""
 
-    hidden: int = 256
-    layers: int = 2
-    covariance: str = "diag"  # "diag" or "full"
-    min_std: float = 0.05  # variance floor: the likelihood cannot collapse onto one action
+    hidden: int = opt(256, "decoder: units per hidden layer")
+    layers: int = opt(2, "decoder: hidden layers")
+    covariance: Covariance = opt("diag", "decoder: diagonal or full action covariance")
+    min_std: float = opt(0.05, "decoder: floor on the action std, so the likelihood stays bounded")
 
     def __post_init__(self) -> None:
         if self.covariance not in ("diag", "full"):
             raise ValueError(f"covariance={self.covariance!r}: use 'diag' or 'full'")
         if self.min_std <= 0:
             raise ValueError(f"min_std={self.min_std}: must be > 0")
+        if self.hidden < 1 or self.layers < 1:
+            raise ValueError(f"hidden={self.hidden}, layers={self.layers}: both must be at least 1")
 
 
-METHODS = ("bc", "oracle", "lga", "hard-em")
-PRESETS = ("default", "paper")
+def default_threads() -> int:
+    """Torch CPU threads when none are given: OMP_NUM_THREADS if set, else 1.
+
+    One thread by measurement: the decoder's ops are small, and on a shared 2-core machine two
+    threads made a 500-demonstration run 7.2x slower (201.9 s against 27.9 s, issue 10).
+    """
+    text = os.environ.get("OMP_NUM_THREADS", "")
+    return int(text) if text.isdigit() and int(text) >= 1 else 1
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How one method is trained. `iterations` are EM steps (epochs for bc and oracle)."""
+    """How one method is trained. `iterations` are EM steps for lga and hard-em, and rounds of
+    the same fixed-length M-step for bc and oracle."""
 
-    method: str = "lga"
-    preset: str = "default"
-    iterations: int = 10
-    steps_per_iteration: int = 200  # M-step length (Adam updates) when `tol` is None
-    tol: float | None = None  # paper: repeat M-step epochs until the loss improves by < tol
-    max_epochs_per_iteration: int = 20  # cap on a tol-driven M-step
-    lr: float = 1e-3
-    batch_size: int = 512
-    posterior: str = "episode"  # lga: "step" (eq. 7 per step) or "episode" (tied over an episode)
-    one_goal_per_agent: bool = True  # lga: posterior over injective agent -> goal maps
-    update_prior: bool = False  # lga: M-step for theta; default keeps theta uniform
-    seed: int = 0
-    threads: int = 2  # torch CPU threads, fixed so the same seed gives the same weights
-    device: str = "cpu"
-    model: ModelConfig = ModelConfig()
+    method: MethodName = opt("lga", "learning method")
+    preset: PresetName = opt("default", "named defaults: default, or paper (Appendix C verbatim)")
+    iterations: int = opt(10, "EM steps (M-step rounds for bc and oracle)")
+    steps_per_iteration: int = opt(200, "Adam updates per M-step (when tol is unset)")
+    tol: float | None = opt(None, "paper: repeat M-step epochs until the loss improves by less")
+    max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs")
+    lr: float = opt(1e-3, "Adam learning rate")
+    batch_size: int = opt(512, "rows per Adam update")
+    posterior: Posterior = opt("episode", "lga: E-step per step (eq. 7) or tied over each episode")
+    one_goal_per_agent: bool = opt(True, "lga: posterior over injective agent -> goal maps")
+    update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
+    seed: int = opt(0, "seed of initialisation and minibatch order")
+    threads: int = opt(1, "torch CPU threads (results are bit-identical only at equal threads)")
+    device: Device = opt("cpu", "where the decoder trains")
+    model: ModelConfig = opt(ModelConfig(), "the decoder")
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -111,8 +140,18 @@ class TrainConfig:
             raise ValueError(f"preset={self.preset!r}: choose one of {', '.join(PRESETS)}")
         if self.posterior not in ("step", "episode"):
             raise ValueError(f"posterior={self.posterior!r}: use 'step' or 'episode'")
-        if self.iterations < 1 or self.batch_size < 1 or self.steps_per_iteration < 1:
-            raise ValueError("iterations, steps_per_iteration and batch_size must be at least 1")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device={self.device!r}: use cpu or cuda")
+        for name in ("iterations", "steps_per_iteration", "batch_size", "max_epochs_per_iteration",
+                     "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr}: must be > 0")
+        if self.tol is not None and not self.tol > 0:
+            raise ValueError(f"tol={self.tol}: must be > 0 (or unset for fixed-length M-steps)")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed}: must be >= 0")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,13 +163,13 @@ class TrainConfig:
         return cls(**d)
 
 
-def preset_config(method: str, preset: str = "default", **overrides: Any) -> TrainConfig:
+def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:
     """The training configuration of a named preset; `paper` is Appendix C verbatim."""
     if preset == "paper":
         # Appendix C: 200 EM steps, per-step mean-field E-step (7), M-step (8) with Adam at
         # 5e-4 repeated until the improvement drops below 1e-4.
-        base = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
-                    one_goal_per_agent=False, update_prior=False)
+        base: dict[str, Any] = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
+                                    one_goal_per_agent=False, update_prior=False)
     else:
         base = {}
     return TrainConfig(method=method, preset=preset, **{**base, **overrides})

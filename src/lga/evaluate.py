@@ -13,13 +13,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from lga.config import EnvConfig, ModelConfig
+from lga.config import EnvConfig, ExpertConfig, ModelConfig
 from lga.data import Demonstrations
 from lga.env import NavEnv
 from lga.expert import PDExpert
+from lga.methods.base import Monitor
 from lga.models import GaussianPolicy
-from lga.rollout import Policy, rollout
-from lga.train import Monitor
+from lga.rollout import Policy, Trajectories, rollout
 
 N_RANDOM_NETS = 5
 
@@ -32,18 +32,22 @@ class PolicyScore:
     collisions: float  # colliding agent pairs summed over steps, mean per episode
 
 
+def episode_scores(tr: Trajectories, success_radius: float) -> dict[str, torch.Tensor]:
+    """The scores of each recorded episode (the fields of PolicyScore), each [B]."""
+    return {"team_reward": tr.rewards.sum(dim=(1, 2)).double(),
+            "success": (tr.final_distance < success_radius).double().mean(1),
+            "final_distance": tr.final_distance.double().mean(1),
+            "collisions": tr.collisions.sum(dim=(1, 2)).double() / 2}
+
+
 def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int,
                  assignment: Any = None) -> PolicyScore:
     """Roll out `episodes` episodes seeded with `seed`; `assignment` [N] re-tasks every episode."""
     env = NavEnv(env_config, batch_size=episodes)
     options = None if assignment is None else {"assignment": assignment}
     tr = rollout(env, policy, seed=seed, options=options)
-    return PolicyScore(
-        team_reward=float(tr.rewards.sum(dim=(1, 2)).mean()),
-        success=float((tr.final_distance < env_config.success_radius).float().mean()),
-        final_distance=float(tr.final_distance.mean()),
-        collisions=float(tr.collisions.sum(dim=(1, 2)).float().mean() / 2),
-    )
+    scores = episode_scores(tr, env_config.success_radius)
+    return PolicyScore(**{k: float(v.mean()) for k, v in scores.items()})
 
 
 def random_network(in_dim: int, config: ModelConfig, seed: int) -> GaussianPolicy:
@@ -58,11 +62,15 @@ def normalised(value: float, zero: float, one: float) -> float:
 
 
 def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, seed: int = 0,
-             assignment: Any = None) -> dict[str, Any]:
-    """Score the model, the expert, random networks and a zero-action policy on the same episodes."""
+             assignment: Any = None, expert_config: ExpertConfig | None = None) -> dict[str, Any]:
+    """Score the model, the expert, random networks and a zero-action policy on the same episodes.
+
+    `expert_config` is that of the expert that made the training data (its gains; evaluation
+    rolls every policy out without action noise).
+    """
     model = model.cpu().eval()
     ours = score_policy(model.act, env_config, episodes, seed, assignment)
-    expert = score_policy(PDExpert(), env_config, episodes, seed, assignment)
+    expert = score_policy(PDExpert(expert_config), env_config, episodes, seed, assignment)
     randoms = [score_policy(random_network(model.in_dim, model.config, 10_000 + j).act,
                             env_config, episodes, seed, assignment) for j in range(N_RANDOM_NETS)]
     random_reward = float(np.mean([r.team_reward for r in randoms]))

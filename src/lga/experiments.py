@@ -1,18 +1,21 @@
 """The paper's experiment (Section 4, Appendix C) as a resumable grid of cells.
 
 A cell is one (method, preset, number of demonstrations, seed). Each seed has one dataset,
-generated once and shared by every method and count (a count takes its first episodes).
-Every finished cell writes one record atomically to RESULTS_DIR/cells/<cell>.json, and the
-tables results.csv / results.json are rebuilt from those, so an interrupted sweep resumes where
-it stopped and an interrupted cell leaves no partial record.
+RESULTS_DIR/data/seed<s>.npz, shared by every method and count: a count takes its first
+episodes, and generation is prefix-stable, so any two grids of the same seed train on the same
+data for the same count. Every cell trains in its own run folder RESULTS_DIR/runs/<cell>/
+(lga.runs: resumable mid-cell, opened by every CLI verb) and, once evaluated, writes one record
+atomically to RESULTS_DIR/cells/<cell>.json naming its dataset's SHA-256 and its full config;
+the tables results.csv / results.json are rebuilt from those records. A finished cell is
+skipped only if its record was made on the very data the grid would give it now.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
-import os
 import platform
 import subprocess
 import time
@@ -27,45 +30,78 @@ import torch
 from tqdm import tqdm
 
 from lga import __version__
-from lga.config import EnvConfig, TrainConfig, preset_config
-from lga.data import Demonstrations
+from lga.config import METHODS, PRESETS, MethodName, PresetName, TrainConfig, opt, preset_config
+from lga.data import Demonstrations, checksum
 from lga.errors import InputError
 from lga.evaluate import evaluate, label_monitor
 from lga.generate import generate_demonstrations
 from lga.io import atomic_write
-from lga.train import save_checkpoint, train
+from lga.runs import CHECKPOINT, is_finished, load_run, run_env
+from lga.train import train
 
 PAPER_DEMOS = (500, 1500, 2500, 3500)
 DATA_SEED_OFFSET = 1000  # dataset of seed s is generated with seed 1000 + s
 EVAL_SEED = 2024  # every cell is evaluated on the same 100 episodes
+RECORD_VERSION = 2  # records before this did not name their dataset
 
 
 @dataclass(frozen=True)
 class Cell:
-    method: str
-    preset: str
+    method: MethodName
+    preset: PresetName
     n_demos: int
     seed: int
+    variant: str = ""  # a hash of every grid setting that is not the default (GridConfig.variant)
 
     @property
     def id(self) -> str:
-        return f"{self.method}-{self.preset}-n{self.n_demos}-s{self.seed}"
+        base = f"{self.method}-{self.preset}-n{self.n_demos}-s{self.seed}"
+        return f"{base}-{self.variant}" if self.variant else base
 
 
 @dataclass(frozen=True)
 class GridConfig:
     """The grid; defaults are the paper's: four counts, five seeds, 100 evaluation episodes."""
 
-    methods: tuple[str, ...] = ("oracle", "bc", "hard-em", "lga")
-    demos: tuple[int, ...] = PAPER_DEMOS
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
-    presets: tuple[str, ...] = ("default",)
-    eval_episodes: int = 100
-    threads: int = 1  # torch threads per worker, fixed so records do not depend on the backend
+    methods: tuple[MethodName, ...] = opt(("oracle", "bc", "hard-em", "lga"), "methods of the grid")
+    demos: tuple[int, ...] = opt(PAPER_DEMOS, "numbers of demonstrations")
+    seeds: tuple[int, ...] = opt((0, 1, 2, 3, 4), "seeds (each has its own dataset and training seed)")
+    presets: tuple[PresetName, ...] = opt(("default",), "training presets (paper applies to lga only)")
+    eval_episodes: int = opt(100, "evaluation episodes per cell, the same for every cell")
+    threads: int = opt(1, "torch threads per cell, fixed so records do not depend on the backend")
     overrides: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields for every cell
 
+    def __post_init__(self) -> None:
+        for name, values, allowed in (("methods", self.methods, METHODS), ("presets", self.presets, PRESETS)):
+            bad = [v for v in values if v not in allowed]
+            if bad:
+                raise InputError(f"--{name}: unknown {', '.join(map(str, bad))}; choose from "
+                                 f"{', '.join(allowed)}")
+        if any(n < 1 for n in self.demos):
+            raise InputError(f"--demos {','.join(map(str, self.demos))}: every count must be at least 1")
+        if any(s < 0 for s in self.seeds):
+            raise InputError(f"--seeds {','.join(map(str, self.seeds))}: seeds must be >= 0")
+        if self.eval_episodes < 1 or self.threads < 1:
+            raise InputError("eval_episodes and threads must be at least 1")
+
+    @property
+    def variant(self) -> str:
+        """'' for the paper's settings; otherwise a short hash of the settings that differ, so a
+        cell id names every override and two grids never share a cell by accident."""
+        changed: dict[str, Any] = {}
+        if self.overrides:
+            changed["overrides"] = self.overrides
+        if self.eval_episodes != 100:
+            changed["eval_episodes"] = self.eval_episodes
+        if self.threads != 1:
+            changed["threads"] = self.threads
+        if not changed:
+            return ""
+        text = json.dumps(changed, sort_keys=True, default=_jsonable)
+        return hashlib.sha256(text.encode()).hexdigest()[:8]
+
     def cells(self) -> list[Cell]:
-        return [Cell(m, p, n, s) for s in self.seeds for n in self.demos
+        return [Cell(m, p, n, s, self.variant) for s in self.seeds for n in self.demos
                 for p in self.presets for m in self.methods
                 if not (p == "paper" and m not in ("lga",))]
 
@@ -74,14 +110,29 @@ class GridConfig:
                              **self.overrides)
 
 
+def _jsonable(value: Any) -> Any:
+    return asdict(value) if hasattr(value, "__dataclass_fields__") else str(value)
+
+
 QUICK = GridConfig(demos=(100, 500), seeds=(0, 1, 2), eval_episodes=100)
 
 
 def git_commit() -> str:
+    """The commit of the lga checkout this code runs from ('-dirty' with local changes), or
+    'unknown' when lga is installed outside its own repository."""
+    package = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=5, cwd=package)
+        return out.stdout.strip() if out.returncode == 0 else ""
+
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() or "unknown"
+        top = git("rev-parse", "--show-toplevel")
+        if not top or (Path(top) / "src" / "lga").resolve() != package:
+            return "unknown"  # some other repository (or none) holds this installed copy
+        commit = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+        return (commit + ("-dirty" if dirty else "")) if commit else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -90,31 +141,63 @@ def dataset_path(results: Path, seed: int) -> Path:
     return results / "data" / f"seed{seed}.npz"
 
 
+def run_path(results: Path, cell: Cell) -> Path:
+    return results / "runs" / cell.id
+
+
+def record_path(results: Path, cell: Cell) -> Path:
+    return results / "cells" / f"{cell.id}.json"
+
+
+def seed_dataset(results: Path, seed: int, episodes: int) -> Demonstrations:
+    """The first `episodes` episodes of seed `seed`'s dataset, generating or extending it.
+
+    Generation is prefix-stable, so extending the file keeps every episode a finished cell
+    trained on; a file that is not the prefix of what this lga generates is refused.
+    """
+    path = dataset_path(results, seed)
+    if path.is_file():
+        have = Demonstrations.load(path, field=f"dataset of seed {seed}")
+        if have.n_episodes >= episodes:
+            return have.subset(episodes)
+    else:
+        have = None
+    demos = generate_demonstrations(episodes, seed=DATA_SEED_OFFSET + seed)
+    if have is not None and checksum(demos.subset(have.n_episodes).arrays()) != checksum(have.arrays()):
+        raise InputError(f"{path}: not the data this lga version generates for seed {seed} (made by "
+                         "another version?); use a new --out folder")
+    demos.save(path)
+    return demos
+
+
 def prepare_datasets(results: Path, grid: GridConfig) -> None:
-    """Generate each seed's dataset once (as many episodes as the largest count)."""
+    """Generate each seed's dataset once, with as many episodes as the largest count."""
     for seed in grid.seeds:
-        path = dataset_path(results, seed)
-        if path.is_file():
-            demos = Demonstrations.load(path)
-            if demos.n_episodes >= max(grid.demos):
-                continue
-        generate_demonstrations(max(grid.demos), seed=DATA_SEED_OFFSET + seed).save(path)
+        seed_dataset(results, seed, max(grid.demos))
+
+
+def cell_data(results: Path, cell: Cell) -> Demonstrations:
+    return Demonstrations.load(dataset_path(results, cell.seed)).subset(cell.n_demos)
 
 
 def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
-    """Train and evaluate one cell; writes its model and its record, returns the record."""
+    """Train (or resume) and evaluate one cell in its run folder; writes and returns its record."""
     torch.set_num_threads(grid.threads)
     root = Path(results)
-    demos = Demonstrations.load(dataset_path(root, cell.seed)).subset(cell.n_demos)
+    demos = cell_data(root, cell)
     cfg = grid.train_config(cell)
+    run_dir = run_path(root, cell)
     t0 = time.perf_counter()
-    result = train(demos, cfg, monitor=label_monitor(demos))
-    train_seconds = time.perf_counter() - t0
-    ev = evaluate(result.model, EnvConfig(), episodes=grid.eval_episodes, seed=EVAL_SEED)
-    save_checkpoint(root / "models" / f"{cell.id}.pt",
-                    {"model": result.model.state_dict(), "in_dim": result.model.in_dim,
-                     "train": cfg.to_dict()})
-    last = result.metrics[-1]
+    if not is_finished(run_dir):
+        train(demos, cfg, run_dir=run_dir, resume=(run_dir / CHECKPOINT).is_file(),
+              monitor=label_monitor(demos))
+    run = load_run(run_dir)
+    metrics = list(csv.DictReader(io.StringIO((run_dir / "metrics.csv").read_text())))
+    train_seconds = float(metrics[-1]["seconds"]) if metrics else time.perf_counter() - t0
+    env_config, expert_config = run_env(run)
+    ev = evaluate(run.model, env_config, episodes=grid.eval_episodes, seed=EVAL_SEED,
+                  expert_config=expert_config)
+    last = metrics[-1]
     record = {
         "cell": cell.id, **asdict(cell),
         "normalised_reward": ev["normalised_reward"], "normalised_vs_zero": ev["normalised_vs_zero"],
@@ -123,14 +206,15 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
         "expert_team_reward": ev["expert"]["team_reward"], "expert_success": ev["expert"]["success"],
         "random_team_reward": ev["random_init"]["team_reward"],
         "zero_team_reward": ev["zero_action"]["team_reward"],
-        "acc_step": last.get("acc_step", float("nan")), "acc_episode": last.get("acc_episode", float("nan")),
-        "iterations": len(result.metrics), "train_seconds": round(train_seconds, 2),
-        "git_commit": git_commit(),
+        "acc_step": float(last.get("acc_step", "nan")), "acc_episode": float(last.get("acc_episode", "nan")),
+        "iterations": len(metrics), "train_seconds": round(train_seconds, 2),
+        "data_sha256": run.info["data"]["sha256"], "n_goals": demos.n_goals,
+        "record_version": RECORD_VERSION, "git_commit": git_commit(),
         "versions": json.dumps({"lga": __version__, "torch": torch.__version__, "numpy": np.__version__,
                                 "python": platform.python_version()}),
         "config": json.dumps(cfg.to_dict(), sort_keys=True),
     }
-    with atomic_write(root / "cells" / f"{cell.id}.json", "w") as f:
+    with atomic_write(record_path(root, cell), "w") as f:
         json.dump(record, f, indent=2)
     return record
 
@@ -143,8 +227,39 @@ def done_cells(results: Path) -> set[str]:
     return {p.stem for p in (results / "cells").glob("*.json")}
 
 
+def read_record(path: Path) -> dict[str, Any]:
+    try:
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict):
+            raise ValueError("not an object")
+        return record
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: damaged cell record ({type(e).__name__}); delete it to re-run "
+                         "that cell") from None
+
+
 def load_records(results: Path) -> list[dict[str, Any]]:
-    return [json.loads(p.read_text()) for p in sorted((results / "cells").glob("*.json"))]
+    return [read_record(p) for p in sorted((results / "cells").glob("*.json"))]
+
+
+def check_finished(results: Path, grid: GridConfig, cells: list[Cell]) -> list[Cell]:
+    """The cells still to run; a finished cell made on other data than the grid's is refused."""
+    todo = []
+    datasets: dict[int, Demonstrations] = {}
+    for cell in cells:
+        path = record_path(results, cell)
+        if not path.is_file():
+            todo.append(cell)
+            continue
+        record = read_record(path)
+        if cell.seed not in datasets:
+            datasets[cell.seed] = Demonstrations.load(dataset_path(results, cell.seed))
+        want = checksum(datasets[cell.seed].subset(cell.n_demos).unlabeled().arrays())
+        if record.get("record_version") != RECORD_VERSION or record.get("data_sha256") != want:
+            raise InputError(f"{path}: this finished cell was trained on other data than the grid "
+                             f"gives it now (seed {cell.seed}, {cell.n_demos} demonstrations); use a "
+                             "new --out folder, or delete the cell's record and run folder")
+    return todo
 
 
 def write_tables(results: Path) -> list[dict[str, Any]]:
@@ -200,17 +315,36 @@ def _run_ray(results: Path, grid: GridConfig, cells: list[Cell], address: str | 
             ray.shutdown()
 
 
+def record_invocation(results: Path, grid: GridConfig) -> None:
+    """Append this grid to RESULTS_DIR/grid.json, the list of every grid run into the folder."""
+    path = results / "grid.json"
+    history: list[Any] = []
+    if path.is_file():
+        try:
+            loaded = json.loads(path.read_text())
+            history = loaded if isinstance(loaded, list) else [loaded]
+        except (OSError, UnicodeDecodeError, ValueError):
+            history = []  # the log is informational; a damaged one is started afresh
+    entry = {"grid": json.loads(json.dumps(asdict(grid), default=_jsonable)), "variant": grid.variant,
+             "lga": __version__, "git_commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    with atomic_write(path, "w") as f:
+        json.dump([*history, entry], f, indent=2)
+
+
 def reproduce(results_dir: str | Path, grid: GridConfig, backend: str = "local", workers: int = 1,
               address: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run every cell of the grid not yet done; returns all records."""
     results = Path(results_dir)
+    cells = grid.cells()
+    if not cells:
+        raise InputError(f"no cells to run: the paper preset applies only to lga (methods "
+                         f"{', '.join(grid.methods)}, presets {', '.join(grid.presets)}); add "
+                         "--methods lga or --presets default")
     (results / "cells").mkdir(parents=True, exist_ok=True)
-    with atomic_write(results / "grid.json", "w") as f:
-        json.dump(asdict(grid), f, indent=2)
+    record_invocation(results, grid)
     prepare_datasets(results, grid)
-    done = done_cells(results)
-    todo = [c for c in grid.cells() if c.id not in done]
-    bar = tqdm(total=len(grid.cells()), initial=len(grid.cells()) - len(todo), desc="cells",
+    todo = check_finished(results, grid, cells)
+    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="cells",
                unit="cell", disable=not progress)
 
     remaining = list(todo)  # in submission order: the first `workers` of them are running
@@ -270,6 +404,3 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             f"{r['train_seconds']:.0f} |")
     return "\n".join(lines)
 
-
-def default_workers() -> int:
-    return max(1, min(os.cpu_count() or 1, 2))

@@ -15,7 +15,10 @@ from lga.env import NavEnv
 from lga.expert import PDExpert
 from lga.rollout import rollout
 
-CHUNK = 4096  # episodes per batched rollout; fixed so the result never depends on it
+# Episodes per batched rollout. Every chunk is simulated whole, and the last one cut to size,
+# so the first M episodes of a seed are the same whatever M: a dataset of M episodes is the
+# prefix of any larger one of the same seed.
+CHUNK = 1024
 
 
 def chunk_seeds(seed: int, n_chunks: int) -> list[int]:
@@ -39,13 +42,13 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
     with tqdm(total=episodes, desc="generating", unit="ep", disable=not progress) as bar:
         for c, s in enumerate(chunk_seeds(seed, n_chunks)):
             b = min(CHUNK, episodes - c * CHUNK)
-            env = NavEnv(env_config, batch_size=b, dtype=torch.float32)
+            env = NavEnv(env_config, batch_size=CHUNK, dtype=torch.float32)
             tr = rollout(env, expert, seed=s, noise=expert_config.noise)
-            parts["obs"].append(tr.observations.numpy())
-            parts["act"].append(tr.actions.numpy())
-            parts["goals"].append(tr.goals.numpy())
-            parts["rew"].append(tr.rewards.numpy())
-            parts["z"].append(tr.assignments.numpy())
+            parts["obs"].append(tr.observations[:b].numpy())
+            parts["act"].append(tr.actions[:b].numpy())
+            parts["goals"].append(tr.goals[:b].numpy())
+            parts["rew"].append(tr.rewards[:b].numpy())
+            parts["z"].append(tr.assignments[:b].numpy())
             bar.update(b)
     metadata = {
         "env": env_config.to_dict(), "expert": {"name": "PDExpert", **expert_config.to_dict()},

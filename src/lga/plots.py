@@ -13,8 +13,6 @@ itself so that tests and notebooks can inspect or restyle it; the others write t
 from __future__ import annotations
 
 import json
-import math
-import re
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -31,18 +29,20 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Rectangle
 
-from lga.config import EnvConfig, TrainConfig
+from lga.config import EnvConfig
 from lga.data import Demonstrations
 from lga.env import NavEnv
 from lga.errors import InputError
-from lga.experiments import Cell, dataset_path, summarise
+from lga.evaluate import episode_scores
+from lga.experiments import dataset_path, summarise
 from lga.expert import PDExpert
 from lga.io import atomic_write
+from lga.methods.base import TrainingData, log_likelihood, uniform_log_prior
 from lga.methods.lga import assignment_posterior, e_step
 from lga.models import GaussianPolicy
 from lga.pettingzoo_env import landmark_color
 from lga.rollout import Policy, Trajectories, rollout
-from lga.train import TrainingData, load_checkpoint, log_likelihood
+from lga.runs import Run, is_finished, load_run, run_env
 
 FORMATS = ("png", "pdf")
 DPI = 150
@@ -132,7 +132,7 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     counts = sorted({r["n_demos"] for r in rows})
     seeds = sorted({r["seeds"] for r in rows})
     seed_text = f"{seeds[0]} seeds" if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]} seeds"
-    n_goals = EnvConfig().n_goals  # lga.experiments.run_cell trains and evaluates on EnvConfig()
+    goal_counts = sorted({int(r.get("n_goals", 3)) for r in records})
 
     with matplotlib.rc_context(STYLE):
         fig = _new_figure(10.5, 4.4)
@@ -158,9 +158,10 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
                       va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
         ax_r.annotate("random-init network = 0", (1.0, 0.0), xycoords=("axes fraction", "data"),
                       ha="right", va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
-        ax_a.axhline(1.0 / n_goals, color="0.55", linewidth=1, linestyle=":", label="_chance")
-        ax_a.annotate(f"chance = 1/{n_goals}", (1.0, 1.0 / n_goals), xycoords=("axes fraction", "data"),
-                      ha="right", va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
+        for n_goals in goal_counts:
+            ax_a.axhline(1.0 / n_goals, color="0.55", linewidth=1, linestyle=":", label="_chance")
+            ax_a.annotate(f"chance = 1/{n_goals}", (1.0, 1.0 / n_goals), xycoords=("axes fraction", "data"),
+                          ha="right", va="bottom", fontsize=8, color="0.4", bbox=NOTE_BOX, zorder=1.5)
         ax_r.set_title("(a) normalised episodic reward")
         ax_r.set_ylabel("normalised episodic reward\n(random-init network = 0, expert = 1)")
         ax_a.set_title("(b) assignment accuracy of the training posterior")
@@ -187,49 +188,40 @@ def fig2(records: Iterable[dict[str, Any]], out_dir: str | Path) -> list[Path]:
 # ---------------------------------------------------------------------------------------- models
 
 
-def model_path(results_dir: str | Path, method: str, n_demos: int, seed: int,
-               preset: str = "default") -> Path:
-    """RESULTS_DIR/models/<cell>.pt of one grid cell."""
-    return Path(results_dir) / "models" / f"{Cell(method, preset, n_demos, seed).id}.pt"
+def cell_runs(results_dir: str | Path, method: str, seed: int, preset: str = "default") -> dict[int, Path]:
+    """The finished run folders (RESULTS_DIR/runs/<cell>) of (method, preset, seed) by number of
+    demonstrations, found through the cell records of results.json."""
+    results = Path(results_dir)
+    found: dict[int, Path] = {}
+    for r in read_results(results):
+        if r.get("method") == method and r.get("preset") == preset and r.get("seed") == seed:
+            run = results / "runs" / str(r["cell"])
+            if is_finished(run):
+                found[int(r["n_demos"])] = run
+    return found
 
 
-def model_counts(results_dir: str | Path, method: str, seed: int, preset: str = "default") -> set[int]:
-    """The demonstration counts for which RESULTS_DIR/models holds a model of (method, preset, seed)."""
-    pattern = re.compile(rf"^{re.escape(method)}-{re.escape(preset)}-n(\d+)-s{seed}$")
-    folder = Path(results_dir) / "models"
-    found = (pattern.match(p.stem) for p in folder.glob("*.pt")) if folder.is_dir() else iter(())
-    return {int(m.group(1)) for m in found if m}
-
-
-def load_cell_model(results_dir: str | Path, method: str, n_demos: int, seed: int,
-                    preset: str = "default", what: str = "plot") -> tuple[GaussianPolicy, TrainConfig]:
-    """The trained decoder of one cell and its training configuration, from one read of its
-    checkpoint; a missing or unfit checkpoint is an InputError naming it."""
-    path = model_path(results_dir, method, n_demos, seed, preset)
-    if not path.is_file():
-        raise InputError(f"{what}: model {path.name} ({method}, {preset} preset, {n_demos} demos, "
-                         f"seed {seed}) is missing from {path.parent}; run `lga reproduce --out "
+def load_cell_run(results_dir: str | Path, method: str, n_demos: int, seed: int,
+                  preset: str = "default", what: str = "plot") -> Run:
+    """The trained run of one cell; a missing or damaged one is an InputError naming it."""
+    runs = cell_runs(results_dir, method, seed, preset)
+    if n_demos not in runs:
+        raise InputError(f"{what}: no finished {method} run ({preset} preset, {n_demos} demos, seed "
+                         f"{seed}) in {Path(results_dir) / 'runs'}; run `lga reproduce --out "
                          f"{results_dir}` to train it")
-    state = load_checkpoint(path)
-    try:
-        cfg = TrainConfig.from_dict(state["train"])
-        model = GaussianPolicy(int(state["in_dim"]), cfg.model)
-        model.load_state_dict(state["model"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise InputError(f"{what}: {path} is not a reproduce checkpoint ({type(e).__name__}); "
-                         "re-run the cell") from None
-    return model.eval(), cfg
+    return load_run(runs[n_demos])
 
 
 def _largest_count(results_dir: str | Path, methods: Sequence[str], seed: int, what: str) -> int:
-    common = set.intersection(*(model_counts(results_dir, m, seed) for m in methods))
+    counts = {m: set(cell_runs(results_dir, m, seed)) for m in methods}
+    common = set.intersection(*counts.values())
     if not common:
-        folder = Path(results_dir) / "models"
+        folder = Path(results_dir) / "runs"
         if len(methods) == 1:
-            raise InputError(f"{what}: no {methods[0]} model (default preset, seed {seed}) in {folder}; "
+            raise InputError(f"{what}: no {methods[0]} run (default preset, seed {seed}) in {folder}; "
                              f"run `lga reproduce --out {results_dir}` first")
-        have = "; ".join(f"{m}: {sorted(model_counts(results_dir, m, seed)) or 'none'}" for m in methods)
-        raise InputError(f"{what}: no demonstration count has a model of each of {', '.join(methods)} "
+        have = "; ".join(f"{m}: {sorted(c) or 'none'}" for m, c in counts.items())
+        raise InputError(f"{what}: no demonstration count has a run of each of {', '.join(methods)} "
                          f"(default preset, seed {seed}) in {folder} (counts found: {have}); "
                          f"run `lga reproduce --out {results_dir}` first")
     return max(common)
@@ -240,9 +232,9 @@ def _largest_count(results_dir: str | Path, methods: Sequence[str], seed: int, w
 
 def scene_rollout(policy: Policy, scene: dict[str, Any] | None = None,
                   env_config: EnvConfig | None = None) -> Trajectories:
-    """One deterministic episode of `scene` (reset options; FIG3_SCENE by default)."""
+    """One deterministic episode: `scene` (reset options) with the rest drawn from seed 0."""
     env = NavEnv(env_config or EnvConfig(), batch_size=1)
-    return rollout(env, policy, seed=0, options=scene or FIG3_SCENE)
+    return rollout(env, policy, seed=0, options=scene)
 
 
 def _draw_scene(ax: Axes, tr: Trajectories, config: EnvConfig) -> dict[str, float]:
@@ -274,27 +266,32 @@ def _draw_scene(ax: Axes, tr: Trajectories, config: EnvConfig) -> dict[str, floa
                 zorder=6)
         ax.annotate(f"L{k}", g, xytext=(8, -12), textcoords="offset points", fontsize=9,
                     fontweight="bold", color=_rgb(k))
-    final = tr.final_distance[0].double().numpy()
+    scores = episode_scores(tr, config.success_radius)
     # contact_steps: (agent pair, step) contacts; each pair is counted once per step.
-    return {"final_distance": float(final.mean()), "contact_steps": float(hits.sum() / 2),
-            "reached": float((final < config.success_radius).sum())}
+    return {"final_distance": float(scores["final_distance"][0]),
+            "contact_steps": float(scores["collisions"][0]),
+            "reached": float(scores["success"][0] * pos.shape[1])}
 
 
 def build_fig3(results_dir: str | Path, n_demos: int | None = None, seed: int = 0,
                scene: dict[str, Any] | None = None) -> Figure:
     """Fig. 3 as a Figure: FIG3_SCENE rolled out by (a) the expert, (b) lga and (c) bc.
 
-    The models are RESULTS_DIR/models/{lga,bc}-default-n<n_demos>-s<seed>.pt; `n_demos`
+    The models are the runs of the lga and bc cells (default preset) of `seed`; `n_demos`
     defaults to the largest count that has both. Each agent's path takes the colour of its
-    assigned landmark (the same colours as the GIFs of lga.render).
+    assigned landmark (the same colours as the GIFs of lga.render). The scene is FIG3_SCENE for
+    the paper's N = K = 3, otherwise one drawn from seed 0 in the runs' environment.
     """
     what = "fig3"
     if n_demos is None:
         n_demos = _largest_count(results_dir, ("lga", "bc"), seed, what)
-    models = {m: load_cell_model(results_dir, m, n_demos, seed, what=what)[0] for m in ("lga", "bc")}
-    config = EnvConfig()
+    runs = {m: load_cell_run(results_dir, m, n_demos, seed, what=what) for m in ("lga", "bc")}
+    models = {m: r.model for m, r in runs.items()}
+    config, expert_config = run_env(runs["lga"], what=what)
+    if scene is None and (config.n_agents, config.n_goals) == (3, 3):
+        scene = FIG3_SCENE
     policies: list[tuple[str, Policy]] = [
-        ("(a) expert (PD controller)", PDExpert()),
+        ("(a) expert (PD controller)", PDExpert(expert_config)),
         ("(b) lga (latent goal allocation)", models["lga"].act),
         ("(c) bc (random goal labels)", models["bc"].act)]
     trajectories = [(title, scene_rollout(p, scene, config)) for title, p in policies]
@@ -356,7 +353,7 @@ def assignment_over_time(model: GaussianPolicy, episode: Demonstrations,
     data = TrainingData.from_demonstrations(episode.unlabeled())
     _, _, k = data.shape
     log_lik = log_likelihood(model, data).double()  # [H, N, K]
-    log_theta = torch.full((k,), -math.log(k), dtype=torch.float64)
+    log_theta = uniform_log_prior(k).double()
     step, _ = e_step(log_lik, log_theta, data.horizon, posterior="step", one_goal_per_agent=False)
     cumulative = log_lik.cumsum(0) + log_theta
     if one_goal_per_agent:
@@ -378,7 +375,8 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
     what = "fig_assignment"
     results = Path(results_dir)
     n_demos = _largest_count(results, ("lga",), seed, what)
-    model, cfg = load_cell_model(results, "lga", n_demos, seed, what=what)
+    run = load_cell_run(results, "lga", n_demos, seed, what=what)
+    model, cfg = run.model, run.config
     if one_goal_per_agent is None:
         one_goal_per_agent = cfg.one_goal_per_agent
     path = dataset_path(results, seed)

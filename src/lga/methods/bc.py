@@ -10,18 +10,23 @@ from typing import Any
 
 import torch
 
+from lga.config import TrainConfig
+from lga.data import Demonstrations
 from lga.env import random_assignment
+from lga.methods.base import Assignment, Loss, TrainingData
 from lga.models import GaussianPolicy
-from lga.train import Assignment, TrainingData
 
 
 class BehaviourCloning:
-    name = "bc"
-    loss = "mse"
+    loss: Loss = "mse"
 
     def __init__(self, seed: int) -> None:
         self.seed = seed
-        self.weights: torch.Tensor | None = None
+        self.weights: torch.Tensor | None = None  # [T, N, K], drawn on first use
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> BehaviourCloning:
+        return cls(seed=cfg.seed)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
         if self.weights is None:
@@ -29,11 +34,11 @@ class BehaviourCloning:
             gen = torch.Generator().manual_seed(self.seed)
             z = random_assignment(data.n_episodes, n, k, gen)  # [M, N]
             z = z.repeat_interleave(data.horizon, dim=0)  # [T, N]
-            self.weights = torch.nn.functional.one_hot(z, k).float().to(data.inputs.device)
+            self.weights = torch.nn.functional.one_hot(z, k).float().to(data.device)
         return Assignment(self.weights)
 
     def state_dict(self) -> dict[str, Any]:
-        return {}  # nothing beyond the seed, which rebuilds it
+        return {}  # the labels are redrawn from the seed, identically
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass

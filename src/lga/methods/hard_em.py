@@ -12,8 +12,10 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from lga.config import TrainConfig
+from lga.data import Demonstrations
+from lga.methods.base import Assignment, Loss, TrainingData, log_likelihood, uniform_weights
 from lga.models import GaussianPolicy
-from lga.train import Assignment, TrainingData, log_likelihood, uniform_weights
 
 
 def hard_assignment(log_lik: torch.Tensor) -> torch.Tensor:
@@ -28,8 +30,11 @@ def hard_assignment(log_lik: torch.Tensor) -> torch.Tensor:
 
 
 class HardEM:
-    name = "hard-em"
-    loss = "nll"
+    loss: Loss = "nll"
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> HardEM:
+        return cls()
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
         if iteration == 0:
@@ -39,7 +44,7 @@ class HardEM:
         return Assignment(weights, float((weights * log_lik).sum()))
 
     def state_dict(self) -> dict[str, Any]:
-        return {}  # nothing beyond the seed, which rebuilds it
+        return {}  # each E-step depends only on the current decoder
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass

@@ -18,10 +18,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from lga.config import TrainConfig
+from lga.config import Posterior, TrainConfig
 from lga.data import Demonstrations
+from lga.methods.base import (
+    Assignment,
+    Loss,
+    TrainingData,
+    log_likelihood,
+    uniform_log_prior,
+    uniform_weights,
+)
 from lga.models import GaussianPolicy
-from lga.train import Assignment, TrainingData, log_likelihood, uniform_weights
 
 MAX_EXACT_MAPS = 5040  # injective maps enumerated exactly up to this many (N = K = 7)
 SINKHORN_ITERS = 100
@@ -73,7 +80,7 @@ def sinkhorn_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return lam, (lam * log_joint).sum((1, 2)) + entropy
 
 
-def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posterior: str,
+def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posterior: Posterior,
            one_goal_per_agent: bool) -> tuple[torch.Tensor, float]:
     """Posterior lambda [T, N, K] from log_lik [T, N, K]; returns (lambda, log evidence).
 
@@ -100,17 +107,17 @@ def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posteri
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
-    name = "lga"
-    loss = "nll"
+    loss: Loss = "nll"
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         self.log_theta: torch.Tensor | None = None  # log prior over goal indices [K]
 
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
+        return cls(cfg)
+
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
-        _, _, k = data.shape
-        if self.log_theta is None:
-            self.log_theta = torch.full((k,), -math.log(k), device=data.inputs.device)
         if iteration == 0:
             # The untrained decoder's likelihoods are arbitrary, and an episode-tied posterior
             # would lock onto them: the first M-step fits every goal with equal weight instead.
@@ -130,8 +137,7 @@ class LatentGoalAllocation:
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
         """The E-step under the current decoder: lambda [T, N, K] and the log evidence."""
         _, _, k = data.shape
-        log_theta = self.log_theta if self.log_theta is not None else torch.full(
-            (k,), -math.log(k), device=data.inputs.device)
+        log_theta = self.log_theta if self.log_theta is not None else uniform_log_prior(k, data.device)
         return e_step(log_likelihood(model, data), log_theta, data.horizon, self.cfg.posterior,
                       self.cfg.one_goal_per_agent)
 
@@ -142,8 +148,5 @@ def posterior_of(model: GaussianPolicy, demos: Demonstrations, cfg: TrainConfig)
     Uses the run's posterior settings with a uniform prior; labels are never read.
     """
     data = TrainingData.from_demonstrations(demos, next(model.parameters()).device)
-    _, _, k = data.shape
-    log_theta = torch.full((k,), -math.log(k), device=data.inputs.device)
-    lam, _ = e_step(log_likelihood(model, data), log_theta, data.horizon, cfg.posterior,
-                    cfg.one_goal_per_agent)
+    lam, _ = LatentGoalAllocation(cfg).posterior(model, data)
     return lam.view(data.n_episodes, data.horizon, *lam.shape[1:]).cpu().numpy()

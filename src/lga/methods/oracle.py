@@ -10,23 +10,32 @@ from typing import Any
 import numpy as np
 import torch
 
+from lga.config import TrainConfig
+from lga.data import Demonstrations
+from lga.errors import InputError
+from lga.methods.base import Assignment, Loss, TrainingData
 from lga.models import GaussianPolicy
-from lga.train import Assignment, TrainingData
 
 
 class OracleBC:
-    name = "oracle"
-    loss = "mse"
+    loss: Loss = "mse"
 
     def __init__(self, hidden_assignments: np.ndarray) -> None:
         self.labels = torch.from_numpy(hidden_assignments).flatten(0, 1)  # [T, N]
 
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> OracleBC:
+        if demos.hidden_assignments is None:
+            raise InputError("--method oracle: the dataset has no assignments to read; "
+                             "use a generated dataset or another method")
+        return cls(demos.hidden_assignments)
+
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
         _, _, k = data.shape
-        return Assignment(torch.nn.functional.one_hot(self.labels, k).float().to(data.inputs.device))
+        return Assignment(torch.nn.functional.one_hot(self.labels, k).float().to(data.device))
 
     def state_dict(self) -> dict[str, Any]:
-        return {}  # nothing beyond the seed, which rebuilds it
+        return {}  # the labels come with the dataset, which a resume checks is the same
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
