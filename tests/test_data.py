@@ -132,3 +132,12 @@ def test_cli_generate_inspect_and_errors(tmp_path: Path, capsys):
     assert main(["inspect", str(out)]) == 0
     assert "episodes M=12" in capsys.readouterr().out
     assert main(["inspect", str(tmp_path / "missing.npz")]) == 2
+
+
+def test_generation_is_prefix_stable():
+    small, large = generate_demonstrations(20, seed=4), generate_demonstrations(1030, seed=4)
+    for name, arr in small.arrays().items():
+        np.testing.assert_array_equal(large.subset(20).arrays()[name], arr)
+    # across the chunk boundary too
+    np.testing.assert_array_equal(generate_demonstrations(1025, seed=4).observations,
+                                  large.subset(1025).observations)

@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
+import torch
 
+from lga.cli import main
 from lga.config import ModelConfig
-from lga.experiments import GridConfig, done_cells, reproduce, summarise
+from lga.data import checksum
+from lga.errors import InputError
+from lga.experiments import DATA_SEED_OFFSET, GridConfig, done_cells, reproduce, summarise
+from lga.generate import generate_demonstrations
 
 TINY = GridConfig(methods=("bc", "lga"), demos=(20, 30), seeds=(0, 1), eval_episodes=10,
                   overrides=dict(iterations=2, steps_per_iteration=20, batch_size=256,
@@ -67,3 +78,88 @@ def test_ray_backend_gives_the_same_records_as_local(local_records, tmp_path: Pa
 def test_local_process_pool_gives_the_same_records(local_records, tmp_path: Path):
     records = reproduce(tmp_path, TINY, backend="local", workers=2, progress=False)
     assert stable(records) == stable(local_records[1])
+
+
+def test_cell_ids_cover_every_override():
+    ids = {c.id for c in TINY.cells()}
+    assert all(i.count("-") == 4 for i in ids)  # method-preset-n-s-variant
+    other = dataclasses.replace(TINY, overrides={**TINY.overrides, "lr": 5e-3})
+    assert not ids & {c.id for c in other.cells()}
+    assert GridConfig().cells()[0].id == "oracle-default-n500-s0"  # the paper's settings: no suffix
+
+
+def test_a_grid_with_more_demonstrations_keeps_every_finished_cell_on_its_data(tmp_path: Path):
+    small = dataclasses.replace(TINY, methods=("bc",), seeds=(0,))
+    first = reproduce(tmp_path, small, progress=False)
+    bigger = dataclasses.replace(small, demos=(20, 30, 45))
+    second = reproduce(tmp_path, bigger, progress=False)
+    assert len(second) == 3
+    by_cell = {r["cell"]: r for r in second}
+    for r in first:  # the finished cells were kept, not retrained
+        assert by_cell[r["cell"]] == r
+    fresh = generate_demonstrations(45, seed=DATA_SEED_OFFSET)
+    for r in second:  # and every record names the data it trained on: the seed's prefix
+        assert r["data_sha256"] == checksum(fresh.subset(r["n_demos"]).unlabeled().arrays())
+    assert len(json.loads((tmp_path / "grid.json").read_text())) == 2  # both invocations kept
+
+
+def test_a_finished_cell_on_other_data_is_refused(tmp_path: Path, capsys):
+    small = dataclasses.replace(TINY, methods=("bc",), seeds=(0,), demos=(20,))
+    reproduce(tmp_path, small, progress=False)
+    # Replace the seed's dataset by other data: the finished cell no longer matches it.
+    generate_demonstrations(20, seed=7).save(tmp_path / "data" / "seed0.npz")
+    record = (tmp_path / "cells").glob("*.json").__next__()
+    before = record.read_bytes()
+    with pytest.raises(InputError, match="trained on other data"):
+        reproduce(tmp_path, small, progress=False)
+    assert record.read_bytes() == before
+    generate_demonstrations(10, seed=7).save(tmp_path / "data" / "seed0.npz")
+    with pytest.raises(InputError, match="not the data this lga version generates"):
+        reproduce(tmp_path, small, progress=False)
+
+
+def test_a_grid_with_no_cells_is_refused(tmp_path: Path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path / "r"), "--methods", "bc", "--presets", "paper"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no cells" in err and "--methods lga" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "r").exists()
+
+
+TINY_CLI = ["--methods", "lga", "--demos", "30", "--seeds", "0", "--iterations", "6",
+            "--steps-per-iteration", "40", "--batch-size", "256", "--hidden", "32",
+            "--eval-episodes", "10", "--no-plot", "--quiet"]
+
+
+def lga(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lga.cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def test_a_cell_killed_mid_training_resumes_to_the_uninterrupted_record(tmp_path: Path):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert lga("reproduce", "--out", str(full), *TINY_CLI).wait(timeout=300) == 0
+    proc = lga("reproduce", "--out", str(cut), *TINY_CLI)
+    deadline = time.monotonic() + 300
+    metrics = None
+    while time.monotonic() < deadline and proc.poll() is None:
+        found = list((cut / "runs").glob("*/metrics.csv"))
+        if found and len(found[0].read_text().splitlines()) >= 3:  # two EM steps checkpointed
+            metrics = found[0]
+            break
+        time.sleep(0.02)
+    assert metrics is not None and proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    run = metrics.parent
+    assert not (run / "model.pt").exists() and not list((cut / "cells").glob("*.json"))
+    before = metrics.read_text().splitlines()
+    assert 3 <= len(before) < 7
+    assert lga("reproduce", "--out", str(cut), *TINY_CLI).wait(timeout=300) == 0
+    # It resumed from its last EM step: the rows written before the kill (wall seconds
+    # included, which a retraining would not reproduce) are still the first rows.
+    assert metrics.read_text().splitlines()[:len(before)] == before
+    a, b = (json.loads(next((d / "cells").glob("*.json")).read_text()) for d in (full, cut))
+    assert stable([a]) == stable([b])
+    wa, wb = (torch.load(d / "runs" / a["cell"] / "model.pt", weights_only=True)["model"]
+              for d in (full, cut))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)

@@ -134,3 +134,33 @@ def test_cli_train_evaluate_infer_and_errors(demos, tmp_path: Path, capsys):
 
     (run / "model.pt").write_bytes(model_bytes[: len(model_bytes) // 3])
     fails(["evaluate", str(run)], "corrupt checkpoint")
+
+
+def test_hard_em_recovers_the_assignment_and_beats_bc(demos, trained):
+    z = demos.hidden_assignments
+
+    def monitor(it, w):
+        return assignment_accuracy(w.view(M, 25, 3, 3).numpy(), z)
+
+    hard = train(demos, tiny("hard-em"), monitor=monitor)
+    assert hard.metrics[-1]["acc_step"] > 0.85
+    scores = {m: evaluate(r.model, EnvConfig(), episodes=200, seed=3)["normalised_reward"]
+              for m, r in (("hard-em", hard), ("bc", trained["bc"]))}
+    assert scores["hard-em"] > scores["bc"] + 0.2
+
+
+def test_per_step_posterior_and_the_papers_tol_m_step_train(demos):
+    z = demos.hidden_assignments
+
+    def monitor(it, w):
+        return assignment_accuracy(w.view(M, 25, 3, 3).numpy(), z)
+
+    step = train(demos, tiny("lga", posterior="step"), monitor=monitor)
+    assert step.metrics[-1]["acc_step"] > 0.5  # above chance (1/3); the paper's posterior is weak
+    paper = train(demos, preset_config("lga", "paper", iterations=3, max_epochs_per_iteration=3,
+                                       batch_size=512, model=ModelConfig(hidden=32)), monitor=monitor)
+    updates = [r["m_steps"] for r in paper.metrics]
+    per_epoch = -(-M * 25 * 3 * 3 // 512)  # the first M-step fits every (step, agent, goal) row
+    assert updates[0] % per_epoch == 0 and all(0 < u <= 3 * per_epoch for u in updates)
+    objectives = [r["objective"] for r in paper.metrics]
+    assert all(np.isfinite(objectives)) and objectives[-1] < objectives[0]

@@ -192,8 +192,6 @@ def cmd_infer(args: argparse.Namespace) -> None:
 
 
 def grid_config(args: argparse.Namespace) -> Any:
-    import dataclasses
-
     from lga.experiments import QUICK, GridConfig
 
     base = QUICK if args.quick else GridConfig()
@@ -205,7 +203,7 @@ def grid_config(args: argparse.Namespace) -> Any:
             overrides["model"] = apply(TrainConfig().model, model)
         changes["overrides"] = overrides
         apply(TrainConfig(), overrides)  # refuse a bad value before anything is written
-    return apply(dataclasses.replace(base), changes)
+    return apply(base, changes)
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:

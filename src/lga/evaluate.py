@@ -80,7 +80,7 @@ def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, 
         "random_init": {"team_reward": random_reward, "networks": N_RANDOM_NETS},
         "normalised_reward": normalised(ours.team_reward, random_reward, expert.team_reward),
         "normalised_vs_zero": normalised(ours.team_reward, zero.team_reward, expert.team_reward),
-        "episodes": episodes, "seed": seed,
+        "episodes": episodes, "seed": seed, "env": env_config.to_dict(),
     }
 
 

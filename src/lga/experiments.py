@@ -117,10 +117,10 @@ def _jsonable(value: Any) -> Any:
 QUICK = GridConfig(demos=(100, 500), seeds=(0, 1, 2), eval_episodes=100)
 
 
-def git_commit() -> str:
+def git_commit(package: Path | None = None) -> str:
     """The commit of the lga checkout this code runs from ('-dirty' with local changes), or
-    'unknown' when lga is installed outside its own repository."""
-    package = Path(__file__).resolve().parent
+    'unknown' when lga is installed outside its own repository (`package`: the lga folder)."""
+    package = (package or Path(__file__).parent).resolve()
 
     def git(*args: str) -> str:
         out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=5, cwd=package)

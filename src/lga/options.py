@@ -141,7 +141,7 @@ def apply(base: T, changes: dict[str, Any]) -> T:
     """`base` with `changes` (from `given`) applied; an invalid value is an InputError."""
     values = {}
     for name, value in changes.items():
-        if isinstance(value, dict):
+        if isinstance(value, dict) and dataclasses.is_dataclass(getattr(base, name)):
             value = apply(getattr(base, name), value)
         values[name] = value
     try:
