@@ -127,3 +127,34 @@ def test_demo_runs_the_quick_grid(tmp_path: Path, monkeypatch, capsys):
     assert main(["demo", "--out", str(tmp_path / "demo"), "--workers", "1"]) == 0
     assert seen["grid"] == lga.experiments.QUICK and seen["out"] == str(tmp_path / "demo")
     assert seen["workers"] == 1
+
+
+def test_infer_reports_each_methods_own_assignment(tmp_path: Path, capsys):
+    data = generate_demonstrations(40, seed=9).save(tmp_path / "d.npz")
+    reports = {}
+    for method in ("hard-em", "bc", "oracle", "lga"):
+        run = tmp_path / method
+        assert main(["train", "--method", method, "--data", str(data), "--out", str(run), *TINY,
+                     "--iterations", "3", "--steps-per-iteration", "60", "--hidden", "32"]) == 0
+        capsys.readouterr()
+        assert main(["infer", str(run), "--data", str(data), "--out", str(tmp_path / f"{method}.npz"),
+                     "--json"]) == 0
+        reports[method] = json.loads(capsys.readouterr().out)
+        with np.load(tmp_path / f"{method}.npz") as f:
+            lam = f["posterior"]
+        if method != "lga":  # hard assignments: one goal per (step, agent), one agent per goal
+            assert set(np.unique(lam)) == {0.0, 1.0} and (lam.sum(-2) <= 1).all()
+        if method == "bc":  # bc's permutation is fixed over each episode
+            assert (lam == lam[:, :1]).all()
+    assert reports["oracle"]["acc_step"] == 1.0
+    assert reports["bc"]["acc_step"] < 0.6 < reports["hard-em"]["acc_step"]
+    assert reports["lga"]["posterior"] == "episode"
+    assert main(["infer", str(tmp_path / "lga"), "--data", str(data), "--out", str(tmp_path / "s.npz"),
+                 "--posterior", "step", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["posterior"] == "step"
+    fails(capsys, ["infer", str(tmp_path / "bc"), "--data", str(data), "--out", str(tmp_path / "x.npz"),
+                   "--posterior", "step"], "only lga has a posterior")
+    unlabeled = Demonstrations.from_arrays(*(np.load(data)[k] for k in ("observations", "actions", "goals")))
+    plain = unlabeled.save(tmp_path / "plain.npz")
+    fails(capsys, ["infer", str(tmp_path / "oracle"), "--data", str(plain), "--out", str(tmp_path / "o.npz")],
+          "hidden labels")

@@ -164,3 +164,14 @@ def test_per_step_posterior_and_the_papers_tol_m_step_train(demos):
     assert updates[0] % per_epoch == 0 and all(0 < u <= 3 * per_epoch for u in updates)
     objectives = [r["objective"] for r in paper.metrics]
     assert all(np.isfinite(objectives)) and objectives[-1] < objectives[0]
+
+
+def test_accuracy_near_switches_counts_the_steps_around_each_change():
+    z = np.zeros((1, 10, 2), dtype=np.int64)
+    z[0, 5:, 0] = 1  # agent 0 changes goal between steps 4 and 5; agent 1 never does
+    lam = np.eye(3)[z]  # a perfect posterior ...
+    lam[0, 3, 0] = np.eye(3)[2]  # ... except one step just before the change
+    acc = assignment_accuracy(lam, z)
+    assert acc["acc_near_switch"] == 0.75  # steps 3, 4, 5, 6 of agent 0; one wrong
+    assert acc["acc_step"] == 19 / 20
+    assert "acc_near_switch" not in assignment_accuracy(lam, np.zeros_like(z))

@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import time
+import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -21,6 +22,7 @@ from lga.config import (
     PRESETS,
     EnvConfig,
     ExpertConfig,
+    Posterior,
     TrainConfig,
     default_threads,
     preset_config,
@@ -167,28 +169,38 @@ def cmd_infer(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
     from lga.evaluate import assignment_accuracy
     from lga.io import atomic_write
-    from lga.methods.lga import posterior_of
+    from lga.methods import inferred_assignment
     from lga.runs import check_data_fits, load_run
 
     _threads(args)
     run = load_run(args.run)
+    cfg = run.config
+    if args.posterior is not None:
+        if cfg.method != "lga":
+            raise InputError(f"--posterior: only lga has a posterior; this run is {cfg.method}")
+        cfg = apply(cfg, {"posterior": args.posterior})
     demos = Demonstrations.load(args.data)
     check_data_fits(run.info, demos)
     out = Path(args.out)
     check_new_file(out, args.force)
-    lam = posterior_of(run.model, demos, run.config)  # [M, H, N, K]
+    lam = inferred_assignment(run.model, cfg, demos)  # [M, H, N, K]
     with atomic_write(out) as f:
         np.savez(f, posterior=lam.astype(np.float32))
-    report: dict[str, Any] = {"out": str(out), "shape": list(lam.shape)}
+    report: dict[str, Any] = {"out": str(out), "shape": list(lam.shape), "method": cfg.method}
+    if cfg.method == "lga":
+        report["posterior"] = cfg.posterior
     if demos.hidden_assignments is not None:
         report.update(assignment_accuracy(lam, demos.hidden_assignments))
     if args.json:
         print(json.dumps(report, indent=2, allow_nan=False))
     else:
-        print(f"wrote posterior lambda {tuple(lam.shape)} to {out}")
+        what = f"lga's posterior ({cfg.posterior})" if cfg.method == "lga" else f"{cfg.method}'s assignment"
+        print(f"wrote {what} lambda {tuple(lam.shape)} to {out}")
         if "acc_step" in report:
+            near = (f"   near switches {report['acc_near_switch']:.4f}" if "acc_near_switch" in report
+                    else "")
             print(f"  assignment accuracy: per step {report['acc_step']:.4f}   "
-                  f"per episode {report['acc_episode']:.4f}")
+                  f"per episode {report['acc_episode']:.4f}{near}")
 
 
 def grid_config(args: argparse.Namespace) -> Any:
@@ -323,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", required=True, help="file for lambda [M, H, N, K] (.npz)")
     f.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     f.add_argument("--json", action="store_true", help="print the report as JSON")
+    f.add_argument("--posterior", choices=typing.get_args(Posterior), default=None,
+                   help="lga: the E-step to use instead of the run's own")
     _threads_option(f)
     f.set_defaults(func=cmd_infer)
 

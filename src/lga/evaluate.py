@@ -84,17 +84,38 @@ def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, 
     }
 
 
+SWITCH_RADIUS = 2  # "near a switch": within this many steps of a change of an agent's goal
+
+
+def near_switch(assignments: np.ndarray, radius: int = SWITCH_RADIUS) -> np.ndarray:
+    """Which (episode, step, agent) lie within `radius` steps of a change of z_i  [M, H, N] bool:
+    the `radius` steps before the agent's goal changes and the `radius` steps after."""
+    change = assignments[:, 1:] != assignments[:, :-1]  # [M, H-1, N]: z^t != z^{t+1}
+    near = np.zeros(assignments.shape, dtype=bool)
+    h = assignments.shape[1]
+    for d in range(min(radius, h - 1)):
+        near[:, :h - 1 - d] |= change[:, d:]  # steps t - d, the old goal's last steps
+        near[:, 1 + d:] |= change[:, :h - 1 - d]  # steps t + 1 + d, the new goal's first steps
+    return near
+
+
 def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, float]:
     """Accuracy of the posterior against hidden labels (measurement only).
 
     lam [M, H, N, K], assignments [M, H, N]. Per step: argmax_k lambda_ik^t == z_i^t. Per episode:
     the argmax of lambda summed over the episode equals the agent's most frequent true goal.
+    Near switches (only where z changes within an episode): the per-step accuracy on the steps
+    within SWITCH_RADIUS of a change.
     """
-    per_step = float((lam.argmax(-1) == assignments).mean())
+    correct = lam.argmax(-1) == assignments  # [M, H, N]
     k = lam.shape[-1]
     counts = np.stack([(assignments == j).sum(1) for j in range(k)], axis=-1)  # [M, N, K]
-    per_episode = float((lam.sum(1).argmax(-1) == counts.argmax(-1)).mean())
-    return {"acc_step": per_step, "acc_episode": per_episode}
+    out = {"acc_step": float(correct.mean()),
+           "acc_episode": float((lam.sum(1).argmax(-1) == counts.argmax(-1)).mean())}
+    near = near_switch(assignments)
+    if near.any():
+        out["acc_near_switch"] = float(correct[near].mean())
+    return out
 
 
 def label_monitor(demos: Demonstrations) -> Monitor | None:

@@ -9,14 +9,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
+
 from lga.config import TrainConfig
 from lga.data import Demonstrations
 from lga.errors import InputError
-from lga.methods.base import Method
+from lga.methods.base import Method, TrainingData
 from lga.methods.bc import BehaviourCloning
 from lga.methods.hard_em import HardEM
 from lga.methods.lga import LatentGoalAllocation
 from lga.methods.oracle import OracleBC
+from lga.models import GaussianPolicy
 
 REGISTRY: dict[str, Callable[[TrainConfig, Demonstrations], Method]] = {
     "bc": BehaviourCloning.from_config,
@@ -31,3 +34,15 @@ def make_method(cfg: TrainConfig, demos: Demonstrations) -> Method:
     if cfg.method not in REGISTRY:
         raise InputError(f"method={cfg.method!r}: choose one of {', '.join(REGISTRY)}")
     return REGISTRY[cfg.method](cfg, demos)
+
+
+def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstrations) -> np.ndarray:
+    """The goal weights a trained method gives a dataset, in its own way  [M, H, N, K]:
+    lga's posterior, hard-em's hard assignment, bc's random permutation (drawn from its seed),
+    oracle's hidden labels (the one that reads them). An E-step has a uniform prior."""
+    if cfg.method == "oracle" and demos.hidden_assignments is None:
+        raise InputError("--data: oracle's assignment is the dataset's hidden labels, and this dataset "
+                         "has none; use a generated dataset or a run of another method")
+    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device)
+    weights = make_method(cfg, demos).assign(model, data, iteration=cfg.iterations).weights  # [T, N, K]
+    return weights.view(data.n_episodes, data.horizon, *weights.shape[1:]).cpu().numpy()
