@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -43,6 +43,7 @@ PAPER_DEMOS = (500, 1500, 2500, 3500)
 DATA_SEED_OFFSET = 1000  # dataset of seed s is generated with seed 1000 + s
 EVAL_SEED = 2024  # every cell is evaluated on the same 100 episodes
 RECORD_VERSION = 2  # records before this did not name their dataset
+Backend = Literal["local", "ray"]
 
 
 @dataclass(frozen=True)
@@ -331,7 +332,7 @@ def record_invocation(results: Path, grid: GridConfig) -> None:
         json.dump([*history, entry], f, indent=2)
 
 
-def reproduce(results_dir: str | Path, grid: GridConfig, backend: str = "local", workers: int = 1,
+def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "local", workers: int = 1,
               address: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run every cell of the grid not yet done; returns all records."""
     results = Path(results_dir)
