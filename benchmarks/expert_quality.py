@@ -2,10 +2,18 @@
 
 Reports, on the same seeded episodes: mean episodic team reward, final distance to the assigned
 landmark, collisions per episode (steps with any contact, and colliding agent pairs summed over
-steps), success rate (agents within 0.1 of their landmark at step 25), and how often two
+steps), success rate (agents within 0.1 of their landmark at the last step), and how often two
 landmarks lie closer than two agent radii (where some contact cannot be avoided).
 
-    .venv/bin/python benchmarks/expert_quality.py [--episodes 20000] [--noise 0.1]
+With --scenario (lga.scenarios; the scenario's default K and H unless --goals / --horizon) it
+adds what a dynamic goal needs: z switches per agent and episode (for relay: arrivals), the
+share of agent-steps whose goal differs from the one held at step 0; for swap, "settled
+success": success among agents whose goal did not change in the last 10 steps (a goal taken
+later cannot be reached in time); for relay, "completed": the share of agents that arrived at
+every one of their K / N landmarks at least once (relay's "success" is near zero by design: an
+agent that arrives turns to its next landmark, so only an arrival in the very last step counts).
+
+    .venv/bin/python benchmarks/expert_quality.py [--episodes 20000] [--noise 0.1] [--scenario swap]
 """
 
 from __future__ import annotations
@@ -14,22 +22,42 @@ import argparse
 
 import torch
 
-from lga.config import EnvConfig, ModelConfig
+from lga.config import SCENARIOS, EnvConfig, ModelConfig, scenario_config
 from lga.env import NavEnv
 from lga.evaluate import random_network
 from lga.expert import PDExpert
 from lga.rollout import Policy, rollout
 
+SETTLE_STEPS = 10
 
-def quality(policy: Policy, episodes: int, seed: int, noise: float) -> dict[str, float]:
-    tr = rollout(NavEnv(EnvConfig(), batch_size=episodes), policy, seed=seed, noise=noise)
-    return {
+
+def quality(policy: Policy, config: EnvConfig, episodes: int, seed: int, noise: float) -> dict[str, float]:
+    tr = rollout(NavEnv(config, batch_size=episodes), policy, seed=seed, noise=noise)
+    z = tr.assignments  # [B, H, N]
+    reached = tr.final_distance < config.success_radius  # [B, N]
+    settled = (z[:, -SETTLE_STEPS:] == z[:, -1:]).all(1)  # [B, N] same goal over the last steps
+    row = {
         "team reward": float(tr.rewards.sum(dim=(1, 2)).mean()),
         "final distance": float(tr.final_distance.mean()),
         "steps with contact": float((tr.collisions.sum(-1) > 0).sum(1).float().mean()),
         "colliding pairs": float(tr.collisions.sum(dim=(1, 2)).float().mean() / 2),
-        "success": float((tr.final_distance < 0.1).float().mean()),
+        "success": float(reached.float().mean()),
     }
+    if config.scenario != "static":
+        row["switches/agent"] = float((z[:, 1:] != z[:, :-1]).sum(1).float().mean())
+        row["changed steps"] = float((z != z[:, :1]).float().mean())
+    if config.scenario == "swap":
+        row["settled success"] = float(reached[settled].float().mean())
+    if config.scenario == "relay":
+        visited = torch.stack([(z == k).any(1) for k in range(config.n_goals)], -1)  # [B, N, K]
+        arrived = torch.zeros_like(visited)  # arrival at k: held k at t and not at t + 1
+        left = (z[:, :-1] != z[:, 1:])  # [B, H-1, N]
+        for k in range(config.n_goals):
+            arrived[..., k] = ((z[:, :-1] == k) & left).any(1)
+        per_agent = config.n_goals // config.n_agents
+        row["completed"] = float((arrived.sum(-1) >= per_agent).float().mean())
+        assert bool((visited.sum(-1) <= per_agent).all())  # each agent holds only its own landmarks
+    return row
 
 
 def main() -> None:
@@ -37,22 +65,32 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20000)
     p.add_argument("--noise", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenario", default="static", choices=SCENARIOS)
+    p.add_argument("--goals", type=int, default=None, help="K (default: the scenario's)")
+    p.add_argument("--horizon", type=int, default=None, help="H (default: the scenario's)")
     args = p.parse_args()
-    rows = {f"expert (noise {args.noise:.2g})": quality(PDExpert(), args.episodes, args.seed, args.noise),
-            "expert (no noise)": quality(PDExpert(), args.episodes, args.seed, 0.0)}
+    torch.set_num_threads(1)
+    given = {k: v for k, v in (("n_goals", args.goals), ("horizon", args.horizon)) if v is not None}
+    cfg = scenario_config(args.scenario, **given)
+    m, seed = args.episodes, args.seed
+    rows = {f"expert (noise {args.noise:.2g})": quality(PDExpert(), cfg, m, seed, args.noise),
+            "expert (no noise)": quality(PDExpert(), cfg, m, seed, 0.0)}
     for j in range(3):
-        net = random_network(10, ModelConfig(), 10_000 + j)
-        rows[f"random-init network {j}"] = quality(net.act, args.episodes, args.seed, 0.0)
-    rows["zero action"] = quality(lambda obs, goal: torch.zeros_like(goal), args.episodes, args.seed, 0.0)
-    env = NavEnv(EnvConfig(), batch_size=args.episodes)
+        net = random_network(cfg.obs_dim + 2, ModelConfig(), 10_000 + j)
+        rows[f"random-init network {j}"] = quality(net.act, cfg, args.episodes, args.seed, 0.0)
+    rows["zero action"] = quality(lambda obs, goal: torch.zeros_like(goal), cfg, m, seed, 0.0)
+    env = NavEnv(cfg, batch_size=args.episodes)
     _, goals = env.reset(seed=args.seed)
-    _, dist = env.contact(goals)  # landmark-landmark distances (diagonal inf)
+    eye = torch.eye(cfg.n_goals, dtype=torch.bool)
+    dist = torch.cdist(goals, goals).masked_fill(eye, float("inf"))  # landmark-landmark distances
     close = float((dist.amin(dim=(1, 2)) < 0.3).float().mean())
     keys = list(next(iter(rows.values())))
-    print(f"{args.episodes} episodes, seed {args.seed}; landmarks closer than 0.3 in {close:.1%} of them")
-    print(f"{'policy':26s}" + "".join(f"{k:>20s}" for k in keys))
+    print(f"scenario {cfg.scenario} (N={cfg.n_agents}, K={cfg.n_goals}, H={cfg.horizon}); {args.episodes} "
+          f"episodes, seed {args.seed}; landmarks closer than 0.3 in {close:.1%} of them")
+    widths = [max(12, len(k) + 2) for k in keys]
+    print(f"{'policy':26s}" + "".join(f"{k:>{w}s}" for k, w in zip(keys, widths, strict=True)))
     for name, r in rows.items():
-        print(f"{name:26s}" + "".join(f"{r[k]:20.3f}" for k in keys))
+        print(f"{name:26s}" + "".join(f"{r[k]:{w}.3f}" for k, w in zip(keys, widths, strict=True)))
 
 
 if __name__ == "__main__":

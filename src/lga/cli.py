@@ -24,12 +24,15 @@ from lga.config import (
     TrainConfig,
     default_threads,
     preset_config,
+    scenario_defaults,
 )
 from lga.errors import InputError
 from lga.options import add_fields, apply, given
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
 RUN_FIELDS = ("method", "preset", "seed", "threads", "device")
+SCHEDULE_HELP = ("re-task mid-episode: STEP:GOALS;STEP:GOALS, e.g. 0:2,0,1;12:0,2,1 (goals 2,0,1 from "
+                 "step 0, 0,2,1 from step 12); overrides the scenario's own switching")
 
 
 def _int_at_least(name: str, low: int) -> Callable[[str], int]:
@@ -67,7 +70,11 @@ def cmd_generate(args: argparse.Namespace) -> None:
     _threads(args)
     out = Path(args.out)
     check_new_file(out, args.force)
-    env_config = apply(EnvConfig(), given(args, EnvConfig))
+    changes = given(args, EnvConfig)
+    # A scenario's recommended K and H (lga.config.scenario_defaults) where none are given.
+    env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
+                                                         changes.get("n_agents", EnvConfig.n_agents)),
+                                     **changes})
     expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
     if expert_config.noise < 0:
         raise InputError(f"--noise {expert_config.noise}: must be >= 0 (std of the action noise)")
@@ -134,6 +141,18 @@ def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int]
     return z
 
 
+def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[Any, Any]:
+    """(assignment, schedule) from --assignment / --schedule, checked against the env."""
+    from lga.scenarios import parse_schedule
+
+    if args.assignment is not None and args.schedule is not None:
+        raise InputError("--assignment and --schedule: give one (a schedule's first entry is the "
+                         "assignment from step 0)")
+    z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
+    schedule = None if args.schedule is None else parse_schedule(args.schedule, env_config)
+    return z, schedule
+
+
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from lga.evaluate import evaluate
     from lga.runs import load_run, run_env
@@ -141,17 +160,18 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     _threads(args)
     run = load_run(args.run)
     env_config, expert_config = run_env(run, builtin=args.builtin_env)
-    z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
+    z, schedule = parse_retasking(args, env_config)
     result = evaluate(run.model, env_config, episodes=args.episodes, seed=args.seed, assignment=z,
-                      expert_config=expert_config)
+                      expert_config=expert_config, schedule=schedule)
     result["run"] = str(args.run)
     result["method"] = run.config.method
     if args.json:
         print(json.dumps(result, indent=2, allow_nan=False))
         return
     p, e = result["policy"], result["expert"]
-    print(f"{run.config.method} on {args.episodes} episodes (seed {args.seed})"
-          + ("" if z is None else f", assignment {z}"))
+    print(f"{run.config.method} on {args.episodes} {env_config.scenario} episodes (seed {args.seed})"
+          + ("" if z is None else f", assignment {z}")
+          + ("" if schedule is None else f", schedule {args.schedule}"))
     print(f"  normalised reward {result['normalised_reward']:.3f}   (vs zero action: "
           f"{result['normalised_vs_zero']:.3f})")
     print(f"  team reward {p['team_reward']:.2f}   expert {e['team_reward']:.2f}   random-init "
@@ -236,11 +256,11 @@ def cmd_render(args: argparse.Namespace) -> None:
     _threads(args)
     run = load_run(args.run)
     env_config, _ = run_env(run, builtin=args.builtin_env, what="render")
-    z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
+    z, schedule = parse_retasking(args, env_config)
     out = Path(args.out)
     check_new_file(out, args.force)
-    render_gif(run.model, out, seed=args.seed, env_config=env_config,
-               options=None if z is None else {"assignment": z})
+    options = {"assignment": z} if z is not None else {"schedule": schedule} if schedule else None
+    render_gif(run.model, out, seed=args.seed, env_config=env_config, options=options)
     print(f"wrote {out}")
 
 
@@ -312,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluation episodes (default: 100)")
     e.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="episode seed (default: 0)")
     e.add_argument("--assignment", help="re-task: goal index per agent, e.g. 2,0,1")
+    e.add_argument("--schedule", help=SCHEDULE_HELP)
     e.add_argument("--json", action="store_true", help="print the full result as JSON")
     _builtin_env_option(e)
     _threads_option(e)
@@ -353,6 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", required=True, help="GIF file to write")
     rd.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="scene seed (default: 0)")
     rd.add_argument("--assignment", default=None, help="re-task: goal index per agent, e.g. 2,0,1")
+    rd.add_argument("--schedule", default=None, help=SCHEDULE_HELP)
     rd.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     _builtin_env_option(rd)
     _threads_option(rd)

@@ -7,6 +7,7 @@ presets are `preset_config`.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
@@ -16,9 +17,11 @@ PresetName = Literal["default", "paper"]
 Posterior = Literal["step", "episode"]
 Covariance = Literal["diag", "full"]
 Device = Literal["cpu", "cuda"]
+Scenario = Literal["static", "swap", "moving", "relay"]
 
 METHODS: tuple[MethodName, ...] = ("bc", "oracle", "lga", "hard-em")
 PRESETS: tuple[PresetName, ...] = ("default", "paper")
+SCENARIOS: tuple[Scenario, ...] = ("static", "swap", "moving", "relay")
 
 
 def opt(default: Any, help: str, flag: str | None = None) -> Any:
@@ -43,6 +46,16 @@ class EnvConfig:
     arena: float = opt(1.0, "starts and landmarks are uniform in [-arena, arena]^2")
     collision_penalty: float = opt(1.0, "reward lost per other agent in contact")
     success_radius: float = opt(0.1, "'reached' means within this distance at the last step")
+    # Goal dynamics (lga.scenarios). Each scenario reads only its own parameters below.
+    scenario: Scenario = opt("static", "goal dynamics: static (the paper's), swap, moving or relay "
+                                       "(relay: --goals 2N and --horizon 50 unless given)")
+    swap_rate: float = opt(0.05, "swap: chance per step that two agents, chosen uniformly, "
+                                 "exchange landmarks")
+    speed_min: float = opt(0.1, "moving: slowest landmark speed (units/s; drawn per landmark)")
+    speed_max: float = opt(0.4, "moving: fastest landmark speed (units/s)")
+    relay_radius: float = opt(0.1, "relay: an agent this close to its landmark turns to its next one")
+    relay_separation: float = opt(0.3, "relay: landmarks are drawn at least this far apart, so "
+                                       "arriving at one is never arriving at another")
 
     def __post_init__(self) -> None:
         if self.n_agents < 2:
@@ -56,6 +69,33 @@ class EnvConfig:
             )
         if self.horizon < 1:
             raise ValueError(f"horizon={self.horizon}: must be at least 1")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario={self.scenario!r}: choose one of {', '.join(SCENARIOS)}")
+        if not 0 <= self.swap_rate <= 1:
+            raise ValueError(f"swap_rate={self.swap_rate}: a probability per step, use a value in [0, 1]")
+        if not 0 <= self.speed_min <= self.speed_max:
+            raise ValueError(f"speed_min={self.speed_min}, speed_max={self.speed_max}: need "
+                             "0 <= --speed-min <= --speed-max")
+        if not self.relay_radius > 0:
+            raise ValueError(f"relay_radius={self.relay_radius}: must be > 0")
+        if self.relay_separation < 0:
+            raise ValueError(f"relay_separation={self.relay_separation}: must be >= 0")
+        per_agent, rest = divmod(self.n_goals, self.n_agents)
+        if self.scenario == "relay" and (per_agent < 2 or rest):
+            # Each agent owns its own landmarks, so the assignment is injective at every step.
+            raise ValueError(
+                f"scenario relay: n_goals={self.n_goals} must be a multiple m >= 2 of "
+                f"n_agents={self.n_agents} (each agent visits its own m landmarks in turn); use "
+                f"--goals {2 * self.n_agents}")
+        # Expected close pairs of K uniform landmarks (Poisson approximation): above 4, fewer
+        # than 2 % of draws are separated and placing them by rejection takes too long.
+        pairs = self.n_goals * (self.n_goals - 1) / 2
+        close = pairs * math.pi * self.relay_separation**2 / (2 * self.arena) ** 2
+        if self.scenario == "relay" and close > 4:
+            fit = 2 * self.arena * math.sqrt(4 / (pairs * math.pi))
+            raise ValueError(f"scenario relay: {self.n_goals} landmarks at least "
+                             f"relay_separation={self.relay_separation} apart are too hard to draw "
+                             f"in the arena; use --relay-separation {math.floor(fit * 100) / 100} or less")
 
     @property
     def obs_dim(self) -> int:
@@ -161,6 +201,24 @@ class TrainConfig:
         d = dict(d)
         d["model"] = ModelConfig(**d.get("model", {}))
         return cls(**d)
+
+
+def scenario_defaults(scenario: Scenario, n_agents: int = EnvConfig.n_agents) -> dict[str, Any]:
+    """The EnvConfig values a scenario recommends where the user gives none (`lga generate
+    --scenario relay` uses them): relay needs K = 2N landmarks (two per agent) and 50 steps to
+    visit them more than once; the other scenarios keep the paper's K = N and H = 25."""
+    if scenario == "relay":
+        return {"n_goals": 2 * n_agents, "horizon": 50}
+    return {}
+
+
+def scenario_config(scenario: Scenario = "static", **fields: Any) -> EnvConfig:
+    """The EnvConfig of `scenario`: its recommended defaults, then `fields` on top.
+
+    `scenario_config()` is `EnvConfig()`, the paper's static task.
+    """
+    defaults = scenario_defaults(scenario, fields.get("n_agents", EnvConfig.n_agents))
+    return EnvConfig(scenario=scenario, **{**defaults, **fields})
 
 
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig
+from lga.scenarios import SCENARIO_OPTIONS, make_dynamics
 
 
 @dataclass
@@ -179,6 +180,8 @@ class NavEnv:
         # (pos, its version, delta, dist): the pair geometry of the last positions this env
         # produced, reused while the state still holds exactly that tensor, unmodified.
         self._geometry: tuple[torch.Tensor, int, torch.Tensor, torch.Tensor] | None = None
+        # Scenario hook (lga.scenarios): how G^t and z^t evolve within an episode.
+        self.dynamics = make_dynamics(self.config, batch_size, self.device, dtype)
 
     @property
     def state(self) -> NavState:
@@ -201,15 +204,17 @@ class NavEnv:
 
         options may fix "agent_pos" [N, 2] or [B, N, 2], "landmark_pos" [K, 2] or [B, K, 2],
         and "assignment" [N] or [B, N]; anything not given is drawn from the seeded generator.
+        The scenario's options (lga.scenarios) are "schedule" [(step, assignment), ...], which
+        re-tasks the agents at given steps, and "landmark_vel" (moving scenario).
         The returned goals are a copy: changing them does not change the environment.
         """
         cfg = self.config
         b, n, k = self.batch_size, cfg.n_agents, cfg.n_goals
         options = dict(options or {})
-        unknown = set(options) - {"agent_pos", "landmark_pos", "assignment"}
+        unknown = set(options) - {"agent_pos", "landmark_pos", "assignment", *SCENARIO_OPTIONS}
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; "
-                             "use agent_pos, landmark_pos or assignment")
+                             f"use agent_pos, landmark_pos, assignment, {', '.join(SCENARIO_OPTIONS)}")
         if seed is not None:
             self.generator.manual_seed(int(seed))
         g = self.generator
@@ -233,10 +238,12 @@ class NavEnv:
                 raise ValueError(
                     f"options['assignment'] must give each agent a distinct goal index in [0, {k})")
         vel = torch.zeros_like(pos)
-        self._state = NavState(pos=pos, vel=vel, goals=goals, assignment=assignment, t=0)
+        state = NavState(pos=pos, vel=vel, goals=goals, assignment=assignment, t=0)
+        self.dynamics.start(state, seed, options)  # scenario hook: its draws, a schedule's z^0
+        self._state = state
         delta, dist = self._pair_geometry(pos)
         self._remember_geometry(pos, delta, dist)
-        return self._observe(pos, vel, delta), goals.clone()
+        return self._observe(pos, vel, delta), state.goals.clone()
 
     def contact(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Pairwise offsets p_i - p_j [B, N, N, 2] and distances [B, N, N] (diagonal set to inf).
@@ -328,6 +335,7 @@ class NavEnv:
         self._remember_geometry(pos, delta, dist)
         hits = self._collisions(dist)  # [B, N]
         reward = -self._goal_distance(s) - cfg.collision_penalty * hits.to(self.dtype)
+        self.dynamics.advance(s)  # scenario hook: z^{t+1}, then G^{t+1} (lga.scenarios)
         return StepResult(obs=self._observe(pos, vel, delta), goals=s.goals.clone(), reward=reward,
                           collisions=hits, done=s.t >= cfg.horizon)
 

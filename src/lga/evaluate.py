@@ -41,10 +41,11 @@ def episode_scores(tr: Trajectories, success_radius: float) -> dict[str, torch.T
 
 
 def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int,
-                 assignment: Any = None) -> PolicyScore:
-    """Roll out `episodes` episodes seeded with `seed`; `assignment` [N] re-tasks every episode."""
+                 assignment: Any = None, schedule: Any = None) -> PolicyScore:
+    """Roll out `episodes` episodes seeded with `seed` in env_config's scenario; `assignment`
+    [N] re-tasks every episode, `schedule` [(step, assignment), ...] re-tasks at given steps."""
     env = NavEnv(env_config, batch_size=episodes)
-    options = None if assignment is None else {"assignment": assignment}
+    options = {k: v for k, v in (("assignment", assignment), ("schedule", schedule)) if v is not None}
     tr = rollout(env, policy, seed=seed, options=options)
     scores = episode_scores(tr, env_config.success_radius)
     return PolicyScore(**{k: float(v.mean()) for k, v in scores.items()})
@@ -62,19 +63,21 @@ def normalised(value: float, zero: float, one: float) -> float:
 
 
 def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, seed: int = 0,
-             assignment: Any = None, expert_config: ExpertConfig | None = None) -> dict[str, Any]:
+             assignment: Any = None, expert_config: ExpertConfig | None = None,
+             schedule: Any = None) -> dict[str, Any]:
     """Score the model, the expert, random networks and a zero-action policy on the same episodes.
 
     `expert_config` is that of the expert that made the training data (its gains; evaluation
     rolls every policy out without action noise).
     """
     model = model.cpu().eval()
-    ours = score_policy(model.act, env_config, episodes, seed, assignment)
-    expert = score_policy(PDExpert(expert_config), env_config, episodes, seed, assignment)
+    tasks = {"assignment": assignment, "schedule": schedule}
+    ours = score_policy(model.act, env_config, episodes, seed, **tasks)
+    expert = score_policy(PDExpert(expert_config), env_config, episodes, seed, **tasks)
     randoms = [score_policy(random_network(model.in_dim, model.config, 10_000 + j).act,
-                            env_config, episodes, seed, assignment) for j in range(N_RANDOM_NETS)]
+                            env_config, episodes, seed, **tasks) for j in range(N_RANDOM_NETS)]
     random_reward = float(np.mean([r.team_reward for r in randoms]))
-    zero = score_policy(lambda obs, goal: torch.zeros_like(goal), env_config, episodes, seed, assignment)
+    zero = score_policy(lambda obs, goal: torch.zeros_like(goal), env_config, episodes, seed, **tasks)
     return {
         "policy": asdict(ours), "expert": asdict(expert), "zero_action": asdict(zero),
         "random_init": {"team_reward": random_reward, "networks": N_RANDOM_NETS},

@@ -7,8 +7,10 @@ What each agent receives:
 
 - observation: the paper observation o_i = (own velocity, own position, other agents'
   positions relative to i), `Box(-inf, inf, (obs_dim,))`. It never contains the assignment.
-- ``infos[agent]["goals"]``: the goal set G^t, all landmark positions ``[K, 2]``.
-- ``infos[agent]["goal"]``: the position ``[2]`` of the agent's own assigned landmark. This is
+- ``infos[agent]["goals"]``: the goal set G^t, all landmark positions ``[K, 2]``, at the step
+  the infos belong to (landmarks move in the ``moving`` scenario, see lga.scenarios).
+- ``infos[agent]["goal"]``: the position ``[2]`` of the agent's own landmark at that step (it
+  changes when the scenario or a ``schedule`` re-tasks the agent). This is
   the re-tasking input a deployed goal-conditioned policy pi(a | o, g) must be given (the
   operator tells the agent where to go); it is NOT a training label, and the assignment index
   z_i itself is never exposed.
@@ -32,8 +34,9 @@ from PIL import Image, ImageDraw
 
 from lga.config import EnvConfig
 from lga.env import NavEnv, StepResult, assigned_goal
+from lga.scenarios import SCENARIO_OPTIONS
 
-RESET_OPTIONS = ("agent_pos", "landmark_pos", "assignment")
+RESET_OPTIONS = ("agent_pos", "landmark_pos", "assignment", *SCENARIO_OPTIONS)
 VIEW_HALF_EXTENT = 1.5  # the rendered arena is at least [-1.5, 1.5]^2
 VIEW_PAD = 0.1  # world units kept free around the outermost entity when the view grows
 LANDMARK_RADIUS = 0.05  # world units; agents are drawn with config.agent_radius (0.15)
@@ -127,8 +130,9 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
               ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Start an episode. Without a seed the core generator continues (a new scene).
 
-        Only the NavEnv options "agent_pos", "landmark_pos" and "assignment" are forwarded;
-        other keys are ignored, as PettingZoo's API test passes arbitrary options.
+        Only NavEnv's options are forwarded ("agent_pos", "landmark_pos", "assignment" and the
+        scenario's "schedule", "landmark_vel"); other keys are ignored, as PettingZoo's API test
+        passes arbitrary options.
         """
         known = {k: v for k, v in (options or {}).items() if k in RESET_OPTIONS}
         obs, goals = self.core.reset(seed=seed, options=known)

@@ -56,7 +56,8 @@ def render_gif(model_or_policy: GaussianPolicy | PolicyFn, out_path: str | Path,
                env_config: EnvConfig | None = None, render_size: int = 400) -> Path:
     """Roll out one episode and write it as an animated GIF (H + 1 frames, start included).
 
-    `options` are the environment's reset options (agent_pos, landmark_pos, assignment); the
+    `options` are the environment's reset options (agent_pos, landmark_pos, assignment,
+    schedule, landmark_vel); the env's scenario (env_config) runs as in training; the
     rest of the scene is drawn from `seed`. The policy acts deterministically (its mean action
     for a GaussianPolicy). The file is written atomically: an interruption leaves no partial GIF.
     """

@@ -1,0 +1,287 @@
+"""Goal dynamics within an episode: how the landmarks G^t and the assignment z^t evolve.
+
+`NavEnv` owns one `Dynamics` (chosen by `EnvConfig.scenario`) and calls it at the two ends of
+an episode's life: `start` at the end of `reset`, `advance` at the end of every `step`. The
+order within step t is
+
+    the agents act on (G^t, z^t) -> physics -> reward r^t = -|p_i^{t+1} - G^t_{z_i^t}| - contacts
+    -> the scenario advances to z^{t+1} (from G^t, z^t and p^{t+1}), then to G^{t+1}
+
+so the reward measures the distance, after the move, to the landmark the agent was acting on,
+where it was when the agent chose its action. After the last step nothing advances: the final
+distance is to the last goal acted on.
+
+Scenarios (their parameters are `EnvConfig` fields; every one keeps z^t injective, the
+one-goal-per-agent maps the learner's posterior ranges over):
+
+- `static`: the paper's. G and z are fixed for the episode.
+- `swap`: after each step, with probability `swap_rate`, two agents chosen uniformly among
+  the N (N-1) / 2 pairs exchange their landmarks (a transposition, so z stays injective).
+  Landmarks without an agent (K > N) are never taken.
+- `moving`: every landmark moves at a constant velocity, speed uniform in
+  [speed_min, speed_max] units/s and direction uniform, drawn per landmark and episode; it is
+  reflected (position mirrored, velocity component negated) at the arena's edge, so it keeps
+  its speed and stays in [-arena, arena]^2. z is fixed.
+- `relay`: K = m N landmarks; agent i owns m of them (z_i^0 and m - 1 others, drawn uniformly
+  per episode) and visits them in turn, cycling: when it ends a step within `relay_radius` of
+  its landmark it turns to the next one. Switch times depend on the state, not a clock; the
+  owned sets are disjoint, so z is injective at every step. The landmarks are drawn uniformly
+  subject to being `relay_separation` apart (whole episodes redrawn), so that no arrival at one
+  landmark counts as an arrival at another (which would flip z back and forth every step).
+
+A reset option `schedule=[(0, z_a), (12, z_b), ...]` re-tasks the agents at given steps (each
+z holds from its step until the next entry's); it overrides the scenario's own switching (goal
+motion goes on). `landmark_vel` [K, 2] or [B, K, 2] fixes the moving landmarks' velocities.
+
+Randomness: a scenario draws from its own CPU generator, seeded from the reset seed through a
+`SeedSequence` spawn key. The scene (starts, landmarks, z^0) and the rollout's action noise come
+from the env's generator exactly as before, so a static episode is bit for bit the same as
+without scenarios, and the same seed gives the same starting scene in every scenario with the
+same N and K. Scenario draws happen in a fixed order whatever the options, as the scene's do.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from lga.config import EnvConfig
+from lga.errors import InputError
+
+SCENARIO_OPTIONS = ("schedule", "landmark_vel")
+_SPAWN_KEY = 0x5CE  # the scenario generator's branch of the reset seed
+_UNSEEDED = torch.Generator().initial_seed()  # torch's default seed, for a reset without one
+MAX_REDRAWS = 2000  # relay: landmark redraws per reset; the config keeps acceptance above 2 %
+
+# A schedule: (first step, assignment [N] or [B, N]) pairs, in increasing step order.
+Schedule = Sequence[tuple[int, Any]]
+
+
+class Scene(Protocol):
+    """What the dynamics read and replace of the env's state (lga.env.NavState)."""
+
+    pos: torch.Tensor  # [B, N, 2]
+    goals: torch.Tensor  # [B, K, 2] G^t
+    assignment: torch.Tensor  # [B, N] long z^t
+    t: int
+
+
+def scenario_seed(seed: int) -> int:
+    """The scenario generator's seed for an env reset with `seed` (independent of the scene's)."""
+    return int(np.random.SeedSequence(int(seed) % 2**64, spawn_key=(_SPAWN_KEY,)).generate_state(1)[0])
+
+
+def check_assignment(z: torch.Tensor, n_goals: int, name: str) -> None:
+    """Refuse an assignment [B, N] that is not injective into [0, K)."""
+    in_range = bool(((z >= 0) & (z < n_goals)).all())
+    distinct = bool(torch.sort(z, dim=-1).values.diff(dim=-1).ne(0).all())
+    if not (in_range and distinct):
+        raise ValueError(f"{name} must give each agent a distinct goal index in [0, {n_goals})")
+
+
+def _batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) -> torch.Tensor:
+    """`value` as a tensor of `shape`, broadcast from shape[1:] (one value for every episode)."""
+    t = torch.as_tensor(np.asarray(value), dtype=dtype)
+    if tuple(t.shape) == shape[1:]:
+        t = t.expand(shape)
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name} has shape {tuple(t.shape)}; expected {shape[1:]} or {shape}")
+    return t.clone()
+
+
+def schedule_plan(schedule: Schedule, batch: int, config: EnvConfig,
+                  what: str = "options['schedule']") -> torch.Tensor:
+    """z^t of every step under a schedule  [H, B, N] long; a bad schedule is a ValueError
+    whose message starts with `what`."""
+    n, k, h = config.n_agents, config.n_goals, config.horizon
+    example = "e.g. [(0, [2, 0, 1]), (12, [0, 2, 1])]"
+    try:
+        entries = [(step, z) for step, z in schedule]
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a list of (step, assignment) pairs, {example}") from None
+    if not entries:
+        raise ValueError(f"{what} is empty; give at least (0, assignment), {example}")
+    steps = [s for s, _ in entries]
+    if not all(isinstance(s, int | np.integer) and not isinstance(s, bool) for s in steps):
+        raise ValueError(f"{what} steps {steps}: must be integers, {example}")
+    if steps[0] != 0:
+        raise ValueError(f"{what} starts at step {steps[0]}; its first entry must be at step 0")
+    if any(b <= a for a, b in zip(steps, steps[1:], strict=False)) or not 0 <= steps[-1] < h:
+        raise ValueError(f"{what} steps {steps}: must increase strictly and lie in [0, {h})")
+    plan = torch.empty(h, batch, n, dtype=torch.long)
+    ends = [*steps[1:], h]
+    for (step, z), end in zip(entries, ends, strict=True):
+        name = f"{what} at step {step}"
+        z_b = _batched(z, (batch, n), name, torch.long)
+        check_assignment(z_b, k, name)
+        plan[step:end] = z_b
+    return plan
+
+
+def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> list[tuple[int, list[int]]]:
+    """The schedule written "STEP:Z,Z,...;STEP:Z,..." (e.g. "0:2,0,1;12:0,2,1"), checked
+    against `config`; bad text is an InputError naming the fix."""
+    example = "e.g. 0:2,0,1;12:0,2,1 (agents take goals 2,0,1 from step 0 and 0,2,1 from step 12)"
+    schedule: list[tuple[int, list[int]]] = []
+    for part in text.split(";"):
+        start, sep, goals = part.partition(":")
+        try:
+            if not sep:
+                raise ValueError
+            schedule.append((int(start), [int(v) for v in goals.split(",")]))
+        except ValueError:
+            raise InputError(f"{flag} {text!r}: write STEP:GOAL,GOAL,...;STEP:..., {example}") from None
+    for step, z in schedule:
+        if len(z) != config.n_agents:
+            raise InputError(f"{flag} {text!r}: step {step} gives {len(z)} goal indices; give one per "
+                             f"agent ({config.n_agents})")
+    try:
+        schedule_plan(schedule, 1, config, what="the schedule")
+    except ValueError as e:
+        raise InputError(f"{flag} {text!r}: {e}") from None
+    return schedule
+
+
+class Dynamics:
+    """The static scenario (the paper's), and what every scenario shares: seeding, the
+    schedule, and the order of `advance` (switch, then move)."""
+
+    def __init__(self, config: EnvConfig, batch_size: int, device: torch.device,
+                 dtype: torch.dtype) -> None:
+        self.config, self.batch_size, self.device, self.dtype = config, batch_size, device, dtype
+        self.generator = torch.Generator()  # on CPU, like the env's
+        self.generator.manual_seed(scenario_seed(_UNSEEDED))
+        self._plan: torch.Tensor | None = None  # [H, B, N] z^t of a schedule
+
+    def start(self, scene: Scene, seed: int | None, options: dict[str, Any]) -> None:
+        """Called at the end of NavEnv.reset with the fresh scene: draw the episode's dynamics
+        and apply a schedule's z^0. Everything is checked before the scene changes."""
+        if seed is not None:
+            self.generator.manual_seed(scenario_seed(seed))
+        schedule = options.get("schedule")
+        if schedule is not None and options.get("assignment") is not None:
+            raise ValueError("give either options['assignment'] (one z for the episode) or "
+                             "options['schedule'] (z per step range), not both")
+        plan = None if schedule is None else schedule_plan(schedule, self.batch_size, self.config)
+        self._start(scene, options)
+        self._plan = None if plan is None else plan.to(self.device)
+        if self._plan is not None:
+            scene.assignment = self._plan[0].clone()
+
+    def advance(self, scene: Scene) -> None:
+        """Called at the end of NavEnv.step (scene.t already counts it): z^t -> z^{t+1} from
+        (G^t, z^t, p^{t+1}), then G^t -> G^{t+1}. Nothing advances after the last step."""
+        if scene.t >= self.config.horizon:
+            return
+        z_next = self._switch(scene) if self._plan is None else self._plan[scene.t].clone()
+        scene.goals = self._move(scene.goals)
+        scene.assignment = z_next
+
+    # What a scenario changes; the static one changes nothing.
+    def _start(self, scene: Scene, options: dict[str, Any]) -> None:
+        if options.get("landmark_vel") is not None:
+            raise ValueError(f"options['landmark_vel'] needs the moving scenario (this env is "
+                             f"{self.config.scenario!r}); use EnvConfig(scenario='moving')")
+
+    def _switch(self, scene: Scene) -> torch.Tensor:
+        return scene.assignment
+
+    def _move(self, goals: torch.Tensor) -> torch.Tensor:
+        return goals
+
+
+class Swap(Dynamics):
+    """With probability swap_rate per step, two agents chosen uniformly exchange landmarks."""
+
+    def __init__(self, config: EnvConfig, batch_size: int, device: torch.device,
+                 dtype: torch.dtype) -> None:
+        super().__init__(config, batch_size, device, dtype)
+        first, second = torch.triu_indices(config.n_agents, config.n_agents, offset=1)
+        self._pairs = torch.stack([first, second], dim=1)  # [P, 2] agent pairs i < j
+
+    def _switch(self, scene: Scene) -> torch.Tensor:
+        b, g = self.batch_size, self.generator
+        fire = torch.rand(b, generator=g, dtype=torch.float64) < self.config.swap_rate  # [B]
+        pair = torch.randint(len(self._pairs), (b,), generator=g)  # [B] drawn whether or not it fires
+        who = self._pairs[pair].to(self.device)  # [B, 2] the two agents
+        z = scene.assignment
+        swapped = z.scatter(1, who, z.gather(1, who.flip(1)))  # z_i <-> z_j
+        return torch.where(fire.to(self.device)[:, None], swapped, z)
+
+
+class Moving(Dynamics):
+    """Landmarks at constant velocity, reflected at the arena's edge."""
+
+    def _start(self, scene: Scene, options: dict[str, Any]) -> None:
+        c, g = self.config, self.generator
+        b, k = self.batch_size, c.n_goals
+        speed = c.speed_min + (c.speed_max - c.speed_min) * torch.rand(b, k, generator=g, dtype=torch.float64)
+        angle = 2 * math.pi * torch.rand(b, k, generator=g, dtype=torch.float64)
+        vel = speed[..., None] * torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1)  # [B, K, 2]
+        if options.get("landmark_vel") is not None:
+            vel = _batched(options["landmark_vel"], (b, k, 2), "options['landmark_vel']", torch.float64)
+        self.velocity = vel.to(device=self.device, dtype=self.dtype)  # [B, K, 2] units/s
+
+    def _move(self, goals: torch.Tensor) -> torch.Tensor:
+        a = self.config.arena
+        x = goals + self.velocity * self.config.dt  # [B, K, 2]
+        # One mirror per step suffices while |v| dt < 2 arena (0.04 against 2 by default).
+        above, below = x > a, x < -a
+        x = torch.where(above, 2 * a - x, torch.where(below, -2 * a - x, x))
+        self.velocity = torch.where(above | below, -self.velocity, self.velocity)
+        return x
+
+
+class Relay(Dynamics):
+    """Each agent visits its own m = K / N landmarks in turn, turning on arrival."""
+
+    def _start(self, scene: Scene, options: dict[str, Any]) -> None:
+        super()._start(scene, options)
+        if options.get("landmark_pos") is None:
+            scene.goals = self._separated(scene.goals)
+        b, n, k = self.batch_size, self.config.n_agents, self.config.n_goals
+        m = k // n
+        z0 = scene.assignment.cpu()  # [B, N]
+        keys = torch.rand(b, k, generator=self.generator, dtype=torch.float64)
+        keys = keys.scatter(1, z0, math.inf)  # the landmarks held at t = 0 sort last
+        free = torch.argsort(keys, dim=1)[:, : (m - 1) * n]  # [B, (m-1) N] in random order
+        # owned[b, j, i]: agent i's j-th landmark (j = 0 is z^0); disjoint across agents.
+        self.owned = torch.cat([z0[:, None, :], free.view(b, m - 1, n)], dim=1).to(self.device)
+        self.leg = torch.zeros(b, n, dtype=torch.long, device=self.device)  # [B, N] index into owned
+
+    def _separated(self, goals: torch.Tensor) -> torch.Tensor:
+        """The landmarks G^0 [B, K, 2], each episode with a pair closer than relay_separation
+        redrawn whole (uniform, by rejection) until none is: conditionally uniform landmarks."""
+        c, b = self.config, self.batch_size
+        pos = goals.cpu().double()
+        eye = torch.eye(c.n_goals, dtype=torch.bool)
+        for _ in range(MAX_REDRAWS):
+            dist = torch.cdist(pos, pos).masked_fill(eye, math.inf)  # [B, K, K]
+            close = (dist < c.relay_separation).flatten(1).any(1)  # [B]
+            if not bool(close.any()):
+                return pos.to(device=goals.device, dtype=goals.dtype)
+            draw = torch.rand(b, c.n_goals, 2, generator=self.generator, dtype=torch.float64)
+            fresh = (draw * 2 - 1) * c.arena
+            pos = torch.where(close[:, None, None], fresh, pos)
+        raise ValueError(f"relay: no {c.n_goals} landmarks at least {c.relay_separation} apart "
+                         f"after {MAX_REDRAWS} draws; use a smaller --relay-separation")
+
+    def _switch(self, scene: Scene) -> torch.Tensor:
+        m = self.owned.shape[1]
+        goal = torch.gather(scene.goals, 1, scene.assignment[..., None].expand(-1, -1, 2))  # [B, N, 2]
+        reached = torch.linalg.vector_norm(scene.pos - goal, dim=-1) < self.config.relay_radius
+        self.leg = torch.where(reached, (self.leg + 1) % m, self.leg)
+        return torch.gather(self.owned, 1, self.leg[:, None, :]).squeeze(1)  # [B, N]
+
+
+DYNAMICS: dict[str, type[Dynamics]] = {"static": Dynamics, "swap": Swap, "moving": Moving, "relay": Relay}
+
+
+def make_dynamics(config: EnvConfig, batch_size: int, device: torch.device,
+                  dtype: torch.dtype) -> Dynamics:
+    """The dynamics of `config.scenario` for an env of `batch_size` episodes."""
+    return DYNAMICS[config.scenario](config, batch_size, device, dtype)
