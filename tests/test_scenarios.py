@@ -73,6 +73,19 @@ def test_assignment_is_injective_at_every_step(name):
         assert bool(switches(z).any())  # the check saw switching episodes
 
 
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_reward_measures_the_goal_acted_on_and_nothing_advances_after_the_last_step(name):
+    cfg = scenario_config(name, swap_rate=0.3)
+    tr = rollout(NavEnv(cfg, batch_size=300, dtype=torch.float64), PDExpert(), seed=2, noise=0.1)
+    held = assigned_goal(tr.goals, tr.assignments)  # [B, H, N, 2] G^t_{z^t}, what step t acted on
+    distance = torch.linalg.vector_norm(tr.positions[:, 1:] - held, dim=-1)  # [B, H, N] after the move
+    expected = -distance - cfg.collision_penalty * tr.collisions.double()
+    assert torch.allclose(tr.rewards, expected, rtol=0, atol=1e-12)
+    assert torch.allclose(tr.final_distance, distance[:, -1], rtol=0, atol=1e-12)
+    if name != "static":  # the check saw goals that changed within the episode
+        assert not torch.equal(held[:, 1:], held[:, :-1])
+
+
 def test_dataset_records_goals_and_assignments_per_step_and_the_scenario():
     demos = generate_demonstrations(12, seed=0, env_config=scenario_config("relay", horizon=30))
     assert demos.goals.shape == (12, 30, 6, 2) and demos.hidden_assignments.shape == (12, 30, 3)

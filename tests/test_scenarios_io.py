@@ -14,8 +14,11 @@ from pettingzoo.test import parallel_api_test
 from lga.cli import build_parser, main
 from lga.config import SCENARIOS, EnvConfig, scenario_config
 from lga.data import Demonstrations
+from lga.env import NavEnv
 from lga.evaluate import evaluate
+from lga.expert import PDExpert
 from lga.pettingzoo_env import NavParallelEnv, landmark_color
+from lga.rollout import rollout
 from lga.runs import load_run
 
 TINY = ["--iterations", "2", "--steps-per-iteration", "20", "--batch-size", "128", "--hidden", "16",
@@ -129,8 +132,12 @@ def test_evaluate_and_render_score_a_run_in_its_own_scenario(tmp_path: Path, cap
     schedule = f"0:{k - 1},0,1;4:0,{k - 1},1"
     assert main(["evaluate", str(run), "--episodes", "6", "--schedule", schedule, "--json"]) == 0
     retasked = json.loads(capsys.readouterr().out)
-    assert retasked["policy"] == evaluate(model, cfg, episodes=6,
-                                          schedule=[(0, [k - 1, 0, 1]), (4, [0, k - 1, 1])])["policy"]
+    plan = [(0, [k - 1, 0, 1]), (4, [0, k - 1, 1])]
+    assert retasked["policy"] == evaluate(model, cfg, episodes=6, schedule=plan)["policy"]
+    expert = rollout(NavEnv(cfg, batch_size=6), PDExpert(), seed=0, options={"schedule": plan})
+    expert_reward = float(expert.rewards.sum((1, 2)).double().mean())
+    assert retasked["expert"]["team_reward"] == pytest.approx(expert_reward)
+    assert retasked["expert"]["team_reward"] != result["expert"]["team_reward"]
     gif = tmp_path / "r.gif"
     assert main(["render", str(run), "--out", str(gif), "--schedule", schedule]) == 0
     from PIL import Image
