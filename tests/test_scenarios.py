@@ -149,6 +149,8 @@ def test_moving_landmark_reflects_at_the_edge():
     expected = torch.tensor([[0.97, 0.01], [0.0, -0.995], [0.02, 0.0]], dtype=torch.float64)
     assert torch.allclose(out.goals[0], expected, atol=1e-12)  # 0.99 + 0.04 -> mirrored to 0.97
     assert env.dynamics.velocity[0].tolist() == [[-0.4, 0.1], [0.0, 0.1], [0.2, 0.0]]
+    with pytest.raises(ValueError, match="use --speed-max below 20"):
+        EnvConfig(scenario="moving", speed_max=25.0)
     with pytest.raises(ValueError, match="needs the moving scenario"):
         NavEnv(batch_size=1).reset(options={"landmark_vel": [[0.0, 0.0]] * 3})
 

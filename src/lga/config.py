@@ -76,6 +76,9 @@ class EnvConfig:
         if not 0 <= self.speed_min <= self.speed_max:
             raise ValueError(f"speed_min={self.speed_min}, speed_max={self.speed_max}: need "
                              "0 <= --speed-min <= --speed-max")
+        if self.speed_max * self.dt >= 2 * self.arena:
+            raise ValueError(f"speed_max={self.speed_max}: a landmark would cross the arena in one "
+                             f"step; use --speed-max below {2 * self.arena / self.dt:g}")
         if not self.relay_radius > 0:
             raise ValueError(f"relay_radius={self.relay_radius}: must be > 0")
         if self.relay_separation < 0:

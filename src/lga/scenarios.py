@@ -229,7 +229,7 @@ class Moving(Dynamics):
     def _move(self, goals: torch.Tensor) -> torch.Tensor:
         a = self.config.arena
         x = goals + self.velocity * self.config.dt  # [B, K, 2]
-        # One mirror per step suffices while |v| dt < 2 arena (0.04 against 2 by default).
+        # One mirror per step suffices while |v| dt < 2 arena (EnvConfig checks; 0.04 against 2).
         above, below = x > a, x < -a
         x = torch.where(above, 2 * a - x, torch.where(below, -2 * a - x, x))
         self.velocity = torch.where(above | below, -self.velocity, self.velocity)
