@@ -20,9 +20,10 @@ maps, 1 - p(s'), computed without cancellation (`_log_others`).
 
 The module, top to bottom: exact forward-backward over the P maps (`exact_chain_posterior`);
 eps's M-step (`switch_rate_m_step`); exact Viterbi (`exact_chain_viterbi`); past the
-enumeration limit, per-agent chains coupled through per-step goal prices
-(`approx_chain_posterior`, `approx_chain_viterbi`); `chain_posterior` and `chain_viterbi` pick
-one of the two. Everything is float64 and batched over episodes; only time steps are looped.
+enumeration limit, the same chain as segments between resets, each segment a static problem
+solved by Sinkhorn (`segment_chain_posterior`) or, for the path, by linear assignment
+(`segment_chain_viterbi`); `chain_posterior` and `chain_viterbi` pick one of the two.
+Everything is float64 on the CPU and batched over episodes; the recursions loop over steps.
 """
 
 from __future__ import annotations
@@ -34,13 +35,14 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from lga.methods.lga import injective_maps
+from lga.methods.lga import assignment_posterior, injective_maps
 
-EXACT_CHAIN_MAPS = 720  # exact forward-backward up to this many maps (N = K = 6); see benchmarks
+EXACT_CHAIN_MAPS = 5040  # exact forward-backward up to this many maps (N = K = 7): measured
+                         # faster than the segment route there (benchmarks/estep_chain.py)
 EPS_FLOOR = 1e-6  # the M-step keeps eps here or above: eps = 0 would be a fixed point of EM
 CHUNK_ELEMENTS = 2 ** 23  # episodes are processed in chunks of at most this many [H, P] entries
-PRICE_SWEEPS = 2  # forward + backward sweeps that fit the approximation's goal prices
-SINKHORN_ITERS = 10  # Sinkhorn iterations per step and sweep (warm-started)
+SINKHORN_ITERS = 30  # at most this many Sinkhorn iterations per segment (warm-started) ...
+SINKHORN_TOL = 1e-6  # ... stopping once its log column sums are this close to zero
 
 
 class ChainPosterior(NamedTuple):
@@ -208,161 +210,260 @@ def chain_log_joint(log_lik: torch.Tensor, eps: float, paths: torch.Tensor) -> t
     return emission + transition - math.log(p)
 
 
-# --- the approximation: per-agent chains coupled by per-step goal prices --------------------------
+# --- past the enumeration limit: the same chain as segments between resets ---------------------
 #
-# Each agent's goal under the joint prior is itself a K-state stay-or-jump chain, with the rate
-# eps_a = eps P (K - 1) / (K (P - 1)) at which a jump of the map changes that agent's goal. The
-# approximation keeps these N chains (plus K - N identical "free slot" chains with no emissions,
-# so that goals may stay unused) and replaces "one goal per agent at every step" by its
-# expectation: at each step t every goal is held by exactly one chain on average. That is the
-# I-projection of the independent chains onto those constraints; its solution tilts every chain
-# by per-step goal prices v[m, t, k] (the dual variables) and minimises the convex dual
+# The stay-or-jump prior is also "reset with probability rho = eps P / (P - 1) to a uniform map":
 #
-#     D(v) = sum_r w_r log Z_r(log_lik_r + v) - sum_{t,k} v[t, k]        (w_r = 1, or K - N),
+#     A(s, s') = (1 - rho) [s' = s] + rho / P.
 #
-# whose minimum approximates log p(a) (for eps = 0 it is a lower bound: the Sinkhorn bound on
-# the permanent). Holding the other steps' prices, D's minimiser in v[t] is Sinkhorn on the
-# chains' messages into step t, so a forward sweep (filter, fit v[t], move on) and a backward
-# sweep (smooth, fit v[t]) are exact block-coordinate steps. With eps = 0 it is today's
-# Sinkhorn posterior (`sinkhorn_posterior`) of the summed log-likelihoods.
+# Between two resets the map is fixed and a priori uniform, so the chain is a change-point model:
+# an episode splits into segments [a, b], each a static one-goal-per-agent problem on its summed
+# log-likelihoods, and forward-backward over the segment boundaries (H (H + 1) / 2 segments) is
+# exact given each segment's log normaliser and marginals. Past the enumeration limit these come
+# from Sinkhorn, as in today's `sinkhorn_posterior`, with the Bethe estimate of the log
+# normaliser. That static step is the only approximation: with eps = 0 (one segment) the chain is
+# Sinkhorn on the summed log-likelihoods, and the Viterbi path is exact at any N, since a
+# segment's best map is a linear assignment problem (Hungarian).
 
-def agent_switch_rate(eps: float, n: int, k: int) -> float:
-    """The rate eps_a at which one agent's goal changes under the joint stay-or-jump prior."""
-    p = math.perm(k, n)
-    if p == 1:
-        return 0.0
-    return eps * (k - 1) / k * (p / (p - 1))
+def _reset_weights(seg_log_z: torch.Tensor, eps: float, p: int) -> torch.Tensor:
+    """log weight of segment [a, b] as one piece of the path  [M, H, H] (a > b: -inf).
 
-
-def _rows(log_lik: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The chains: N agents plus one free-slot row (K - N copies) when K > N.
-
-    log_lik [M, H, N, K] -> (emissions [M, H, R, K], weights [R]).
+    A segment starts with a reset (rho; at a = 0, the uniform start), keeps its map for b - a
+    steps (1 - rho each) and contributes log p(a_a..b | reset at a) = seg_log_z[:, a, b].
     """
-    m, h, n, k = log_lik.shape
-    weight = torch.ones(n, dtype=log_lik.dtype)
-    if k == n:
-        return log_lik, weight
-    free = torch.zeros(m, h, 1, k, dtype=log_lik.dtype)
-    return torch.cat([log_lik, free], 2), torch.cat([weight, weight.new_tensor([k - n])])
+    h = seg_log_z.shape[1]
+    rho = eps * p / (p - 1) if p > 1 else 0.0  # rho <= 1 for eps <= 1 - 1/P
+    log_rho = math.log(rho) if rho > 0 else -math.inf
+    log_keep = math.log1p(-rho) if rho < 1 else -math.inf
+    start = torch.arange(h, dtype=seg_log_z.dtype)
+    length = start[None, :] - start[:, None]  # b - a  [H, H]
+    keep = torch.where(length > 0, length * log_keep, 0.0)  # (1 - rho)^(b - a); 0 ** 0 = 1
+    reset = torch.full((h, 1), log_rho, dtype=seg_log_z.dtype)  # [H, 1]
+    reset[0] = 0.0
+    return torch.where(length >= 0, seg_log_z + reset + keep, -math.inf)
 
 
-def _fit_price(log_msg: torch.Tensor, price: torch.Tensor, weight: torch.Tensor,
-               iters: int) -> torch.Tensor:
-    """Sinkhorn for step t's prices: every goal held once in expectation.
+def _segments_forward_backward(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
+                                                               torch.Tensor]:
+    """Forward-backward over the segment boundaries, from the segment weights [M, H, H].
 
-    log_msg [M, R, K] (the chains' messages into step t, without the price), price [M, K] (warm
-    start), weight [R] -> price [M, K].
+    log_f[:, b] = log p(a_1..b, a reset at b + 1) and log_g[:, a] = log p(a_a+1..H | a reset at
+    a + 1), both [M, H + 1], and log p(a) [M].
     """
-    for _ in range(iters):
-        log_q, _ = _normalise(log_msg + price[:, None])  # each chain's goal at t  [M, R, K]
-        held = (weight[:, None] * torch.exp(log_q)).sum(1)  # expected holders of each goal [M, K]
-        price = price - torch.log(held)
-    return price
+    m, h, _ = weight.shape
+    log_f = torch.zeros(m, h + 1, dtype=weight.dtype)
+    for b in range(h):
+        log_f[:, b + 1] = torch.logsumexp(log_f[:, : b + 1] + weight[:, : b + 1, b], 1)
+    log_g = torch.zeros(m, h + 1, dtype=weight.dtype)
+    for a in range(h - 1, -1, -1):
+        log_g[:, a] = torch.logsumexp(weight[:, a, a:] + log_g[:, a + 1:], 1)
+    return log_f, log_g, log_f[:, h]
 
 
-def _fit_prices(rows: torch.Tensor, weight: torch.Tensor, log_stay: float, log_move: float,
-                sweeps: int, iters: int) -> torch.Tensor:
-    """The goal prices v [M, H, K] by forward and backward block-coordinate sweeps on D(v)."""
-    m, h, r, k = rows.shape
-    price = torch.zeros(m, h, k, dtype=rows.dtype)  # [M, H, K]
-    log_alpha = torch.empty_like(rows)  # filtered, with the prices  [M, H, R, K]
-    log_beta = torch.zeros_like(rows)  # backward messages  [M, H, R, K]
-    first = torch.full((m, r, k), -math.log(k), dtype=rows.dtype)  # uniform goal at t = 1
-    for _ in range(sweeps):
-        for t in range(h):  # forward sweep: the prior into t is current, the backward message too
-            log_prior = first if t == 0 else _predict(log_alpha[:, t - 1], log_stay, log_move)
-            price[:, t] = _fit_price(log_prior + rows[:, t] + log_beta[:, t], price[:, t], weight,
-                                     iters)
-            log_alpha[:, t], _ = _normalise(log_prior + rows[:, t] + price[:, t, None])
-        for t in range(h - 1, -1, -1):  # backward sweep: prices at > t are updated, < t are not
-            if t < h - 1:
-                log_next, _ = _normalise(rows[:, t + 1] + price[:, t + 1, None] + log_beta[:, t + 1])
-                log_beta[:, t] = _predict(log_next, log_stay, log_move)
-            log_prior = first if t == 0 else _predict(log_alpha[:, t - 1], log_stay, log_move)
-            price[:, t] = _fit_price(log_prior + rows[:, t] + log_beta[:, t], price[:, t], weight,
-                                     iters)
-    return price
+def _segment_switches(log_f: torch.Tensor, log_g: torch.Tensor, weight: torch.Tensor,
+                      seg_log_z: torch.Tensor, p: int) -> torch.Tensor:
+    """Expected switches [M]: sum over t of p(sigma_t != sigma_t-1 | data).
 
-
-def approx_chain_posterior(log_lik: torch.Tensor, eps: float, sweeps: int = PRICE_SWEEPS,
-                           iters: int = SINKHORN_ITERS) -> tuple[torch.Tensor, torch.Tensor,
-                                                                 torch.Tensor]:
-    """Per-agent chains with fitted goal prices: (lambda [M, H, N, K], D(v) [M], switches [M]).
-
-    Rows of lambda sum to one exactly; columns sum to one (K = N) or at most one in expectation,
-    to the sweeps' convergence. Switches are the agents' expected goal changes over the expected
-    number of changed agents per jump of the map, N eps_a / eps (the M-step of eps_a in eps's
-    units).
+    A switch at t needs adjacent pieces [a, t-1], [t, b] whose maps differ. Their maps are
+    independent and uniform a priori, so they agree with probability
+    Z_ab / (P Z_a,t-1 Z_tb) (Z: a segment's evidence) and
+    p(switch at t) = sum_ab p(pieces [a, t-1], [t, b]) (1 - that), summed directly rather than
+    as p(reset) minus the resets that keep the map, which cancels when switches are rare.
     """
-    m, h, n, k = log_lik.shape
-    rows, weight = _rows(log_lik)  # [M, H, R, K], [R]
-    eps_a = agent_switch_rate(eps, n, k)
-    log_stay, log_move = _log_transition(eps_a, k)
-    price = _fit_prices(rows, weight, log_stay, log_move, sweeps, iters)  # [M, H, K]
-    tilted = rows + price[:, :, None]  # [M, H, R, K]
-
-    # One forward-backward of every chain under the fitted prices, as in the exact chain.
-    log_alpha = torch.empty_like(rows)  # [M, H, R, K]
-    log_c = torch.empty(m, h, rows.shape[2], dtype=rows.dtype)  # [M, H, R]
-    log_prior = torch.full_like(rows[:, 0], -math.log(k))  # [M, R, K]
-    for t in range(h):
-        if t > 0:
-            log_prior = _predict(log_alpha[:, t - 1], log_stay, log_move)
-        log_alpha[:, t], log_c[:, t] = _normalise(log_prior + tilted[:, t])
-    log_beta = torch.zeros_like(rows)
-    changes = torch.zeros(m, dtype=rows.dtype)  # expected goal changes of the N agents  [M]
-    for t in range(h - 1, 0, -1):
-        log_next, _ = _normalise(tilted[:, t] + log_beta[:, t])
-        log_beta[:, t - 1] = _predict(log_next, log_stay, log_move)
-        changes += _switch_probability(log_alpha[:, t - 1, :n], log_next[:, :n], log_stay,
-                                       log_move).sum(1)
-
-    lam = torch.softmax(log_alpha + log_beta, -1)[:, :, :n]  # [M, H, N, K]
-    dual = (weight * log_c.sum(1)).sum(1) - price.sum((1, 2))  # D(v)  [M]
-    switches = changes * (eps / (n * eps_a)) if eps_a > 0 else torch.zeros_like(changes)
-    return lam, dual, switches
-
-
-def approx_chain_viterbi(log_lik: torch.Tensor, eps: float, sweeps: int = PRICE_SWEEPS,
-                         iters: int = SINKHORN_ITERS) -> torch.Tensor:
-    """A path of maps [M, H, N]: Hungarian per step on the priced chains' max-marginals.
-
-    The goal prices are the posterior's; each chain's max-marginal at (t, k) is its best path
-    through goal k at t (Viterbi forward plus backward); the per-step map maximises their sum.
-    """
-    m, h, n, k = log_lik.shape
-    rows, weight = _rows(log_lik)
-    log_stay, log_move = _log_transition(agent_switch_rate(eps, n, k), k)
-    price = _fit_prices(rows, weight, log_stay, log_move, sweeps, iters)
-    tilted = (rows + price[:, :, None])[:, :, :n]  # the agents' chains only  [M, H, N, K]
-
-    fwd = torch.empty_like(tilted)  # best score of a path ending in (t, k)  [M, H, N, K]
-    fwd[:, 0] = tilted[:, 0] - math.log(k)
+    m, h, _ = weight.shape
+    switches = torch.zeros(m, dtype=weight.dtype)
+    log_evidence = log_f[:, h]
     for t in range(1, h):
-        fwd[:, t] = tilted[:, t] + _max_step(fwd[:, t - 1], log_stay, log_move)[0]
-    bwd = torch.zeros_like(tilted)  # best score of the rest of the path from (t, k)
-    for t in range(h - 2, -1, -1):
-        bwd[:, t] = _max_step(tilted[:, t + 1] + bwd[:, t + 1], log_stay, log_move)[0]
-    max_marginal = (fwd + bwd).reshape(m * h, n, k).numpy()
+        log_pair = (log_f[:, :t, None] + weight[:, :t, t - 1, None] + weight[:, None, t, t:]
+                    + log_g[:, None, t + 1:] - log_evidence[:, None, None])  # [M, a, b]
+        log_same = (seg_log_z[:, :t, t:] - seg_log_z[:, :t, t - 1, None]
+                    - seg_log_z[:, None, t, t:] - math.log(p)).clamp_max(0.0)
+        differ = -torch.expm1(log_same)  # 1 - p(same map), accurate when it is small
+        switches += (torch.exp(log_pair) * differ).sum((1, 2))
+    return switches
 
-    goals = np.empty((m * h, n), dtype=np.int64)
-    for step in range(m * h):  # scipy's assignment is one problem at a time
-        agents, goals_step = linear_sum_assignment(max_marginal[step], maximize=True)
-        goals[step, agents] = goals_step
-    return torch.from_numpy(goals).reshape(m, h, n)
+
+def _segment_sums(cum: torch.Tensor, b: int) -> torch.Tensor:
+    """Summed log-likelihoods of the segments [a, b] for a = 0..b  [M, b + 1, N, K].
+
+    cum [M, H + 1, N, K] holds the cumulative sums with a leading zero step.
+    """
+    return cum[:, b + 1, None] - cum[:, : b + 1]
+
+
+def _sinkhorn_log(log_a: torch.Tensor, price: torch.Tensor, iters: int,
+                  tol: float) -> torch.Tensor:
+    """Sinkhorn on square log_a [B, K, K] in log space from column prices [B, K] -> prices.
+
+    Each problem stops once its log column sums are within tol of zero, and is then set aside,
+    so a result does not depend on the rest of the batch.
+    """
+    price = price.clone()
+    live = torch.arange(len(log_a))  # the problems still iterating, and their slices:
+    live_a, live_price = log_a, price  # [L, K, K], [L, K]
+    for _ in range(iters):
+        log_g = live_a + live_price[:, None, :]
+        log_g = log_g - torch.logsumexp(log_g, 2, keepdim=True)  # rows sum to one
+        log_col = torch.logsumexp(log_g, 1)  # log column sums  [L, K]
+        done = log_col.abs().amax(1) <= tol  # [L]
+        live_price = torch.where(done[:, None], live_price, live_price - log_col)
+        if done.any():
+            price[live[done]] = live_price[done]
+            live, live_a, live_price = live[~done], live_a[~done], live_price[~done]
+            if len(live) == 0:
+                break
+    price[live] = live_price
+    return price
+
+
+def _sinkhorn_scaled(log_a: torch.Tensor, price: torch.Tensor, iters: int,
+                     tol: float) -> torch.Tensor:
+    """The same iterations as `_sinkhorn_log`, on g = exp(log_a + price) with its rows
+    normalised once, by column scalings c [B, K] (two batched mat-vecs, no exp or log, per
+    iteration): the matrix at prices price + log c is g diag(c) with its rows normalised.
+
+    Returns price + log c; a problem whose column underflowed in g comes back non-finite.
+    """
+    log_g = log_a + price[:, None, :]
+    g = torch.exp(log_g - torch.logsumexp(log_g, 2, keepdim=True))  # [B, K, K]
+    scale = torch.ones_like(price)  # c  [B, K]
+    live = torch.arange(len(g))
+    live_g, live_scale = g, scale
+    for _ in range(iters):
+        row = torch.bmm(live_g, live_scale[:, :, None])[..., 0]  # sum_k g_ik c_k  [L, K]
+        col = torch.bmm((1 / row)[:, None, :], live_g)[:, 0] * live_scale  # column sums  [L, K]
+        done = (col - 1).abs().amax(1) <= tol  # [L]
+        live_scale = torch.where(done[:, None], live_scale, live_scale / col)
+        if done.any():
+            scale[live[done]] = live_scale[done]
+            live, live_g, live_scale = live[~done], live_g[~done], live_scale[~done]
+            if len(live) == 0:
+                break
+    scale[live] = live_scale
+    return price + torch.log(scale)
+
+
+def _sinkhorn_bethe(log_a: torch.Tensor, price: torch.Tensor, iters: int,
+                    tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sinkhorn on square log_a [B, K, K] from column prices [B, K] (warm start).
+
+    Iterates on scaled matrices (`_sinkhorn_scaled`), or in log space where a column underflows.
+    Returns the prices [B, K] and the Bethe estimate of log perm(exp(log_a)) [B] at the
+    Sinkhorn matrix gamma: sum_i log sum_k a_ik e^v_k - sum_k v_k (an upper bound for any v)
+    plus sum_ik (1 - gamma_ik) log(1 - gamma_ik).
+    """
+    fitted = _sinkhorn_scaled(log_a, price, iters, tol)
+    bad = ~torch.isfinite(fitted).all(1)  # [B]
+    if bad.any():
+        fitted[bad] = _sinkhorn_log(log_a[bad], price[bad], iters, tol)
+    log_row = torch.logsumexp(log_a + fitted[:, None, :], 2)  # [B, K]
+    gamma = torch.exp(log_a + fitted[:, None, :] - log_row[..., None])  # [B, K, K]
+    bethe = torch.special.xlogy(1 - gamma, (1 - gamma).clamp_min(0)).sum((1, 2))
+    return fitted, log_row.sum(1) - fitted.sum(1) + bethe
+
+
+def segment_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SINKHORN_ITERS,
+                            tol: float = SINKHORN_TOL, exact_segments: bool = False
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The chain by forward-backward over segments: (lambda [M, H, N, K], log evidence [M],
+    switches [M]).
+
+    Each segment's static posterior is Sinkhorn's (rows sum to one; columns to one, or at most
+    one for K > N, within tol), or, with exact_segments, enumeration over the P maps, which
+    makes the whole exact (O(H^2 P): for checking the recursion, not for speed).
+    """
+    m, h, n, k = log_lik.shape
+    p = math.perm(k, n)
+    cum = torch.cat([torch.zeros_like(log_lik[:, :1]), log_lik.cumsum(1)], 1)  # [M, H + 1, N, K]
+    free = torch.zeros(m, h, k - n, k, dtype=log_lik.dtype)  # K - N free slots: rows of zeros
+    seg_log_z = torch.full((m, h, h), -math.inf, dtype=log_lik.dtype)  # [M, a, b]
+    prices = torch.zeros(m, h, h, k, dtype=log_lik.dtype)  # Sinkhorn's column prices [M, a, b, K]
+    for b in range(h):  # segments ending at b, warm-started from those ending at b - 1
+        total = _segment_sums(cum, b)  # [M, b + 1, N, K]
+        if exact_segments:
+            _, log_z = assignment_posterior(total.reshape(-1, n, k))
+            seg_log_z[:, : b + 1, b] = log_z.view(m, b + 1) - math.log(p)
+            continue
+        square = torch.cat([total, free[:, : b + 1]], 2).reshape(-1, k, k)  # [M (b + 1), K, K]
+        start = prices[:, : b + 1, max(b - 1, 0)].clone()
+        start[:, b] = 0.0
+        price, log_perm = _sinkhorn_bethe(square, start.reshape(-1, k), iters, tol)
+        prices[:, : b + 1, b] = price.view(m, b + 1, k)
+        # sum over injective maps = perm(padded) / (K - N)!, and P (K - N)! = K!
+        seg_log_z[:, : b + 1, b] = log_perm.view(m, b + 1) - math.lgamma(k + 1)
+
+    weight = _reset_weights(seg_log_z, eps, p)  # [M, a, b]
+    log_f, log_g, log_evidence = _segments_forward_backward(weight)
+    piece = torch.exp(log_f[:, :h, None] + weight + log_g[:, None, 1:]
+                      - log_evidence[:, None, None])  # p(segment [a, b] is a piece)  [M, a, b]
+
+    lam = torch.zeros_like(log_lik)  # [M, H, N, K]
+    for b in range(h):  # lambda_t = sum over pieces [a, b] with a <= t <= b of p(piece) gamma_ab
+        total = _segment_sums(cum, b)
+        if exact_segments:
+            gamma = assignment_posterior(total.reshape(-1, n, k))[0].view(m, b + 1, n, k)
+        else:
+            gamma = torch.softmax(total + prices[:, : b + 1, b, None], -1)  # [M, b + 1, N, K]
+        lam[:, : b + 1] += (piece[:, : b + 1, b, None, None] * gamma).cumsum(1)
+
+    switches = _segment_switches(log_f, log_g, weight, seg_log_z, p)
+    return lam, log_evidence, switches
+
+
+def segment_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
+    """The most probable path of maps [M, H, N], exact at any N: dynamic programming over
+    segments, each with its best map by linear assignment (Hungarian).
+
+    A path is a sequence of maximal runs; scoring any split into runs as if every boundary were a
+    switch never scores a path above its true value (for eps <= 1 - 1/P), so the best split is
+    the best path.
+    """
+    m, h, n, k = log_lik.shape
+    p = math.perm(k, n)
+    log_stay, log_move = _log_transition(eps, p)
+    cum = torch.cat([torch.zeros_like(log_lik[:, :1]), log_lik.cumsum(1)], 1).numpy()
+    best = np.full((m, h, h), -np.inf)  # best summed score of one map on [a, b]  [M, a, b]
+    for e in range(m):  # scipy solves one assignment at a time
+        for b in range(h):
+            for a in range(b + 1):
+                agents, goals = linear_sum_assignment(cum[e, b + 1] - cum[e, a], maximize=True)
+                best[e, a, b] = (cum[e, b + 1] - cum[e, a])[agents, goals].sum()
+    start = np.arange(h)
+    length = start[None, :] - start[:, None]
+    with np.errstate(invalid="ignore"):
+        keep = np.where(length > 0, length * log_stay, 0.0)
+    weight = np.where(length >= 0, best + keep + np.where(start > 0, log_move, -math.log(p))[:, None],
+                      -np.inf)  # [M, a, b]
+
+    value = np.zeros((m, h + 1))  # best log p(a_1..b, path) with a run ending at b
+    cut = np.zeros((m, h), dtype=np.int64)  # where that last run starts
+    for b in range(h):
+        total = value[:, : b + 1] + weight[:, : b + 1, b]  # [M, b + 1]
+        cut[:, b], value[:, b + 1] = total.argmax(1), total.max(1)
+
+    goals = np.empty((m, h, n), dtype=np.int64)
+    for e in range(m):
+        b = h - 1
+        while b >= 0:
+            a = int(cut[e, b])
+            agents, goal = linear_sum_assignment(cum[e, b + 1] - cum[e, a], maximize=True)
+            goals[e, a: b + 1][:, agents] = goal
+            b = a - 1
+    return torch.from_numpy(goals)
 
 
 # --- the dispatch ---------------------------------------------------------------------------------
 
 def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
+    """log_lik as float64 on the CPU, after checking its shape, finiteness and eps's range."""
     if log_lik.dim() != 4:
         raise ValueError(f"log_lik must be [M, H, N, K], got shape {tuple(log_lik.shape)}")
     _, _, n, k = log_lik.shape
     if n > k:
         raise ValueError(f"one goal per agent needs K >= N, got N={n}, K={k}")
-    if not 0.0 <= eps <= 1.0:
-        raise ValueError(f"eps={eps} is not a probability")
+    cap = 1.0 - 1.0 / math.perm(k, n)
+    if not 0.0 <= eps <= cap:
+        raise ValueError(f"eps={eps} outside [0, 1 - 1/P] = [0, {cap}]")
     log_lik = log_lik.double().cpu()
     if not torch.isfinite(log_lik).all():
         raise ValueError("log_lik must be finite")
@@ -370,24 +471,29 @@ def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def _chunks(m: int, per_episode: int) -> list[slice]:
-    """Episode slices that keep one [chunk, H, P]-sized tensor under CHUNK_ELEMENTS."""
+    """Episode slices whose largest working tensor stays under CHUNK_ELEMENTS entries."""
     size = max(1, CHUNK_ELEMENTS // max(per_episode, 1))
     return [slice(a, min(a + size, m)) for a in range(0, m, size)]
+
+
+def _working_size(h: int, n: int, k: int, exact: bool) -> int:
+    """Entries per episode of the largest tensor: [H, P] exact, [H, H, K] or [H, K, K] otherwise."""
+    return h * math.perm(k, n) if exact else h * k * max(h, k)
 
 
 def chain_posterior(log_lik: torch.Tensor, eps: float,
                     max_exact_maps: int = EXACT_CHAIN_MAPS) -> ChainPosterior:
     """The chain's marginals, log evidence and expected switches for log_lik [M, H, N, K].
 
-    Exact forward-backward when P = K!/(K-N)! <= max_exact_maps, else the priced per-agent
-    chains (whose log evidence is the dual D(v), an approximation). Returns float64 lambda.
+    Exact forward-backward over the maps when P = K!/(K-N)! <= max_exact_maps; otherwise the
+    segment recursion with Sinkhorn segments (its log evidence is then an estimate).
+    Requires 0 <= eps <= 1 - 1/P; returns float64.
     """
     log_lik = _checked(log_lik, eps)
     m, h, n, k = log_lik.shape
     exact = math.perm(k, n) <= max_exact_maps
-    per_episode = h * (math.perm(k, n) if exact else (n + 1) * k)
-    parts = [(exact_chain_posterior if exact else approx_chain_posterior)(log_lik[c], eps)
-             for c in _chunks(m, per_episode)]
+    solve = exact_chain_posterior if exact else segment_chain_posterior
+    parts = [solve(log_lik[c], eps) for c in _chunks(m, _working_size(h, n, k, exact))]
     lam = torch.cat([part[0] for part in parts])
     log_evidence = float(sum(part[1].sum() for part in parts))
     switches = float(sum(part[2].sum() for part in parts))
@@ -396,11 +502,10 @@ def chain_posterior(log_lik: torch.Tensor, eps: float,
 
 def chain_viterbi(log_lik: torch.Tensor, eps: float,
                   max_exact_maps: int = EXACT_CHAIN_MAPS) -> torch.Tensor:
-    """The most probable path of maps [M, H, N] long: exact up to max_exact_maps maps, else the
-    per-step Hungarian on the priced chains' max-marginals (hard-EM's Viterbi variant)."""
+    """The most probable path of maps [M, H, N] long (hard-EM's Viterbi variant), exact at any N:
+    over the maps up to max_exact_maps of them, else over segments with Hungarian per segment."""
     log_lik = _checked(log_lik, eps)
     m, h, n, k = log_lik.shape
     exact = math.perm(k, n) <= max_exact_maps
-    per_episode = h * (math.perm(k, n) if exact else (n + 1) * k)
-    solve = exact_chain_viterbi if exact else approx_chain_viterbi
-    return torch.cat([solve(log_lik[c], eps) for c in _chunks(m, per_episode)])
+    solve = exact_chain_viterbi if exact else segment_chain_viterbi
+    return torch.cat([solve(log_lik[c], eps) for c in _chunks(m, _working_size(h, n, k, exact))])
