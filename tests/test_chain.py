@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 import lga.methods.chain as chain
 from lga.methods.chain import (
     EPS_FLOOR,
+    chain_log_joint,
     chain_posterior,
     chain_viterbi,
     segment_chain_posterior,
@@ -31,7 +32,7 @@ def _log(x: float) -> float:
 def brute_force_chain(log_lik: torch.Tensor, eps: float):
     """Every whole path of maps of one episode log_lik [H, N, K], enumerated.
 
-    Returns (lambda [H, N, K], log p(a), expected switches, the best path [H, N]).
+    Returns (lambda [H, N, K], log p(a), expected switches, the best path [H, N], its log p(a, path)).
     """
     h, n, k = log_lik.shape
     maps = list(itertools.permutations(range(k), n))
@@ -54,7 +55,8 @@ def brute_force_chain(log_lik: torch.Tensor, eps: float):
         jumped = np.array([path[t] != path[t - 1] for path in paths])
         switches += math.exp(float(np.logaddexp.reduce(log_w[jumped])) - log_z)
     best = paths[int(np.argmax(log_w))]
-    return torch.from_numpy(lam), log_z, switches, torch.tensor([maps[s] for s in best])
+    return (torch.from_numpy(lam), log_z, switches, torch.tensor([maps[s] for s in best]),
+            float(log_w.max()))
 
 
 def simulate_paths(m: int, h: int, n: int, k: int, eps: float, seed: int) -> torch.Tensor:
@@ -104,9 +106,12 @@ def test_forward_backward_matches_enumeration_of_whole_chains(n, k, h, eps):
 @pytest.mark.parametrize("eps", [0.3, 0.02, 0.0])
 def test_viterbi_is_the_best_whole_chain_on_both_routes(n, k, h, eps):
     log_lik = random_log_lik((3, h, n, k), seed=n * 10 + k + 1)
-    best = torch.stack([brute_force_chain(log_lik[e], eps)[3] for e in range(3)])
+    truth = [brute_force_chain(log_lik[e], eps) for e in range(3)]
+    best = torch.stack([t[3] for t in truth])
     assert torch.equal(chain_viterbi(log_lik, eps), best)  # O(P) per step over the maps
     assert torch.equal(chain_viterbi(log_lik, eps, max_exact_maps=0), best)  # segments + Hungarian
+    assert torch.allclose(chain_log_joint(log_lik, eps, best),
+                          torch.tensor([t[4] for t in truth], dtype=torch.float64), atol=1e-10)
 
 
 def test_rare_switches_keep_their_relative_accuracy():
@@ -161,12 +166,14 @@ def test_switch_rate_m_step_is_the_switch_share_within_floor_and_cap():
 
 
 @pytest.mark.parametrize("start", [0.4, 1e-3])
-def test_em_on_eps_recovers_a_planted_switch_rate(start):
-    # 400 episodes x 9 transitions of N = K = 3 under eps = 0.08 (302 switches realised), with
-    # log-likelihoods that separate the planted goal by 6 nats (noise sd 1). The E-step is then
-    # nearly certain, so EM's fixed point is the labelled estimate (realised switches / 3600)
-    # within a few 1e-3; both are within 4 binomial sd (0.018) of the planted rate.
-    m, h, n, k, eps_true = 400, 10, 3, 3, 0.08
+@pytest.mark.parametrize("n,m", [(3, 400), (8, 150)])  # exact route; 8! maps: segment route
+def test_em_on_eps_recovers_a_planted_switch_rate(n, m, start):
+    # M episodes x 9 transitions of N = K agents under eps = 0.08 (N=3: 284 switches realised in
+    # 3600 transitions; N=8: 108 in 1350), with log-likelihoods that separate the planted goal by
+    # 6 nats (noise sd 1). The E-step is then nearly certain, so EM's fixed point is the
+    # labelled estimate (realised switches / transitions) within a few 1e-3; both are within 4
+    # binomial sd (0.018 and 0.030) of the planted rate.
+    h, k, eps_true = 10, n, 0.08
     paths = simulate_paths(m, h, n, k, eps_true, seed=7)
     log_lik = planted(paths, k, sep=6.0, noise=1.0, seed=8)
     realised = float((paths[:, 1:] != paths[:, :-1]).any(-1).sum()) / (m * (h - 1))
@@ -214,15 +221,16 @@ def test_rows_sum_to_one_goal_permutation_permutes_lambda_and_no_nan(seed, scale
 
 def test_episode_chunks_do_not_change_the_result(monkeypatch):
     log_lik = random_log_lik((7, 6, 3, 4), seed=11)
-    whole = [chain_posterior(log_lik, 0.1, mx) for mx in (5040, 0)]
-    paths = [chain_viterbi(log_lik, 0.1, mx) for mx in (5040, 0)]
-    monkeypatch.setattr(chain, "CHUNK_ELEMENTS", 300)  # about 2 episodes per chunk
-    for mx, ref, path in zip((5040, 0), whole, paths, strict=True):
+    monkeypatch.setattr(chain, "CHUNK_ELEMENTS", 300)  # a few episodes per chunk on both routes
+    for mx, route in ((5040, chain.exact_chain_posterior), (0, segment_chain_posterior)):
+        whole = route(log_lik, 0.1)  # the route itself, on all episodes at once
         part = chain_posterior(log_lik, 0.1, mx)
-        assert torch.allclose(part.lam, ref.lam, atol=1e-12)
-        assert math.isclose(part.log_evidence, ref.log_evidence, rel_tol=1e-12)
-        assert math.isclose(part.expected_switches, ref.expected_switches, rel_tol=1e-9)
-        assert torch.equal(chain_viterbi(log_lik, 0.1, mx), path)
+        assert torch.allclose(part.lam, whole[0], atol=1e-12)
+        assert math.isclose(part.log_evidence, float(whole[1].sum()), rel_tol=1e-12)
+        assert math.isclose(part.expected_switches, float(whole[2].sum()), rel_tol=1e-9)
+    whole_path = chain.exact_chain_viterbi(log_lik, 0.1)
+    assert torch.equal(chain_viterbi(log_lik, 0.1), whole_path)
+    assert torch.equal(chain_viterbi(log_lik, 0.1, max_exact_maps=0), whole_path)
 
 
 def test_bad_inputs_are_refused():
@@ -257,14 +265,20 @@ def test_segment_route_agrees_with_the_exact_chain_on_planted_switches(n, k):
 
 
 def test_scaled_sinkhorn_is_log_space_sinkhorn_and_falls_back_where_a_column_underflows():
-    for scale in (1.0, 1e4):  # at 1e4 whole columns of exp(log_a) underflow
-        log_a = random_log_lik((30, 5, 5), seed=17, scale=scale)
-        price = torch.zeros(30, 5, dtype=torch.float64)
-        fitted, log_perm = chain._sinkhorn_bethe(log_a, price, 30, 1e-6)
-        reference = chain._sinkhorn_log(log_a, price, 30, 1e-6)
-        assert torch.isfinite(fitted).all() and torch.isfinite(log_perm).all()
-        gamma = torch.softmax(log_a + fitted[:, None], -1)
-        assert torch.allclose(gamma, torch.softmax(log_a + reference[:, None], -1), atol=1e-6)
+    price = torch.zeros(30, 5, dtype=torch.float64)
+    log_a = random_log_lik((30, 5, 5), seed=17)
+    scaled = chain._sinkhorn_scaled(log_a, price, 30, 1e-6)  # no underflow: no fallback
+    reference = chain._sinkhorn_log(log_a, price, 30, 1e-6)
+    assert torch.isfinite(scaled).all()
+    assert torch.allclose(torch.softmax(log_a + scaled[:, None], -1),
+                          torch.softmax(log_a + reference[:, None], -1), atol=1e-6)
+    extreme = random_log_lik((30, 5, 5), seed=17, scale=1e4)  # whole columns of exp underflow
+    assert not torch.isfinite(chain._sinkhorn_scaled(extreme, price, 30, 1e-6)).all()
+    fitted, log_perm = chain._sinkhorn_bethe(extreme, price, 30, 1e-6)
+    assert torch.isfinite(fitted).all() and torch.isfinite(log_perm).all()
+    reference = chain._sinkhorn_log(extreme, price, 30, 1e-6)
+    assert torch.allclose(torch.softmax(extreme + fitted[:, None], -1),
+                          torch.softmax(extreme + reference[:, None], -1), atol=1e-6)
 
 
 def test_segment_route_with_eps_zero_is_todays_sinkhorn_posterior():

@@ -6,7 +6,9 @@ there are P = K! / (K - N)! maps). The input is the decoder's emission log-likel
 
     log_lik[m, t, i, k] = log N(a_i^t; mu_ik^t, Sigma_ik^t)      # [M, H, N, K], finite
 
-with NO log theta added: the prior over maps is the chain's own, uniform at the first step.
+with NO log theta added: the prior over maps is the chain's own, uniform at the first step
+(today's default keeps theta uniform too). lambda is eq. (7)'s posterior with this prior in
+place of theta.
 
 Prior ("stay or jump"). sigma_1 is uniform over the P maps and
 
@@ -37,10 +39,12 @@ from scipy.optimize import linear_sum_assignment
 
 from lga.methods.lga import assignment_posterior, injective_maps
 
-EXACT_CHAIN_MAPS = 5040  # exact forward-backward up to this many maps (N = K = 7): measured
-                         # faster than the segment route there (benchmarks/estep_chain.py)
+# Exact forward-backward up to this many maps (N = K = 7): today's exact limit too, so eps -> 0
+# gives today's posterior wherever that is exact. Measured (benchmarks/estep_chain.py, M = 500):
+# exact costs 0.8x the segment route at N = K = 6, 3.7x at 7; at 8 (M = 100), 38x.
+EXACT_CHAIN_MAPS = 5040
 EPS_FLOOR = 1e-6  # the M-step keeps eps here or above: eps = 0 would be a fixed point of EM
-CHUNK_ELEMENTS = 2 ** 23  # episodes are processed in chunks of at most this many [H, P] entries
+CHUNK_ELEMENTS = 2 ** 23  # episodes go in chunks whose largest tensor has at most this many entries
 SINKHORN_ITERS = 30  # at most this many Sinkhorn iterations per segment (warm-started) ...
 SINKHORN_TOL = 1e-6  # ... stopping once its log column sums are this close to zero
 
@@ -97,19 +101,16 @@ def _switch_probability(log_prev: torch.Tensor, log_next: torch.Tensor, log_stay
     return torch.exp(jump - torch.logaddexp(stay, jump))
 
 
-def _best_other(score: torch.Tensor) -> torch.Tensor:
-    """max over s' != s of score[..., s'] for every s, from the top two  [..., S] -> [..., S]."""
-    if score.shape[-1] == 1:
-        return torch.full_like(score, -math.inf)
-    top = score.topk(2, dim=-1)
-    is_top = torch.arange(score.shape[-1], device=score.device) == top.indices[..., :1]
-    return torch.where(is_top, top.values[..., 1:], top.values[..., :1])
-
-
 def _max_step(delta: torch.Tensor, log_stay: float, log_move: float) -> tuple[torch.Tensor,
                                                                               torch.Tensor]:
-    """max_s delta(s) + log A(s, s') for every s' [..., S], and whether staying attains it."""
-    stay, move = log_stay + delta, log_move + _best_other(delta)
+    """max_s delta(s) + log A(s, s') for every s' [..., S], and whether staying attains it.
+
+    The best move into s' comes from the best state overall: were that s' itself, moving would
+    score log_move <= log_stay (eps <= 1 - 1/P), so staying wins there anyway and the max over
+    s != s' (the top two) is not needed. O(S).
+    """
+    stay = log_stay + delta
+    move = log_move + delta.amax(-1, keepdim=True)
     return torch.maximum(stay, move), stay >= move
 
 
@@ -181,11 +182,11 @@ def exact_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     log_stay, log_move = _log_transition(eps, p)
     score = log_lik.reshape(m, h, n * k) @ onehot.T  # [M, H, P]
 
-    delta = score[:, 0] - math.log(p)  # best log p(a_1..t, path ending in s)  [M, P]
+    delta = score[:, 0] - math.log(p)  # best log p(a_1..t, a path ending in s)  [M, P]
     stayed = torch.ones(m, h, p, dtype=torch.bool)  # did the best path into (t, s) stay?
-    runner_up = torch.empty(m, h, 2, dtype=torch.long)  # the top two states at t - 1
+    came_from = torch.zeros(m, h, dtype=torch.long)  # else it moved from the best state at t - 1
     for t in range(1, h):
-        runner_up[:, t] = delta.topk(min(2, p), -1).indices  # (one map: both slots the same)
+        came_from[:, t] = delta.argmax(-1)
         best, stayed[:, t] = _max_step(delta, log_stay, log_move)
         delta = score[:, t] + best
 
@@ -194,8 +195,7 @@ def exact_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     for t in range(h - 1, 0, -1):
         s = state[:, t]
         stay = stayed[:, t].gather(1, s[:, None])[:, 0]
-        top, second = runner_up[:, t, 0], runner_up[:, t, 1]
-        state[:, t - 1] = torch.where(stay, s, torch.where(s == top, second, top))
+        state[:, t - 1] = torch.where(stay, s, came_from[:, t])
     return maps[state]  # [M, H, N]
 
 
@@ -232,7 +232,7 @@ def _reset_weights(seg_log_z: torch.Tensor, eps: float, p: int) -> torch.Tensor:
     steps (1 - rho each) and contributes log p(a_a..b | reset at a) = seg_log_z[:, a, b].
     """
     h = seg_log_z.shape[1]
-    rho = eps * p / (p - 1) if p > 1 else 0.0  # rho <= 1 for eps <= 1 - 1/P
+    rho = min(eps * p / (p - 1), 1.0) if p > 1 else 0.0  # rho <= 1 for eps <= 1 - 1/P
     log_rho = math.log(rho) if rho > 0 else -math.inf
     log_keep = math.log1p(-rho) if rho < 1 else -math.inf
     start = torch.arange(h, dtype=seg_log_z.dtype)
@@ -426,8 +426,9 @@ def segment_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     for e in range(m):  # scipy solves one assignment at a time
         for b in range(h):
             for a in range(b + 1):
-                agents, goals = linear_sum_assignment(cum[e, b + 1] - cum[e, a], maximize=True)
-                best[e, a, b] = (cum[e, b + 1] - cum[e, a])[agents, goals].sum()
+                total = cum[e, b + 1] - cum[e, a]  # [N, K]
+                agents, goals = linear_sum_assignment(total, maximize=True)
+                best[e, a, b] = total[agents, goals].sum()
     start = np.arange(h)
     length = start[None, :] - start[:, None]
     with np.errstate(invalid="ignore"):
@@ -486,7 +487,8 @@ def chain_posterior(log_lik: torch.Tensor, eps: float,
     """The chain's marginals, log evidence and expected switches for log_lik [M, H, N, K].
 
     Exact forward-backward over the maps when P = K!/(K-N)! <= max_exact_maps; otherwise the
-    segment recursion with Sinkhorn segments (its log evidence is then an estimate).
+    segment recursion with Sinkhorn segments, whose log evidence is then an estimate (a lower
+    bound once Sinkhorn has converged: the Bethe permanent is one, Gurvits 2011).
     Requires 0 <= eps <= 1 - 1/P; returns float64.
     """
     log_lik = _checked(log_lik, eps)
