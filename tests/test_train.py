@@ -84,9 +84,10 @@ def test_same_seed_same_weights_other_seed_differs(demos):
     assert weights_bytes(a.model) == weights_bytes(b.model) != weights_bytes(c.model)
 
 
-@pytest.mark.parametrize("method", ["lga", "bc"])
-def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method):
-    cfg = tiny(method, iterations=4, update_prior=True)
+@pytest.mark.parametrize("method, extra", [("lga", dict(update_prior=True)), ("bc", {}),
+                                           ("lga", dict(posterior="chain")), ("hard-em-viterbi", {})])
+def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, extra):
+    cfg = tiny(method, iterations=4, **extra)
     full = train(demos, cfg, run_dir=tmp_path / "full")
     train(demos, cfg, run_dir=tmp_path / "cut", stop_after=2)
     assert not (tmp_path / "cut" / "model.pt").exists()
@@ -175,3 +176,43 @@ def test_accuracy_near_switches_counts_the_steps_around_each_change():
     assert acc["acc_near_switch"] == 0.75  # steps 3, 4, 5, 6 of agent 0; one wrong
     assert acc["acc_step"] == 19 / 20
     assert "acc_near_switch" not in assignment_accuracy(lam, np.zeros_like(z))
+
+
+@pytest.fixture(scope="module")
+def swap_demos() -> Demonstrations:
+    return generate_demonstrations(M, seed=12, env_config=EnvConfig(scenario="swap", swap_rate=0.08))
+
+
+def test_the_chain_follows_switching_goals_the_episode_tied_posterior_cannot(swap_demos):
+    z = swap_demos.hidden_assignments
+    assert (z[:, 1:] != z[:, :-1]).any(-1).mean() > 0.05  # the data really switches
+
+    def monitor(it, w):
+        return assignment_accuracy(w.view(M, 25, 3, 3).numpy(), z)
+
+    chain = train(swap_demos, tiny("lga", posterior="chain"), monitor=monitor).metrics[-1]
+    tied = train(swap_demos, tiny("lga", posterior="episode"), monitor=monitor).metrics[-1]
+    assert chain["acc_step"] > tied["acc_step"] + 0.1
+    assert chain["acc_near_switch"] > tied["acc_near_switch"] + 0.2
+    planted = (z[:, 1:] != z[:, :-1]).any(-1).mean()  # switches of the joint map per transition
+    assert 0.3 * planted < chain["switch_rate"] < 3 * planted
+
+
+def test_on_static_data_the_learned_switch_rate_falls_and_the_chain_is_the_tied_posterior(demos):
+    cfg = tiny("lga", posterior="chain", iterations=8)
+    result = train(demos, cfg)
+    rates = [r["switch_rate"] for r in result.metrics[1:]]
+    assert rates[0] == cfg.switch_rate and rates[-1] < rates[0] / 4
+    lam_chain = posterior_of(result.model, demos, cfg)
+    lam_tied = posterior_of(result.model, demos, tiny("lga", posterior="episode"))
+    assert (lam_chain.argmax(-1) == lam_tied.argmax(-1)).mean() > 0.99
+
+
+def test_hard_em_viterbi_learns_the_switch_rate_and_follows_switches(swap_demos):
+    z = swap_demos.hidden_assignments
+
+    def monitor(it, w):
+        return assignment_accuracy(w.view(M, 25, 3, 3).numpy(), z)
+
+    viterbi = train(swap_demos, tiny("hard-em-viterbi"), monitor=monitor).metrics
+    assert viterbi[-1]["acc_step"] > 0.85 and viterbi[-1]["switch_rate"] != viterbi[1]["switch_rate"]

@@ -223,11 +223,19 @@ def cmd_infer(args: argparse.Namespace) -> None:
                   f"per episode {report['acc_episode']:.4f}{near}")
 
 
-def grid_config(args: argparse.Namespace) -> Any:
-    from lga.experiments import QUICK, GridConfig
+def grid_configs(args: argparse.Namespace) -> list[Any]:
+    """The grids to run: the paper's, the quick one or a suite's, with the user's options applied."""
+    from lga.experiments import QUICK, SUITES, GridConfig
 
-    base = QUICK if args.quick else GridConfig()
-    changes = given(args, GridConfig, skip=("overrides",))
+    if args.suite is not None:
+        return [grid_config(args, base) for base in SUITES[args.suite]]
+    return [grid_config(args, QUICK if args.quick else GridConfig())]
+
+
+def grid_config(args: argparse.Namespace, base: Any) -> Any:
+    from lga.experiments import GridConfig
+
+    changes = given(args, GridConfig, skip=("overrides", "env"))
     overrides = given(args, TrainConfig, skip=RUN_FIELDS)
     if overrides:
         model = overrides.pop("model", None)
@@ -241,10 +249,11 @@ def grid_config(args: argparse.Namespace) -> Any:
 def cmd_reproduce(args: argparse.Namespace) -> None:
     from lga.experiments import markdown_table, reproduce, summarise
 
-    grid = grid_config(args)
     t0 = time.perf_counter()
-    records = reproduce(args.out, grid, backend=args.backend, workers=args.workers,
-                        address=args.address, progress=not args.quiet)
+    records: list[dict[str, Any]] = []
+    for grid in grid_configs(args):
+        records = reproduce(args.out, grid, backend=args.backend, workers=args.workers,
+                            address=args.address, progress=not args.quiet)
     print(markdown_table(summarise(records)))
     print(f"{len(records)} cells in {args.out}/results.csv ({time.perf_counter() - t0:.0f} s this run)")
     if not args.no_plot:
@@ -367,13 +376,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="results folder; finished cells there are skipped")
     r.add_argument("--quick", action="store_true",
                    help="a reduced grid, minutes on a laptop (100 and 500 demos, seeds 0,1,2)")
+    r.add_argument("--suite", choices=("dynamic",), default=None,
+                   help="dynamic: every scenario x oracle, bc, hard-em (per step and Viterbi), lga with "
+                        "each posterior at 500 demonstrations, and 20 / 50 on the static task")
     r.add_argument("--backend", default="local", choices=("local", "ray"), help="(default: local)")
     r.add_argument("--workers", type=_int_at_least("--workers", 1), default=1,
                    help="parallel cells, local processes or ray CPUs (default: 1)")
     r.add_argument("--address", default=None, help="ray: join this cluster instead of starting one")
     r.add_argument("--no-plot", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_fields(r.add_argument_group("grid"), GridConfig, skip=("overrides",))
+    add_fields(r.add_argument_group("grid"), GridConfig, skip=("overrides", "env"))
     add_fields(r.add_argument_group("training of every cell (defaults of the cell's preset)"),
                TrainConfig, skip=RUN_FIELDS, also=("paper preset", preset_config("lga", "paper")))
     r.set_defaults(func=cmd_reproduce)

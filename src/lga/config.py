@@ -12,15 +12,16 @@ import os
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-MethodName = Literal["bc", "oracle", "lga", "hard-em"]
-PresetName = Literal["default", "paper"]
-Posterior = Literal["step", "episode"]
+MethodName = Literal["bc", "oracle", "lga", "hard-em", "hard-em-viterbi"]
+PresetName = Literal["default", "paper", "episode", "step"]
+Posterior = Literal["step", "episode", "chain"]
 Covariance = Literal["diag", "full"]
 Device = Literal["cpu", "cuda"]
 Scenario = Literal["static", "swap", "moving", "relay"]
 
-METHODS: tuple[MethodName, ...] = ("bc", "oracle", "lga", "hard-em")
-PRESETS: tuple[PresetName, ...] = ("default", "paper")
+METHODS: tuple[MethodName, ...] = ("bc", "oracle", "lga", "hard-em", "hard-em-viterbi")
+PRESETS: tuple[PresetName, ...] = ("default", "paper", "episode", "step")
+LGA_ONLY_PRESETS: tuple[PresetName, ...] = ("paper", "episode", "step")  # lga's posterior ablations
 SCENARIOS: tuple[Scenario, ...] = ("static", "swap", "moving", "relay")
 
 
@@ -168,9 +169,13 @@ class TrainConfig:
     max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs")
     lr: float = opt(1e-3, "Adam learning rate")
     batch_size: int = opt(512, "rows per Adam update")
-    posterior: Posterior = opt("episode", "lga: E-step per step (eq. 7) or tied over each episode")
+    posterior: Posterior = opt("episode", "lga: E-step per step (eq. 7), tied over each episode, or a "
+                                          "chain over steps with switch rate eps (needs one goal per agent)")
     one_goal_per_agent: bool = opt(True, "lga: posterior over injective agent -> goal maps")
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
+    switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from")
+    learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
+                                        "(or Viterbi) switch count; else eps stays fixed")
     seed: int = opt(0, "seed of initialisation and minibatch order")
     threads: int = opt(1, "torch CPU threads (results are bit-identical only at equal threads)")
     device: Device = opt("cpu", "where the decoder trains")
@@ -181,8 +186,15 @@ class TrainConfig:
             raise ValueError(f"method={self.method!r}: choose one of {', '.join(METHODS)}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r}: choose one of {', '.join(PRESETS)}")
-        if self.posterior not in ("step", "episode"):
-            raise ValueError(f"posterior={self.posterior!r}: use 'step' or 'episode'")
+        if self.posterior not in ("step", "episode", "chain"):
+            raise ValueError(f"posterior={self.posterior!r}: use 'step', 'episode' or 'chain'")
+        if self.posterior == "chain" and not self.one_goal_per_agent:
+            raise ValueError("posterior='chain' is a chain over one-goal-per-agent maps; drop "
+                             "--no-one-goal-per-agent or use --posterior step")
+        if self.posterior == "chain" and self.update_prior:
+            raise ValueError("posterior='chain' has its own prior over maps; drop --update-prior")
+        if not 0 <= self.switch_rate < 1:
+            raise ValueError(f"switch_rate={self.switch_rate}: a probability per step, use [0, 1)")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}: use cpu or cuda")
         for name in ("iterations", "steps_per_iteration", "batch_size", "max_epochs_per_iteration",
@@ -226,11 +238,13 @@ def scenario_config(scenario: Scenario = "static", **fields: Any) -> EnvConfig:
 
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:
     """The training configuration of a named preset; `paper` is Appendix C verbatim."""
+    base: dict[str, Any] = {}
     if preset == "paper":
         # Appendix C: 200 EM steps, per-step mean-field E-step (7), M-step (8) with Adam at
         # 5e-4 repeated until the improvement drops below 1e-4.
-        base: dict[str, Any] = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
-                                    one_goal_per_agent=False, update_prior=False)
-    else:
-        base = {}
+        base = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
+                    one_goal_per_agent=False, update_prior=False)
+    elif preset in ("episode", "step"):
+        # The posterior ablations of lga: tied over the episode, or per step; one goal per agent.
+        base = dict(posterior=preset)
     return TrainConfig(method=method, preset=preset, **{**base, **overrides})

@@ -21,7 +21,7 @@ import subprocess
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -30,7 +30,19 @@ import torch
 from tqdm import tqdm
 
 from lga import __version__
-from lga.config import METHODS, PRESETS, MethodName, PresetName, TrainConfig, opt, preset_config
+from lga.config import (
+    LGA_ONLY_PRESETS,
+    METHODS,
+    PRESETS,
+    EnvConfig,
+    MethodName,
+    PresetName,
+    Scenario,
+    TrainConfig,
+    opt,
+    preset_config,
+    scenario_config,
+)
 from lga.data import Demonstrations, checksum
 from lga.errors import InputError
 from lga.evaluate import evaluate, label_monitor
@@ -53,10 +65,13 @@ class Cell:
     n_demos: int
     seed: int
     variant: str = ""  # a hash of every grid setting that is not the default (GridConfig.variant)
+    scenario: Scenario = "static"
 
     @property
     def id(self) -> str:
         base = f"{self.method}-{self.preset}-n{self.n_demos}-s{self.seed}"
+        if self.scenario != "static":
+            base = f"{self.scenario}-{base}"
         return f"{base}-{self.variant}" if self.variant else base
 
 
@@ -70,7 +85,9 @@ class GridConfig:
     presets: tuple[PresetName, ...] = opt(("default",), "training presets (paper applies to lga only)")
     eval_episodes: int = opt(100, "evaluation episodes per cell, the same for every cell")
     threads: int = opt(1, "torch threads per cell, fixed so records do not depend on the backend")
+    scenarios: tuple[Scenario, ...] = opt(("static",), "goal dynamics of the data (each its own datasets)")
     overrides: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields for every cell
+    env: dict[str, Any] = field(default_factory=dict)  # EnvConfig fields for every dataset
 
     def __post_init__(self) -> None:
         for name, values, allowed in (("methods", self.methods, METHODS), ("presets", self.presets, PRESETS)):
@@ -84,6 +101,11 @@ class GridConfig:
             raise InputError(f"--seeds {','.join(map(str, self.seeds))}: seeds must be >= 0")
         if self.eval_episodes < 1 or self.threads < 1:
             raise InputError("eval_episodes and threads must be at least 1")
+        for scenario in self.scenarios:
+            try:
+                self.env_config(scenario)
+            except (TypeError, ValueError) as e:
+                raise InputError(f"--scenarios {scenario}: {e}") from None
 
     @property
     def variant(self) -> str:
@@ -96,15 +118,30 @@ class GridConfig:
             changed["eval_episodes"] = self.eval_episodes
         if self.threads != 1:
             changed["threads"] = self.threads
+        if self.env:
+            changed["env"] = self.env
         if not changed:
             return ""
         text = json.dumps(changed, sort_keys=True, default=_jsonable)
         return hashlib.sha256(text.encode()).hexdigest()[:8]
 
     def cells(self) -> list[Cell]:
-        return [Cell(m, p, n, s, self.variant) for s in self.seeds for n in self.demos
-                for p in self.presets for m in self.methods
-                if not (p == "paper" and m not in ("lga",))]
+        return [Cell(m, p, n, s, self.variant, sc) for sc in self.scenarios for s in self.seeds
+                for n in self.demos for p in self.presets for m in self.methods
+                if not (p in LGA_ONLY_PRESETS and m != "lga")]
+
+    def env_config(self, scenario: Scenario) -> EnvConfig:
+        """The environment of a scenario's datasets: its recommended defaults, then `env`."""
+        return scenario_config(scenario, **self.env)
+
+    def dataset_name(self, scenario: Scenario, seed: int) -> str:
+        """data/<name>.npz: seed<s> for the paper's task, else prefixed by scenario and env hash."""
+        if scenario == "static" and not self.env:
+            return f"seed{seed}"
+        if not self.env:
+            return f"{scenario}-seed{seed}"
+        env = hashlib.sha256(json.dumps(self.env, sort_keys=True).encode()).hexdigest()[:8]
+        return f"{scenario}-{env}-seed{seed}"
 
     def train_config(self, cell: Cell) -> TrainConfig:
         return preset_config(cell.method, cell.preset, seed=cell.seed, threads=self.threads,
@@ -116,6 +153,15 @@ def _jsonable(value: Any) -> Any:
 
 
 QUICK = GridConfig(demos=(100, 500), seeds=(0, 1, 2), eval_episodes=100)
+
+# Beyond the paper (issue 11): every scenario at 500 demonstrations, and little data on the
+# paper's static task; the baselines with hard-em's Viterbi variant, lga with each posterior.
+_DYNAMIC = GridConfig(methods=("oracle", "bc", "hard-em", "hard-em-viterbi", "lga"),
+                      presets=("default", "episode", "step"), demos=(500,),
+                      scenarios=("static", "swap", "moving", "relay"))
+SUITES: dict[str, tuple[GridConfig, ...]] = {
+    "dynamic": (_DYNAMIC, replace(_DYNAMIC, demos=(20, 50), scenarios=("static",))),
+}
 
 
 def git_commit(package: Path | None = None) -> str:
@@ -138,8 +184,9 @@ def git_commit(package: Path | None = None) -> str:
         return "unknown"
 
 
-def dataset_path(results: Path, seed: int) -> Path:
-    return results / "data" / f"seed{seed}.npz"
+def dataset_path(results: Path, seed: int, grid: GridConfig | None = None,
+                 scenario: Scenario = "static") -> Path:
+    return results / "data" / f"{(grid or GridConfig()).dataset_name(scenario, seed)}.npz"
 
 
 def run_path(results: Path, cell: Cell) -> Path:
@@ -150,20 +197,22 @@ def record_path(results: Path, cell: Cell) -> Path:
     return results / "cells" / f"{cell.id}.json"
 
 
-def seed_dataset(results: Path, seed: int, episodes: int) -> Demonstrations:
-    """The first `episodes` episodes of seed `seed`'s dataset, generating or extending it.
+def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
+                 episodes: int) -> Demonstrations:
+    """The first `episodes` episodes of the (scenario, seed) dataset, generating or extending it.
 
     Generation is prefix-stable, so extending the file keeps every episode a finished cell
     trained on; a file that is not the prefix of what this lga generates is refused.
     """
-    path = dataset_path(results, seed)
+    path = dataset_path(results, seed, grid, scenario)
     if path.is_file():
         have = Demonstrations.load(path, field=f"dataset of seed {seed}")
         if have.n_episodes >= episodes:
             return have.subset(episodes)
     else:
         have = None
-    demos = generate_demonstrations(episodes, seed=DATA_SEED_OFFSET + seed)
+    demos = generate_demonstrations(episodes, seed=DATA_SEED_OFFSET + seed,
+                                    env_config=grid.env_config(scenario))
     if have is not None and checksum(demos.subset(have.n_episodes).arrays()) != checksum(have.arrays()):
         raise InputError(f"{path}: not the data this lga version generates for seed {seed} (made by "
                          "another version?); use a new --out folder")
@@ -172,20 +221,21 @@ def seed_dataset(results: Path, seed: int, episodes: int) -> Demonstrations:
 
 
 def prepare_datasets(results: Path, grid: GridConfig) -> None:
-    """Generate each seed's dataset once, with as many episodes as the largest count."""
-    for seed in grid.seeds:
-        seed_dataset(results, seed, max(grid.demos))
+    """Generate each (scenario, seed) dataset once, with as many episodes as the largest count."""
+    for scenario in grid.scenarios:
+        for seed in grid.seeds:
+            seed_dataset(results, grid, scenario, seed, max(grid.demos))
 
 
-def cell_data(results: Path, cell: Cell) -> Demonstrations:
-    return Demonstrations.load(dataset_path(results, cell.seed)).subset(cell.n_demos)
+def cell_data(results: Path, grid: GridConfig, cell: Cell) -> Demonstrations:
+    return Demonstrations.load(dataset_path(results, cell.seed, grid, cell.scenario)).subset(cell.n_demos)
 
 
 def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
     """Train (or resume) and evaluate one cell in its run folder; writes and returns its record."""
     torch.set_num_threads(grid.threads)
     root = Path(results)
-    demos = cell_data(root, cell)
+    demos = cell_data(root, grid, cell)
     cfg = grid.train_config(cell)
     run_dir = run_path(root, cell)
     t0 = time.perf_counter()
@@ -246,16 +296,17 @@ def load_records(results: Path) -> list[dict[str, Any]]:
 def check_finished(results: Path, grid: GridConfig, cells: list[Cell]) -> list[Cell]:
     """The cells still to run; a finished cell made on other data than the grid's is refused."""
     todo = []
-    datasets: dict[int, Demonstrations] = {}
+    datasets: dict[tuple[Scenario, int], Demonstrations] = {}
     for cell in cells:
         path = record_path(results, cell)
         if not path.is_file():
             todo.append(cell)
             continue
         record = read_record(path)
-        if cell.seed not in datasets:
-            datasets[cell.seed] = Demonstrations.load(dataset_path(results, cell.seed))
-        want = checksum(datasets[cell.seed].subset(cell.n_demos).unlabeled().arrays())
+        key = (cell.scenario, cell.seed)
+        if key not in datasets:
+            datasets[key] = Demonstrations.load(dataset_path(results, cell.seed, grid, cell.scenario))
+        want = checksum(datasets[key].subset(cell.n_demos).unlabeled().arrays())
         if record.get("record_version") != RECORD_VERSION or record.get("data_sha256") != want:
             raise InputError(f"{path}: this finished cell was trained on other data than the grid "
                              f"gives it now (seed {cell.seed}, {cell.n_demos} demonstrations); use a "
@@ -376,12 +427,16 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mean and 95 % confidence half-width (Student t) per (method, preset, n_demos)."""
     from scipy import stats
 
-    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, int, str, str], list[dict[str, Any]]] = {}
     for r in records:
-        groups.setdefault((r["method"], r["preset"], int(r["n_demos"])), []).append(r)
+        group = (str(r.get("scenario", "static")), int(r["n_demos"]), r["method"], r["preset"])
+        groups.setdefault(group, []).append(r)
     rows = []
-    for (method, preset, n), rs in sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][1])):
-        row: dict[str, Any] = {"method": method, "preset": preset, "n_demos": n, "seeds": len(rs)}
+    order = {s: i for i, s in enumerate(("static", "swap", "moving", "relay"))}
+    for (scenario, n, method, preset), rs in sorted(groups.items(),
+                                                   key=lambda kv: (order.get(kv[0][0], 9), kv[0])):
+        row: dict[str, Any] = {"scenario": scenario, "method": method, "preset": preset, "n_demos": n,
+                               "seeds": len(rs)}
         for key in ("normalised_reward", "normalised_vs_zero", "success", "acc_step", "acc_episode",
                     "train_seconds"):
             x = np.array([float(r[key]) for r in rs])
@@ -394,10 +449,13 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| demos | method | preset | seeds | normalised reward | vs zero-action | success | "
-             "acc/step | acc/episode | train s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    scenarios = len({r["scenario"] for r in rows}) > 1 or any(r["scenario"] != "static" for r in rows)
+    lines = [("| scenario " if scenarios else "") + "| demos | method | preset | seeds | normalised reward "
+             "| vs zero-action | success | acc/step | acc/episode | train s |",
+             ("|---" if scenarios else "") + "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
+            (f"| {r['scenario']} " if scenarios else "") +
             f"| {r['n_demos']} | {r['method']} | {r['preset']} | {r['seeds']} | "
             f"{r['normalised_reward']:.3f} ± {r['normalised_reward_ci']:.3f} | "
             f"{r['normalised_vs_zero']:.3f} ± {r['normalised_vs_zero_ci']:.3f} | "

@@ -174,7 +174,7 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
         assignment = method.assign(model, data, it)
         objective, steps = m_step(model, opt, assignment.weights, data, method.loss, cfg, generator)
         row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
-               "m_steps": steps, "seconds": round(time.perf_counter() - t0, 3)}
+               "m_steps": steps, **assignment.extras, "seconds": round(time.perf_counter() - t0, 3)}
         if monitor is not None:
             row.update(monitor(it, assignment.weights))
         metrics.append(row)

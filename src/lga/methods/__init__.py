@@ -16,7 +16,7 @@ from lga.data import Demonstrations
 from lga.errors import InputError
 from lga.methods.base import Method, TrainingData
 from lga.methods.bc import BehaviourCloning
-from lga.methods.hard_em import HardEM
+from lga.methods.hard_em import HardEM, HardEMViterbi
 from lga.methods.lga import LatentGoalAllocation
 from lga.methods.oracle import OracleBC
 from lga.models import GaussianPolicy
@@ -26,6 +26,7 @@ REGISTRY: dict[str, Callable[[TrainConfig, Demonstrations], Method]] = {
     "oracle": OracleBC.from_config,
     "lga": LatentGoalAllocation.from_config,
     "hard-em": HardEM.from_config,
+    "hard-em-viterbi": HardEMViterbi.from_config,
 }
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import torch
@@ -98,6 +98,7 @@ class Assignment:
 
     weights: torch.Tensor  # [T, N, K], rows sum to one
     log_evidence: float = math.nan  # the E-step's log p(a | o, G), or an ELBO where approximate
+    extras: dict[str, float] = field(default_factory=dict)  # e.g. the switch rate used, for metrics
 
 
 class Method(Protocol):

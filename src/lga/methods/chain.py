@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from lga.methods.lga import assignment_posterior, injective_maps
+from lga.methods.posteriors import assignment_posterior, injective_maps
 
 # Exact forward-backward up to this many maps (N = K = 7): today's exact limit too, so eps -> 0
 # gives today's posterior wherever that is exact. Measured (benchmarks/estep_chain.py, M = 500):

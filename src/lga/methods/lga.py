@@ -5,13 +5,16 @@ M-step, eq. (8): the shared trainer fits the decoder on lambda-weighted pairs (l
 
 Besides the paper's per-step mean field (`posterior="step"`, `one_goal_per_agent=False`), the
 posterior can be tied over an episode (goals that do not move in an episode keep their
-assignment, so the log-likelihoods of its H steps add up) and restricted to one goal per
-agent (a posterior over injective agent -> goal maps: exact for small N, Sinkhorn otherwise).
+assignment, so the log-likelihoods of its H steps add up), restricted to one goal per agent
+(a posterior over injective agent -> goal maps: exact for small N, Sinkhorn otherwise;
+lga.methods.posteriors), or a chain over the steps of an episode (`posterior="chain"`: the map
+stays with probability 1 - eps and jumps otherwise, lga.methods.chain), with eps learned by EM
+from the expected number of switches -- so goals may change within an episode, and on static
+data eps falls toward 0, where the chain is the episode-tied posterior.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import Any
 
@@ -28,56 +31,15 @@ from lga.methods.base import (
     uniform_log_prior,
     uniform_weights,
 )
+from lga.methods.chain import chain_posterior, switch_rate_m_step
+from lga.methods.posteriors import (  # noqa: F401 - re-exported: lga's E-step primitives
+    MAX_EXACT_MAPS,
+    assignment_posterior,
+    independent_posterior,
+    injective_maps,
+    sinkhorn_posterior,
+)
 from lga.models import GaussianPolicy
-
-MAX_EXACT_MAPS = 5040  # injective maps enumerated exactly up to this many (N = K = 7)
-SINKHORN_ITERS = 100
-
-
-def injective_maps(n: int, k: int) -> torch.Tensor:
-    """Every injective map from N agents to K goals  [P, N] with P = K! / (K - N)!."""
-    return torch.tensor(list(itertools.permutations(range(k), n)), dtype=torch.long)
-
-
-def independent_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-agent softmax over goals: log_joint [..., N, K] -> (lambda, log normaliser [...])."""
-    log_z = torch.logsumexp(log_joint, dim=-1)  # [..., N]
-    return torch.exp(log_joint - log_z.unsqueeze(-1)), log_z.sum(-1)
-
-
-def assignment_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Marginals of p(sigma) ∝ exp(sum_i log_joint[i, sigma(i)]) over injective maps sigma.
-
-    log_joint [B, N, K] -> (lambda [B, N, K], log normaliser [B]). Exact by enumeration when
-    there are at most MAX_EXACT_MAPS maps; otherwise Sinkhorn's marginals (row sums one, column
-    sums at most one) with the mean-field bound as the normaliser.
-    """
-    b, n, k = log_joint.shape
-    if math.perm(k, n) <= MAX_EXACT_MAPS:
-        maps = injective_maps(n, k).to(log_joint.device)  # [P, N]
-        score = log_joint[:, torch.arange(n, device=log_joint.device), maps].sum(-1)  # [B, P]
-        log_z = torch.logsumexp(score, dim=1)  # [B]
-        p = torch.exp(score - log_z.unsqueeze(1))  # [B, P]
-        onehot = torch.nn.functional.one_hot(maps, k).to(log_joint.dtype)  # [P, N, K]
-        return torch.einsum("bp,pnk->bnk", p, onehot), log_z
-    return sinkhorn_posterior(log_joint)
-
-
-def sinkhorn_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Approximate marginals for large N: Sinkhorn on a K x K matrix padded with dummy agents.
-
-    Rows sum to one exactly; after SINKHORN_ITERS iterations columns sum to one within ~1e-2.
-    """
-    b, n, k = log_joint.shape
-    pad = torch.zeros(b, k - n, k, dtype=log_joint.dtype, device=log_joint.device)
-    log_p = torch.cat([log_joint, pad], dim=1)  # [B, K, K]
-    for _ in range(SINKHORN_ITERS):
-        log_p = log_p - torch.logsumexp(log_p, dim=2, keepdim=True)
-        log_p = log_p - torch.logsumexp(log_p, dim=1, keepdim=True)
-    lam = torch.exp(log_p[:, :n])
-    lam = lam / lam.sum(-1, keepdim=True)
-    entropy = -(lam * torch.log(lam.clamp_min(1e-30))).sum((1, 2))
-    return lam, (lam * log_joint).sum((1, 2)) + entropy
 
 
 def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posterior: Posterior,
@@ -87,6 +49,8 @@ def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posteri
     Computed in float64: summed over an episode, log-likelihoods reach magnitudes where float32
     normalisation leaves rows off one by more than 1e-5.
     """
+    if posterior == "chain":
+        raise ValueError("posterior='chain' needs a switch rate: use chain_e_step")
     out_dtype = log_lik.dtype
     log_lik, log_theta = log_lik.double(), log_theta.double()
     t, n, k = log_lik.shape
@@ -104,6 +68,16 @@ def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posteri
     return lam.to(out_dtype), float(log_z.sum())
 
 
+def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch.Tensor, float, float]:
+    """The chain posterior lambda [T, N, K] from log_lik [T, N, K] with switch rate eps; returns
+    (lambda, log evidence, expected number of switches). Its prior over maps is the chain's own
+    (uniform at each episode's first step), so there is no theta."""
+    t, n, k = log_lik.shape
+    chain = chain_posterior(log_lik.double().cpu().view(t // horizon, horizon, n, k), eps)
+    lam = chain.lam.view(t, n, k).to(device=log_lik.device, dtype=log_lik.dtype)
+    return lam, chain.log_evidence, chain.expected_switches
+
+
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
@@ -112,6 +86,7 @@ class LatentGoalAllocation:
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         self.log_theta: torch.Tensor | None = None  # log prior over goal indices [K]
+        self.eps = cfg.switch_rate  # the chain's switch rate per step
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
@@ -122,6 +97,14 @@ class LatentGoalAllocation:
             # The untrained decoder's likelihoods are arbitrary, and an episode-tied posterior
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
+        if self.cfg.posterior == "chain":
+            lam, log_evidence, switches = chain_e_step(log_likelihood(model, data), data.horizon, self.eps)
+            used = self.eps
+            if self.cfg.learn_switch_rate:
+                # M-step for the switch rate: eps = expected switches / transitions.
+                _, n, k = data.shape
+                self.eps = switch_rate_m_step(switches, data.n_episodes, data.horizon, math.perm(k, n))
+            return Assignment(lam, log_evidence, {"switch_rate": used, "switches": switches})
         lam, log_evidence = self.posterior(model, data)
         if self.cfg.update_prior:
             # M-step for the multinomial prior: theta_k = mean of lambda_k.
@@ -129,14 +112,18 @@ class LatentGoalAllocation:
         return Assignment(lam, log_evidence)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"log_theta": self.log_theta}
+        return {"log_theta": self.log_theta, "eps": self.eps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.log_theta = state["log_theta"]
+        self.eps = float(state["eps"])
 
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
         """The E-step under the current decoder: lambda [T, N, K] and the log evidence."""
         _, _, k = data.shape
+        if self.cfg.posterior == "chain":
+            lam, log_evidence, _ = chain_e_step(log_likelihood(model, data), data.horizon, self.eps)
+            return lam, log_evidence
         log_theta = self.log_theta if self.log_theta is not None else uniform_log_prior(k, data.device)
         return e_step(log_likelihood(model, data), log_theta, data.horizon, self.cfg.posterior,
                       self.cfg.one_goal_per_agent)
