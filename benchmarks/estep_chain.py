@@ -21,6 +21,7 @@ repository root::
 
     .venv/bin/python benchmarks/estep_chain.py                 # a few minutes
     .venv/bin/python benchmarks/estep_chain.py --quick         # smaller M, 1 round
+    .venv/bin/python benchmarks/estep_chain.py --episodes 20   # cost against N at one M
     .venv/bin/python benchmarks/estep_chain.py --agreement
     .venv/bin/python benchmarks/estep_chain.py --json runs/estep_chain.json
 """
@@ -87,10 +88,10 @@ def timed(fn: Callable[[], Any]) -> float:
     return time.perf_counter() - start
 
 
-def timing(rounds: int, quick: bool) -> list[dict[str, Any]]:
+def timing(rounds: int, quick: bool, episodes: int | None) -> list[dict[str, Any]]:
     rows = []
     for n, m in SIZES.items():
-        m = max(2, m // 10) if quick else m
+        m = episodes or (max(2, m // 10) if quick else m)
         _, log_lik = planted_switching(m, HORIZON, n, EPS, 2.0, seed=n)
         flat = log_lik.reshape(m * HORIZON, n, n).float()  # the trainer's [T, N, K] float32
         log_theta = torch.full((n,), -math.log(n))
@@ -175,6 +176,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="M / 10 and one round")
     parser.add_argument("--agreement", action="store_true", help="accuracy of the segment route")
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, help="the same M for every N (cost against N)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -185,7 +187,7 @@ def main() -> None:
     if args.agreement:
         result: dict[str, Any] = dict(agreement=agreement(args.seeds))
     else:
-        result = dict(timing=timing(1 if args.quick else args.rounds, args.quick))
+        result = dict(timing=timing(1 if args.quick else args.rounds, args.quick, args.episodes))
     result.update(load_average=load, torch=torch.__version__, exact_chain_maps=EXACT_CHAIN_MAPS)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -115,8 +115,9 @@ def test_viterbi_is_the_best_whole_chain_on_both_routes(n, k, h, eps):
 
 
 def test_rare_switches_keep_their_relative_accuracy():
-    # A sharp static episode and a tiny eps: the switch mass (~1e-13) comes from paths whose
-    # filtered and smoothed mass sit below 1e-16 of the winner; 1 - p(stay) would lose it.
+    # Sharp static episodes (40 nats per agent-step): the switch mass (2.5e-29 at eps = 1e-12,
+    # 2.6e-19 at 0.01) comes from maps whose filtered and smoothed mass sit far below 1e-16 of
+    # the winner's; 1 - p(stay), or the others' mass as 1 - p(winner), would lose it.
     paths = simulate_paths(2, 4, 2, 3, 0.0, seed=3)
     log_lik = planted(paths, 3, sep=40.0, noise=1.0, seed=4)
     for eps in [1e-12, 0.01]:

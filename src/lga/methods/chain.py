@@ -40,8 +40,8 @@ from scipy.optimize import linear_sum_assignment
 from lga.methods.lga import assignment_posterior, injective_maps
 
 # Exact forward-backward up to this many maps (N = K = 7): today's exact limit too, so eps -> 0
-# gives today's posterior wherever that is exact. Measured (benchmarks/estep_chain.py, M = 500):
-# exact costs 0.8x the segment route at N = K = 6, 3.7x at 7; at 8 (M = 100), 38x.
+# gives today's posterior wherever that is exact. Measured (benchmarks/estep_chain.py, 3 runs):
+# exact costs 0.7-0.8x the segment route at N = K = 6 and 3.7-4.2x at 7 (M = 500), 17-38x at 8.
 EXACT_CHAIN_MAPS = 5040
 EPS_FLOOR = 1e-6  # the M-step keeps eps here or above: eps = 0 would be a fixed point of EM
 CHUNK_ELEMENTS = 2 ** 23  # episodes go in chunks whose largest tensor has at most this many entries
