@@ -4,6 +4,7 @@ follows the goal it holds; schedules re-task at the given steps; bad input is re
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -80,6 +81,15 @@ def test_reward_measures_the_goal_acted_on_and_nothing_advances_after_the_last_s
     held = assigned_goal(tr.goals, tr.assignments)  # [B, H, N, 2] G^t_{z^t}, what step t acted on
     distance = torch.linalg.vector_norm(tr.positions[:, 1:] - held, dim=-1)  # [B, H, N] after the move
     expected = -distance - cfg.collision_penalty * tr.collisions.double()
+    if name == "relay":  # plus relay_bonus on entering the radius of the landmark acted on
+        inside = distance < cfg.relay_radius  # [B, H, N]
+        same_goal = torch.ones_like(inside)
+        same_goal[:, 1:] = tr.assignments[:, 1:] == tr.assignments[:, :-1]
+        before = torch.zeros_like(inside)
+        before[:, 1:] = inside[:, :-1]
+        entered = inside & ~(before & same_goal)
+        assert bool(entered.any())
+        expected = expected + cfg.relay_bonus * entered.double()
     assert torch.allclose(tr.rewards, expected, rtol=0, atol=1e-12)
     assert torch.allclose(tr.final_distance, distance[:, -1], rtol=0, atol=1e-12)
     if name != "static":  # the check saw goals that changed within the episode
@@ -236,3 +246,21 @@ def test_bad_schedules_are_refused():
         assert needle in str(e.value), (schedule, str(e.value))
     with pytest.raises(ValueError, match="not both"):
         env.reset(options={"schedule": [(0, [0, 1, 2])], "assignment": [0, 1, 2]})
+
+
+def test_in_relay_visiting_landmarks_beats_hovering_short_of_the_first():
+    cfg = scenario_config("relay")
+    expert = PDExpert()
+
+    def hover(obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        away = goal - obs[..., 2:4]
+        return expert(obs, goal - away / torch.linalg.vector_norm(away, dim=-1, keepdim=True).clamp_min(1e-6)
+                      * 1.5 * cfg.relay_radius)
+
+    team = {name: float(rollout(NavEnv(cfg, batch_size=300), policy, seed=0).rewards.sum((1, 2)).mean())
+            for name, policy in (("expert", expert), ("hover", hover))}
+    assert team["expert"] > team["hover"] + 3
+    no_bonus = dataclasses.replace(cfg, relay_bonus=0.0)
+    plain = {name: float(rollout(NavEnv(no_bonus, batch_size=300), policy, seed=0).rewards.sum((1, 2)).mean())
+             for name, policy in (("expert", expert), ("hover", hover))}
+    assert plain["hover"] > plain["expert"]  # why the bonus exists: distance alone favours hovering

@@ -55,6 +55,8 @@ class EnvConfig:
     speed_min: float = opt(0.1, "moving: slowest landmark speed (units/s; drawn per landmark)")
     speed_max: float = opt(0.4, "moving: fastest landmark speed (units/s)")
     relay_radius: float = opt(0.1, "relay: an agent this close to its landmark turns to its next one")
+    relay_bonus: float = opt(5.0, "relay: reward for each arrival at a landmark (so visiting beats "
+                                  "hovering near the first one)")
     relay_separation: float = opt(0.3, "relay: landmarks are drawn at least this far apart, so "
                                        "arriving at one is never arriving at another")
 

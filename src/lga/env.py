@@ -334,7 +334,11 @@ class NavEnv:
         delta, dist = self._pair_geometry(pos)
         self._remember_geometry(pos, delta, dist)
         hits = self._collisions(dist)  # [B, N]
-        reward = -self._goal_distance(s) - cfg.collision_penalty * hits.to(self.dtype)
+        goal_distance = self._goal_distance(s)  # [B, N]
+        reward = -goal_distance - cfg.collision_penalty * hits.to(self.dtype)
+        bonus = self.dynamics.reward_bonus(goal_distance)  # scenario hook: relay's arrivals
+        if bonus is not None:
+            reward = reward + bonus
         self.dynamics.advance(s)  # scenario hook: z^{t+1}, then G^{t+1} (lga.scenarios)
         return StepResult(obs=self._observe(pos, vel, delta), goals=s.goals.clone(), reward=reward,
                           collisions=hits, done=s.t >= cfg.horizon)

@@ -178,8 +178,17 @@ class Dynamics:
         if scene.t >= self.config.horizon:
             return
         z_next = self._switch(scene) if self._plan is None else self._plan[scene.t].clone()
+        self._switched(scene.assignment != z_next)
         scene.goals = self._move(scene.goals)
         scene.assignment = z_next
+
+    def reward_bonus(self, goal_distance: torch.Tensor) -> torch.Tensor | None:
+        """What the scenario adds to the reward of this step [B, N] (None: nothing), from each
+        agent's distance after the move to the landmark it acted on [B, N]."""
+        return None
+
+    def _switched(self, changed: torch.Tensor) -> None:
+        """Which agents [B, N] turn to another landmark after this step."""
 
     # What a scenario changes; the static one changes nothing.
     def _start(self, scene: Scene, options: dict[str, Any]) -> None:
@@ -237,7 +246,24 @@ class Moving(Dynamics):
 
 
 class Relay(Dynamics):
-    """Each agent visits its own m = K / N landmarks in turn, turning on arrival."""
+    """Each agent visits its own m = K / N landmarks in turn, turning on arrival.
+
+    An arrival (entering the relay_radius of the landmark acted on) earns relay_bonus: with the
+    distance alone, hovering just outside the radius of a first landmark would beat visiting
+    them (the next landmark is far), and the reward would rank a policy that never arrives
+    above the expert.
+    """
+
+    inside: torch.Tensor  # [B, N] bool: within relay_radius of the landmark acted on
+
+    def reward_bonus(self, goal_distance: torch.Tensor) -> torch.Tensor:
+        inside = goal_distance < self.config.relay_radius  # [B, N]
+        entered = inside & ~self.inside
+        self.inside = inside
+        return self.config.relay_bonus * entered.to(goal_distance.dtype)
+
+    def _switched(self, changed: torch.Tensor) -> None:
+        self.inside = self.inside & ~changed  # the new landmark is not yet entered
 
     def _start(self, scene: Scene, options: dict[str, Any]) -> None:
         super()._start(scene, options)
@@ -252,6 +278,7 @@ class Relay(Dynamics):
         # owned[b, j, i]: agent i's j-th landmark (j = 0 is z^0); disjoint across agents.
         self.owned = torch.cat([z0[:, None, :], free.view(b, m - 1, n)], dim=1).to(self.device)
         self.leg = torch.zeros(b, n, dtype=torch.long, device=self.device)  # [B, N] index into owned
+        self.inside = torch.zeros(b, n, dtype=torch.bool, device=self.device)  # within the radius
 
     def _separated(self, goals: torch.Tensor) -> torch.Tensor:
         """The landmarks G^0 [B, K, 2], each episode with a pair closer than relay_separation
