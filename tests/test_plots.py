@@ -32,6 +32,8 @@ from lga.plots import (
     fig_assignment,
     load_cell_run,
     plot_all,
+    steps_from_switch,
+    switch_accuracy,
 )
 from lga.render import render_gif
 
@@ -214,3 +216,24 @@ def test_render_gif_bad_input(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="assignment"):
         render_gif(PDExpert(), tmp_path / "x.gif", options={"assignment": [0, 0, 1]})
     assert not list(tmp_path.iterdir())
+
+
+def test_steps_from_switch_is_the_signed_distance_to_the_nearest_change():
+    z = np.array([[0, 0, 0, 1, 1, 1, 1, 2]])[:, :, None]  # switches start steps 3 and 7
+    assert steps_from_switch(z)[0, :, 0].tolist() == [-3, -2, -1, 0, 1, 2, -1, 0]
+    assert (steps_from_switch(np.zeros((1, 5, 1), dtype=np.int64)) == 5).all()  # never: the sentinel H
+
+
+def test_dynamic_figures_from_a_swap_grid(tmp_path: Path) -> None:
+    grid = GridConfig(methods=("hard-em-viterbi", "lga"), presets=("default", "episode"), demos=(20,),
+                      seeds=(0,), eval_episodes=5, scenarios=("swap",),
+                      overrides=dict(iterations=3, steps_per_iteration=30, batch_size=256,
+                                     posterior="chain", model=ModelConfig(hidden=32)))
+    reproduce(tmp_path, grid, progress=False)
+    paths = {p.name for p in plot_all(tmp_path)}
+    assert {"fig_switches.png", "fig_assignment_swap.png", "fig_switches.pdf"} <= paths
+    assert "fig2.png" not in paths  # Fig. 2 is the paper's static task only
+    curves = switch_accuracy(tmp_path, "swap")
+    assert set(curves) == {("lga", "default"), ("lga", "episode"), ("hard-em-viterbi", "default")}
+    for acc in curves.values():
+        assert acc.shape == (16,) and ((0 <= acc) & (acc <= 1)).all()

@@ -203,7 +203,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
     check_data_fits(run.info, demos)
     out = Path(args.out)
     check_new_file(out, args.force)
-    lam = inferred_assignment(run.model, cfg, demos)  # [M, H, N, K]
+    lam = inferred_assignment(run.model, cfg, demos, run.method_state)  # [M, H, N, K]
     with atomic_write(out) as f:
         np.savez(f, posterior=lam.astype(np.float32))
     report: dict[str, Any] = {"out": str(out), "shape": list(lam.shape), "method": cfg.method}

@@ -260,6 +260,7 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
         "acc_step": float(last.get("acc_step", "nan")), "acc_episode": float(last.get("acc_episode", "nan")),
         "iterations": len(metrics), "train_seconds": round(train_seconds, 2),
         "data_sha256": run.info["data"]["sha256"], "n_goals": demos.n_goals,
+        "dataset": dataset_path(root, cell.seed, grid, cell.scenario).relative_to(root).as_posix(),
         "record_version": RECORD_VERSION, "git_commit": git_commit(),
         "versions": json.dumps({"lga": __version__, "torch": torch.__version__, "numpy": np.__version__,
                                 "python": platform.python_version()}),

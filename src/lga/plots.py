@@ -12,6 +12,7 @@ itself so that tests and notebooks can inspect or restyle it; the others write t
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from collections.abc import Callable, Iterable, Sequence
@@ -188,13 +189,15 @@ def fig2(records: Iterable[dict[str, Any]], out_dir: str | Path) -> list[Path]:
 # ---------------------------------------------------------------------------------------- models
 
 
-def cell_runs(results_dir: str | Path, method: str, seed: int, preset: str = "default") -> dict[int, Path]:
-    """The finished run folders (RESULTS_DIR/runs/<cell>) of (method, preset, seed) by number of
-    demonstrations, found through the cell records of results.json."""
+def cell_runs(results_dir: str | Path, method: str, seed: int, preset: str = "default",
+              scenario: str = "static") -> dict[int, Path]:
+    """The finished run folders (RESULTS_DIR/runs/<cell>) of (method, preset, seed) on
+    `scenario`'s data by number of demonstrations, found through the records of results.json."""
     results = Path(results_dir)
     found: dict[int, Path] = {}
     for r in read_results(results):
-        if r.get("method") == method and r.get("preset") == preset and r.get("seed") == seed:
+        if (r.get("method") == method and r.get("preset") == preset and r.get("seed") == seed
+                and r.get("scenario", "static") == scenario):
             run = results / "runs" / str(r["cell"])
             if is_finished(run):
                 found[int(r["n_demos"])] = run
@@ -387,13 +390,21 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
         raise InputError(f"{what}: {path} has no assignments to compare with; use a generated dataset")
     one = demos.subset(1, start=episode)
     step, cum = assignment_over_time(model, one, one_goal_per_agent)
-    truth = demos.hidden_assignments[episode]  # [H, N]
+    cum_name = "cumulative, steps 1..t" + (" (one goal per agent)" if one_goal_per_agent else "")
+    return _draw_assignment(step, cum, demos.hidden_assignments[episode], cum_name,
+                            f"lga's inferred goal assignment over one demonstration\n(episode {episode} "
+                            f"of data/seed{seed}.npz; model trained on {n_demos} demonstrations, "
+                            f"seed {seed})")
+
+
+def _draw_assignment(step: np.ndarray, solid: np.ndarray, truth: np.ndarray, solid_name: str,
+                     title: str) -> Figure:
+    """One subplot per agent: the per-step posterior (dotted) and another posterior (solid)
+    over goals  [H, N, K] each, on the true goal [H, N] as shading."""
     h, n, k = step.shape
     t = np.arange(1, h + 1)
-    cum_name = "cumulative, steps 1..t" + (" (one goal per agent)" if one_goal_per_agent else "")
-
     with matplotlib.rc_context(STYLE):
-        fig = _new_figure(9.0, 2.3 * n + 1.4)
+        fig = _new_figure(9.0 if h <= 30 else 12.0, 2.3 * n + 1.4)
         axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
         for i, ax in enumerate(axes):
             start = 0
@@ -405,25 +416,24 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
             for g in range(k):
                 c = _rgb(g)
                 ax.plot(t, step[:, i, g], ":", marker="o", markersize=3, linewidth=1.2, color=c)
-                ax.plot(t, cum[:, i, g], "-", linewidth=2.4, color=c)
+                ax.plot(t, solid[:, i, g], "-", linewidth=2.4, color=c)
             ok_step = int((step[:, i].argmax(-1) == truth[:, i]).sum())
-            ok_cum = int((cum[:, i].argmax(-1) == truth[:, i]).sum())
+            ok_solid = int((solid[:, i].argmax(-1) == truth[:, i]).sum())
             goals_text = ", ".join(f"L{g}" for g in dict.fromkeys(truth[:, i].tolist()))
             ax.set_title(f"agent {i}: true goal {goals_text}; argmax correct at {ok_step}/{h} steps "
-                         f"(per step), {ok_cum}/{h} (cumulative)", loc="left")
+                         f"(per step), {ok_solid}/{h} (solid)", loc="left")
             ax.set_ylim(-0.04, 1.04)
             ax.set_xlim(0.5, h + 0.5)
             ax.set_ylabel(r"posterior $\lambda_k$")
             ax.grid(True, alpha=0.3)
         axes[-1].set_xlabel(f"time step t of the demonstration (1..{h})")
         handles: list[Artist] = [Line2D([], [], color="0.2", linestyle=":", marker="o", markersize=3,
-                          label="per step, eq. (7) at t alone"),
-                   Line2D([], [], color="0.2", linewidth=2.4, label=cum_name)]
+                                        label="per step, eq. (7) at t alone"),
+                                 Line2D([], [], color="0.2", linewidth=2.4, label=solid_name)]
         handles += [Line2D([], [], color=_rgb(g), linewidth=2.4, label=f"goal L{g}") for g in range(k)]
         handles.append(Patch(color="0.5", alpha=0.25, label="shading: true goal (evaluation label)"))
         fig.legend(handles=handles, loc="outside lower center", ncol=3, frameon=False)
-        fig.suptitle(f"lga's inferred goal assignment over one demonstration\n(episode {episode} of "
-                     f"data/seed{seed}.npz; model trained on {n_demos} demonstrations, seed {seed})")
+        fig.suptitle(title)
     return fig
 
 
@@ -431,6 +441,130 @@ def fig_assignment(results_dir: str | Path, out_dir: str | Path, seed: int = 0,
                    episode: int = 0) -> list[Path]:
     """Write the assignment figure (see `build_fig_assignment`) as fig_assignment.png / .pdf."""
     return save_figure(build_fig_assignment(results_dir, seed, episode), out_dir, "fig_assignment")
+
+
+# -------------------------------------------------------------------------- beyond the paper (dynamic)
+
+SWITCH_METHODS = (("lga", "default"), ("lga", "episode"), ("lga", "step"), ("hard-em-viterbi", "default"),
+                  ("hard-em", "default"))
+SWITCH_WINDOW = (-5, 10)  # steps before / after a switch shown
+
+
+def steps_from_switch(assignments: np.ndarray) -> np.ndarray:
+    """Each (episode, step, agent)'s signed distance in steps to its nearest change of goal
+    [M, H, N]: 0 is the first step with the new goal, -1 the last with the old; a large
+    sentinel (H) where the agent's goal never changes in the episode."""
+    m, h, n = assignments.shape
+    t = np.arange(h)[None, :, None]
+    change = np.zeros(assignments.shape, dtype=bool)
+    change[:, 1:] = assignments[:, 1:] != assignments[:, :-1]  # step t starts a new goal
+    best = np.full(assignments.shape, h, dtype=np.int64)
+    for s in range(1, h):  # each possible switch step s
+        here = change[:, s:s + 1]  # [M, 1, N]
+        offset = np.broadcast_to(t - s, assignments.shape)
+        closer = here & (np.abs(offset) < np.abs(best))
+        best = np.where(closer, offset, best)
+    return best
+
+
+def switch_accuracy(results_dir: str | Path, scenario: str) -> dict[tuple[str, str], np.ndarray]:
+    """Per-step accuracy of each method's own assignment against the signed steps from a switch,
+    on each cell's training data, averaged over the seeds' runs: (method, preset) -> accuracy for
+    offsets SWITCH_WINDOW[0] .. SWITCH_WINDOW[1]."""
+    from lga.methods import inferred_assignment
+
+    results = Path(results_dir)
+    lo, hi = SWITCH_WINDOW
+    hits: dict[tuple[str, str], np.ndarray] = {}
+    counts: dict[tuple[str, str], np.ndarray] = {}
+    for r in read_results(results):
+        key = (str(r["method"]), str(r["preset"]))
+        run_dir = results / "runs" / str(r["cell"])
+        if r.get("scenario") != scenario or key not in SWITCH_METHODS or not is_finished(run_dir):
+            continue
+        run = load_run(run_dir)
+        demos = Demonstrations.load(results / str(r["dataset"]), field="dataset").subset(int(r["n_demos"]))
+        assert demos.hidden_assignments is not None  # generated data: the labels, for measurement
+        lam = inferred_assignment(run.model, run.config, demos, run.method_state)
+        correct = lam.argmax(-1) == demos.hidden_assignments  # [M, H, N]
+        offset = steps_from_switch(demos.hidden_assignments)
+        h = hits.setdefault(key, np.zeros(hi - lo + 1))
+        c = counts.setdefault(key, np.zeros(hi - lo + 1))
+        for j, d in enumerate(range(lo, hi + 1)):
+            at = offset == d
+            h[j] += correct[at].sum()
+            c[j] += at.sum()
+    return {k: hits[k] / np.maximum(counts[k], 1) for k in hits}
+
+
+def build_fig_switches(results_dir: str | Path, scenarios: Sequence[str] = ("swap", "relay")) -> Figure:
+    """Accuracy of each method's assignment against the steps since (or before) a switch of goal,
+    one panel per scenario with switches: where an episode-tied posterior must fail and a
+    temporal one recovers."""
+    curves = {sc: switch_accuracy(results_dir, sc) for sc in scenarios}
+    curves = {sc: c for sc, c in curves.items() if c}
+    if not curves:
+        raise InputError("fig_switches: no runs on swap or relay data; run `lga reproduce --suite dynamic`")
+    x = np.arange(SWITCH_WINDOW[0], SWITCH_WINDOW[1] + 1)
+    with matplotlib.rc_context(STYLE):
+        fig = _new_figure(5.2 * len(curves), 4.2)
+        axes = fig.subplots(1, len(curves), squeeze=False)[0]
+        for ax, (scenario, by_method) in zip(axes, curves.items(), strict=True):
+            for (method, preset), acc in sorted(by_method.items()):
+                style = _series_style(method, preset)
+                style["linestyle"] = {"episode": "--", "step": ":"}.get(preset, "-")
+                if method == "hard-em-viterbi":
+                    style["color"] = "tab:olive"
+                ax.plot(x, acc, label=series_label(method, preset), linewidth=2, markersize=4, **style)
+            ax.axvline(-0.5, color="0.5", linewidth=1)
+            ax.set_title(f"{scenario}: accuracy around a switch")
+            ax.set_xlabel("steps from the switch (0 = first step with the new goal)")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(True, alpha=0.3)
+        axes[0].set_ylabel("per-step assignment accuracy\n(each method's own assignment)")
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), frameon=False)
+        fig.suptitle("Goals that switch: accuracy against time since a switch "
+                     "(training data, mean over seeds)")
+    return fig
+
+
+def fig_switches(results_dir: str | Path, out_dir: str | Path) -> list[Path]:
+    return save_figure(build_fig_switches(results_dir), out_dir, "fig_switches")
+
+
+def build_fig_dynamic_assignment(results_dir: str | Path, scenario: str, seed: int = 0,
+                                 episode: int = 0) -> Figure:
+    """lga's own posterior (its default preset's, e.g. the chain with its learned switch rate)
+    and the per-step eq. (7) over one demonstration of `scenario`, beside the true goals."""
+    what = f"fig_assignment_{scenario}"
+    results = Path(results_dir)
+    runs = cell_runs(results, "lga", seed, "default", scenario)
+    if not runs:
+        raise InputError(f"{what}: no lga run (default preset, seed {seed}) on {scenario} data")
+    n_demos = max(runs)
+    run = load_run(runs[n_demos])
+    record = next(r for r in read_results(results) if str(r["cell"]) == runs[n_demos].name)
+    demos = Demonstrations.load(results / str(record["dataset"]), field=f"{what}: dataset")
+    if demos.hidden_assignments is None or not 0 <= episode < demos.n_episodes:
+        raise InputError(f"{what}: episode {episode} with labels is not in {record['dataset']}")
+    from lga.methods import inferred_assignment
+
+    one = demos.subset(1, start=episode)
+    own = inferred_assignment(run.model, run.config, one, run.method_state)[0]  # [H, N, K]
+    step, _ = assignment_over_time(run.model, one, one_goal_per_agent=False)
+    eps = run.method_state.get("eps")
+    name = (f"lga's posterior ({run.config.posterior}" + (f", learned eps = {eps:.3f})" if
+                                                         run.config.posterior == "chain" and eps else ")"))
+    return _draw_assignment(step, own, demos.hidden_assignments[episode], name,
+                            f"lga's inferred goals over one {scenario} demonstration (episode {episode}, "
+                            f"seed {seed}; model trained on {n_demos} demonstrations)")
+
+
+def fig_dynamic_assignment(results_dir: str | Path, out_dir: str | Path, scenario: str,
+                           seed: int = 0) -> list[Path]:
+    return save_figure(build_fig_dynamic_assignment(results_dir, scenario, seed), out_dir,
+                       f"fig_assignment_{scenario}")
 
 
 # -------------------------------------------------------------------------------------------- all
@@ -461,12 +595,19 @@ def plot_all(results_dir: str | Path, out_dir: str | Path | None = None) -> list
     results = Path(results_dir)
     records = read_results(results)
     out = Path(out_dir) if out_dir is not None else results / "figures"
-    paths = fig2(records, out)
+    static = [r for r in records if r.get("scenario", "static") == "static"]
+    paths = fig2(static, out) if static else []
     seeds = sorted({int(r["seed"]) for r in records})
     seed = 0 if 0 in seeds else seeds[0]
     others: list[tuple[str, Callable[[], list[Path]]]] = [
         ("fig3", lambda: fig3(results, out, seed=seed)),
         ("fig_assignment", lambda: fig_assignment(results, out, seed=seed))]
+    dynamic = sorted({str(r["scenario"]) for r in records if r.get("scenario", "static") != "static"})
+    if dynamic:
+        others.append(("fig_switches", lambda: fig_switches(results, out)))
+    for scenario in dynamic:
+        others.append((f"fig_assignment_{scenario}", functools.partial(
+            fig_dynamic_assignment, results, out, scenario, seed=seed)))
     for name, make in others:
         try:
             paths += make()

@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -78,8 +78,11 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return state
 
 
-def save_model(run: Path, model: GaussianPolicy) -> None:
-    save_checkpoint(run / MODEL, {"model": model.state_dict(), "in_dim": model.in_dim})
+def save_model(run: Path, model: GaussianPolicy, method_state: dict[str, Any] | None = None) -> None:
+    """RUN/model.pt: the decoder, and the method's learned state (e.g. lga's switch rate), so
+    inference on new data uses what training learned."""
+    save_checkpoint(run / MODEL, {"model": model.state_dict(), "in_dim": model.in_dim,
+                                  "method": method_state or {}})
 
 
 @dataclass
@@ -90,6 +93,7 @@ class Run:
     model: GaussianPolicy
     config: TrainConfig
     info: dict[str, Any]  # config.json: training config, the data it saw, versions
+    method_state: dict[str, Any] = field(default_factory=dict)  # e.g. lga's learned switch rate
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
@@ -129,7 +133,10 @@ def load_run(run_dir: str | Path) -> Run:
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "
                          "retrain the run") from None
-    return Run(path=run, model=model.eval(), config=cfg, info=info)
+    method_state = state.get("method", {})
+    if not isinstance(method_state, dict):
+        raise InputError(f"RUN {run}: model.pt holds no valid method state; retrain the run")
+    return Run(path=run, model=model.eval(), config=cfg, info=info, method_state=method_state)
 
 
 def check_data_fits(info: dict[str, Any], demos: Demonstrations, field: str = "--data") -> None:

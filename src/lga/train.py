@@ -189,5 +189,5 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
         if stop_after is not None and it + 1 >= stop_after:
             break
     if run is not None and (stop_after is None or len(metrics) >= cfg.iterations):
-        save_model(run, model)
+        save_model(run, model, method.state_dict())
     return TrainResult(model=model, metrics=metrics)

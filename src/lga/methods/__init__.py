@@ -8,6 +8,7 @@ Adding a method: a file here with a class following `lga.methods.base.Method` an
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -37,13 +38,19 @@ def make_method(cfg: TrainConfig, demos: Demonstrations) -> Method:
     return REGISTRY[cfg.method](cfg, demos)
 
 
-def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstrations) -> np.ndarray:
+def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstrations,
+                        method_state: dict[str, Any] | None = None) -> np.ndarray:
     """The goal weights a trained method gives a dataset, in its own way  [M, H, N, K]:
-    lga's posterior, hard-em's hard assignment, bc's random permutation (drawn from its seed),
-    oracle's hidden labels (the one that reads them). An E-step has a uniform prior."""
+    lga's posterior, hard-em's hard assignment (or Viterbi path), bc's random permutation
+    (drawn from its seed), oracle's hidden labels (the one that reads them). `method_state` is
+    what training learned (lga's switch rate and prior; lga.runs.Run.method_state); without it
+    the configuration's starting values are used."""
     if cfg.method == "oracle" and demos.hidden_assignments is None:
         raise InputError("--data: oracle's assignment is the dataset's hidden labels, and this dataset "
                          "has none; use a generated dataset or a run of another method")
     data = TrainingData.from_demonstrations(demos, next(model.parameters()).device)
-    weights = make_method(cfg, demos).assign(model, data, iteration=cfg.iterations).weights  # [T, N, K]
+    method = make_method(cfg, demos)
+    if method_state:
+        method.load_state_dict(method_state)
+    weights = method.assign(model, data, iteration=cfg.iterations).weights  # [T, N, K]
     return weights.view(data.n_episodes, data.horizon, *weights.shape[1:]).cpu().numpy()
