@@ -216,3 +216,20 @@ def test_hard_em_viterbi_learns_the_switch_rate_and_follows_switches(swap_demos)
 
     viterbi = train(swap_demos, tiny("hard-em-viterbi"), monitor=monitor).metrics
     assert viterbi[-1]["acc_step"] > 0.85 and viterbi[-1]["switch_rate"] != viterbi[1]["switch_rate"]
+
+
+def test_em_goes_on_until_the_assignment_settles(swap_demos, tmp_path: Path):
+    cfg = tiny("lga", posterior="chain", iterations=2, max_iterations=12, settle_tol=0.01)
+    result = train(swap_demos, cfg)
+    changed = [r["changed"] for r in result.metrics]
+    assert 2 < len(changed) <= 12
+    assert all(c > 0.01 for c in changed[2:-1])  # it went on while the assignment moved ...
+    assert len(changed) == 12 or changed[-1] <= 0.01  # ... and stopped once it had settled
+    bc = train(swap_demos, tiny("bc", iterations=3, max_iterations=12))
+    assert len(bc.metrics) == 3  # a fixed assignment is settled at once
+    # resuming mid-way reaches the same number of iterations and the same weights
+    train(swap_demos, cfg, run_dir=tmp_path / "cut", stop_after=3)
+    resumed = train(swap_demos, cfg, run_dir=tmp_path / "cut", resume=True)
+    assert len(resumed.metrics) == len(result.metrics)
+    assert weights_bytes(resumed.model) == weights_bytes(result.model)
+    assert (tmp_path / "cut" / "model.pt").exists()

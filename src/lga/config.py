@@ -165,7 +165,11 @@ class TrainConfig:
 
     method: MethodName = opt("lga", "learning method")
     preset: PresetName = opt("default", "named defaults: default, or paper (Appendix C verbatim)")
-    iterations: int = opt(10, "EM steps (M-step rounds for bc and oracle)")
+    iterations: int = opt(10, "EM steps (M-step rounds for bc and oracle); the least, with max_iterations")
+    max_iterations: int | None = opt(None, "go on past `iterations` while more than settle_tol of the "
+                                           "(step, agent) assignments still change, up to this many")
+    settle_tol: float = opt(0.002, "share of (step, agent) argmax goals changing between E-steps "
+                                   "below which the assignment counts as settled")
     steps_per_iteration: int = opt(200, "Adam updates per M-step (when tol is unset)")
     tol: float | None = opt(None, "paper: repeat M-step epochs until the loss improves by less")
     max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs")
@@ -203,6 +207,11 @@ class TrainConfig:
                      "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
+        if self.max_iterations is not None and self.max_iterations < self.iterations:
+            raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
+                             "give a cap of at least iterations, or none")
+        if not 0 <= self.settle_tol < 1:
+            raise ValueError(f"settle_tol={self.settle_tol}: a share, use [0, 1)")
         if not self.lr > 0:
             raise ValueError(f"lr={self.lr}: must be > 0")
         if self.tol is not None and not self.tol > 0:

@@ -7,6 +7,7 @@ the K candidate goals; `m_step` fits the shared Gaussian decoder on those weight
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -127,6 +128,18 @@ def config_difference(a: TrainConfig, b: TrainConfig) -> str:
     return ""
 
 
+def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
+    """Whether training ends after `iteration` (0-based): at least `iterations` done and, with
+    `max_iterations`, the share of assignments that changed in the last E-step at most settle_tol
+    (a fixed assignment, bc's or oracle's, changes nothing: it ends at `iterations`, or at the
+    third iteration, the first with two E-steps to compare)."""
+    if iteration + 1 < cfg.iterations:
+        return False
+    if cfg.max_iterations is None or iteration + 1 >= cfg.max_iterations:
+        return True
+    return changed <= cfg.settle_tol  # False for NaN: no two E-steps compared yet
+
+
 def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = None,
           resume: bool = False, monitor: Monitor | None = None, progress: bool = False,
           stop_after: int | None = None, method: Method | None = None) -> TrainResult:
@@ -147,6 +160,7 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
     generator = torch.Generator().manual_seed(cfg.seed)
     metrics: list[dict[str, float]] = []
     start = 0
+    previous: torch.Tensor | None = None  # [T, N] argmax goals of the last E-step
     run = Path(run_dir) if run_dir is not None else None
     if run is not None:
         if resume:
@@ -164,17 +178,24 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
             method.load_state_dict(state["method"])
             metrics = list(state["metrics"])
             start = int(state["iteration"])
+            previous = state.get("argmax")
         else:
             start_run(run, cfg, demos)
     t0 = time.perf_counter() - (metrics[-1]["seconds"] if metrics else 0.0)
-    bar = tqdm(range(start, cfg.iterations), desc=cfg.method, unit="it", disable=not progress,
-               initial=start, total=cfg.iterations)
+    cap = cfg.max_iterations or cfg.iterations
+    if metrics and settled(cfg, len(metrics) - 1, metrics[-1]["changed"]):
+        start = cap  # killed after its last checkpoint, before model.pt: nothing left to train
+    bar = tqdm(range(start, cap), desc=cfg.method, unit="it", disable=not progress, initial=start, total=cap)
     for it in bar:
         # E-step (or the fixed assignment of bc / oracle), then M-step.
         assignment = method.assign(model, data, it)
         objective, steps = m_step(model, opt, assignment.weights, data, method.loss, cfg, generator)
+        argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
+        changed = math.nan if previous is None or it < 2 else float((argmax != previous).float().mean())
+        previous = argmax
         row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
-               "m_steps": steps, **assignment.extras, "seconds": round(time.perf_counter() - t0, 3)}
+               "m_steps": steps, **assignment.extras, "changed": changed,
+               "seconds": round(time.perf_counter() - t0, 3)}
         if monitor is not None:
             row.update(monitor(it, assignment.weights))
         metrics.append(row)
@@ -184,10 +205,11 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
             save_checkpoint(run / CHECKPOINT, {
                 "iteration": it + 1, "model": model.state_dict(), "optimizer": opt.state_dict(),
                 "generator": generator.get_state(), "method": method.state_dict(),
-                "metrics": metrics})
+                "metrics": metrics, "argmax": argmax})
             write_metrics(run / METRICS, metrics)
-        if stop_after is not None and it + 1 >= stop_after:
+        if settled(cfg, it, changed) or (stop_after is not None and it + 1 >= stop_after):
             break
-    if run is not None and (stop_after is None or len(metrics) >= cfg.iterations):
+    done = bool(metrics) and (len(metrics) >= cap or settled(cfg, len(metrics) - 1, metrics[-1]["changed"]))
+    if run is not None and done:
         save_model(run, model, method.state_dict())
     return TrainResult(model=model, metrics=metrics)
