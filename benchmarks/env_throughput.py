@@ -1,33 +1,37 @@
-"""Environment throughput: env-steps per second of the batched NavEnv against mpe2 (and JaxMARL).
+"""Environment throughput: env-steps per second of the batched NavEnv against mpe2, JaxMARL, the
+previous NavEnv and a memory floor, all measured in one run.
 
 One env-step is one step of one episode in which every agent acts once, so one batched step of
-B episodes counts as B env-steps. Measured, all in this one run on the same machine:
+B episodes counts as B env-steps. For each number of agents N (``--agents``, default 3, 10, 20)
+and batch size B, measured side by side:
 
-1. ``lga.env.NavEnv`` (N=3 agents, float32, CPU, torch's default thread count) at
-   B = 1, 1024 and 16384 parallel episodes.
-2. Farama ``mpe2.simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=25)``,
-   a single (B=1) PettingZoo parallel env: the baseline every ratio is taken against.
-3. JaxMARL's ``MPE_simple_spread_v3`` (continuous actions) under ``jax.jit(jax.vmap(env.step))``
-   at the same B values, only where ``import jaxmarl`` works (``pip install 'lga[jaxmarl]'``).
+1. ``lga.env.NavEnv`` (float32, CPU, its default fused numba backend), through ``step``
+   (reset + 25 steps per episode, random actions drawn before timing). At B = 1 also through
+   the whole-episode entry point ``NavEnv.rollout_episode`` with a policy that replays the same
+   pre-drawn actions ("rollout_episode").
+2. The previous NavEnv (``benchmarks/navenv_previous.py``, main at cf7270c), the same way.
+3. Farama ``mpe2.simple_spread_v3.parallel_env(N, continuous_actions=True, max_cycles=25)``,
+   one PettingZoo parallel env (B = 1), with pre-drawn actions.
+4. JaxMARL's ``MPE_simple_spread_v3`` (continuous) under ``jax.jit(jax.vmap(env.step))``, only
+   where ``import jaxmarl`` works (a side venv; see benchmarks/README.md). It resets episodes
+   itself inside ``step``, so it is timed per step; compilation is excluded. XLA runs on one
+   thread unless ``--jax-default-threads``.
+5. The memory floor of a fused step at (N, B): the least bytes one step must touch (read the
+   state, the actions, the goals and the assignment; write the new state, the observation, the
+   reward, the contact counts and the goals' copy), timed as a copy of that many bytes (half
+   read, half written) in this run ("floor: copy"), and those bytes at the copy bandwidth of a
+   256 MB buffer, which no cache holds ("floor: DRAM"). NavEnv is timed against it per step,
+   resets excluded ("NavEnv steps").
 
-Every implementation runs whole 25-step episodes: reset, then 25 steps with random actions. The
-reset is inside the timed region (a user pays for it too; JaxMARL resets automatically inside
-``step`` when an episode ends). Random actions are drawn before timing, one pool of 25 steps per
-implementation and batch size, reused by every episode. Each measurement is warmed up first (for
-JAX that includes compilation, which is excluded), then the number of episodes per repeat is
-calibrated to take about ``--target`` seconds, and the repeat is timed several times; the table
-reports the MEDIAN over repeats (the best is printed too and every repeat goes to ``--json``).
+Every row is warmed up, then calibrated to about ``--target`` seconds per repeat; the rows are
+measured in ``--rounds`` interleaved rounds (each round runs every row once, in the same order)
+and the tables report MEDIANS over rounds, every ratio taken between rows of this run. torch runs
+on one thread (``--threads``). The 1-minute load average is printed at the start, after every
+round and at the end (all in ``--json``): a busy machine slows every row, unevenly.
 
-The numbers are only as good as the machine is quiet: torch's intra-op threads wait for each
-other at every batched kernel, so another busy process on a small machine can slow the torch
-rows many times over (compare ``--threads 1``). The start's load average is printed and saved.
-
-Run from the repository root::
-
-    .venv/bin/python benchmarks/env_throughput.py            # about 1-2 minutes
-    .venv/bin/python benchmarks/env_throughput.py --quick    # a few seconds per row
-    .venv/bin/python benchmarks/env_throughput.py --json runs/env_throughput.json
-    .venv/bin/python benchmarks/env_throughput.py --threads 1  # torch on one thread
+    .venv/bin/python benchmarks/env_throughput.py                  # several minutes
+    .venv/bin/python benchmarks/env_throughput.py --quick --agents 3
+    /tmp/jaxvenv/bin/python benchmarks/env_throughput.py --json runs/env_throughput.json
 """
 
 from __future__ import annotations
@@ -47,141 +51,182 @@ from typing import Any
 import numpy as np
 import torch
 
-from lga.config import EnvConfig
-from lga.env import NavEnv
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from navenv_previous import NavEnv as PreviousNavEnv  # noqa: E402
 
-N_AGENTS = 3
+from lga.config import EnvConfig  # noqa: E402
+from lga.env import NavEnv  # noqa: E402
+
 HORIZON = 25
-BATCH_SIZES = (1, 1024, 16384)
-OURS = "lga NavEnv (torch CPU)"
+OURS = "lga NavEnv"
+OURS_EPISODE = "lga NavEnv.rollout_episode"
+OURS_STEPS = "lga NavEnv steps (no reset)"
+PREVIOUS = "previous NavEnv (cf7270c)"
 MPE2 = "mpe2 simple_spread_v3"
 JAXMARL = "JaxMARL MPE_simple_spread_v3"
+FLOOR_COPY = "floor: copy of the bytes"
+FLOOR_DRAM = "floor: bytes at DRAM bandwidth"
 
-# run(n_episodes) plays n whole episodes (reset + HORIZON steps each) and returns when done.
-EpisodeRunner = Callable[[int], None]
+# run(units) runs that many units (episodes, or steps for JaxMARL, or copies for a floor) and
+# returns the seconds that count (a runner may leave its own set-up out).
+Runner = Callable[[int], float]
 
 
 @dataclass
-class Measurement:
+class Row:
     implementation: str
+    n_agents: int
     batch_size: int
-    episodes_per_repeat: int
-    seconds: list[float] = field(default_factory=list)  # wall time of each timed repeat
+    env_steps_per_unit: int  # 0 for a floor row (its unit is one step's bytes)
+    run: Runner = field(repr=False)
+    units: int = 1
+    seconds: list[float] = field(default_factory=list)  # one per round
 
     @property
-    def env_steps_per_repeat(self) -> int:
-        return self.episodes_per_repeat * HORIZON * self.batch_size
+    def per_unit(self) -> float:
+        """Median seconds per unit over the rounds."""
+        return statistics.median(self.seconds) / self.units
 
     @property
-    def rates(self) -> list[float]:
-        return [self.env_steps_per_repeat / s for s in self.seconds]
-
-    @property
-    def median(self) -> float:
-        return statistics.median(self.rates)
-
-    @property
-    def best(self) -> float:
-        return max(self.rates)
+    def rate(self) -> float:
+        return self.env_steps_per_unit / self.per_unit
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d.update(env_steps_per_repeat=self.env_steps_per_repeat, env_steps_per_s=self.rates,
-                 median_env_steps_per_s=self.median, best_env_steps_per_s=self.best)
+        d = {k: v for k, v in asdict(self).items() if k != "run"}
+        d["median_seconds_per_unit"] = self.per_unit
+        if self.env_steps_per_unit:
+            d["median_env_steps_per_s"] = self.rate
         return d
 
 
-def measure(name: str, batch_size: int, run: EpisodeRunner, target_s: float,
-            repeats: int) -> Measurement:
-    """Warm up, calibrate the episodes per repeat to about target_s seconds, then time repeats."""
-    run(1)  # warm-up (allocator, caches, lazy initialisation)
-    start = time.perf_counter()
-    run(1)
-    one = time.perf_counter() - start
-    episodes = max(1, round(target_s / max(one, 1e-9)))
-    m = Measurement(name, batch_size, episodes)
-    if episodes == 1:  # the calibration run was a full (warm) repeat already
-        m.seconds.append(one)
-    while len(m.seconds) < repeats:
+def timed(body: Callable[[int], None]) -> Runner:
+    def run(units: int) -> float:
         start = time.perf_counter()
-        run(episodes)
-        m.seconds.append(time.perf_counter() - start)
-    print(f"  {name:<30} B={batch_size:<6} {m.median:>14,.0f} env-steps/s "
-          f"(best {m.best:,.0f}; {episodes} episodes x {repeats} repeats)", flush=True)
-    return m
-
-
-def replay(env: Any, actions: list[Any]) -> EpisodeRunner:
-    """Whole episodes: reset, then the pre-drawn actions, one per step (for any env with reset/step)."""
-
-    def run(n_episodes: int) -> None:
-        for _ in range(n_episodes):
-            env.reset()
-            for a in actions:
-                env.step(a)
-
+        body(units)
+        return time.perf_counter() - start
     return run
 
 
-def navenv_runner(batch_size: int, seed: int) -> EpisodeRunner:
-    env = NavEnv(EnvConfig(n_agents=N_AGENTS, n_goals=N_AGENTS, horizon=HORIZON),
-                 batch_size=batch_size, dtype=torch.float32)
+def random_actions(batch: int, n: int, seed: int) -> list[torch.Tensor]:
     gen = torch.Generator().manual_seed(seed)
-    actions = [torch.rand(batch_size, N_AGENTS, 2, generator=gen) * 2 - 1 for _ in range(HORIZON)]
-    env.reset(seed=seed)
-    return replay(env, actions)
+    return [torch.rand(batch, n, 2, generator=gen) * 2 - 1 for _ in range(HORIZON)]
 
 
-def mpe2_runner(seed: int) -> EpisodeRunner:
+def episodes(env: Any, actions: list[torch.Tensor]) -> Runner:
+    """Whole episodes through reset / step (for both NavEnv versions)."""
+    def body(units: int) -> None:
+        for _ in range(units):
+            env.reset()
+            for a in actions:
+                env.step(a)
+    return timed(body)
+
+
+def steps_only(env: NavEnv, actions: list[torch.Tensor]) -> Runner:
+    """HORIZON steps per unit, each unit after an untimed reset."""
+    def run(units: int) -> float:
+        total = 0.0
+        for _ in range(units):
+            env.reset()
+            start = time.perf_counter()
+            for a in actions:
+                env.step(a)
+            total += time.perf_counter() - start
+        return total
+    return run
+
+
+def rollout_episodes(env: NavEnv, actions: list[torch.Tensor]) -> Runner:
+    """Whole episodes through NavEnv.rollout_episode, the policy replaying the actions."""
+    t = [0]
+
+    def replay(obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        a = actions[t[0] % HORIZON]
+        t[0] += 1
+        return a
+
+    def body(units: int) -> None:
+        for _ in range(units):
+            env.rollout_episode(replay)
+    return timed(body)
+
+
+def mpe2_runner(n: int, seed: int) -> Runner:
     from mpe2 import simple_spread_v3
 
-    env = simple_spread_v3.parallel_env(N=N_AGENTS, continuous_actions=True, max_cycles=HORIZON)
+    env = simple_spread_v3.parallel_env(N=n, continuous_actions=True, max_cycles=HORIZON)
     env.reset(seed=seed)
-    agents = list(env.agents)
     rng = np.random.default_rng(seed)
-    actions = [{a: rng.random(5, dtype=np.float32) for a in agents} for _ in range(HORIZON)]
-    return replay(env, actions)
+    actions = [{a: rng.random(5, dtype=np.float32) for a in env.agents} for _ in range(HORIZON)]
+    return episodes(env, actions)  # type: ignore[arg-type]
 
 
-def jaxmarl_runner(batch_size: int, seed: int) -> EpisodeRunner:
+def jaxmarl_runner(n: int, batch: int, seed: int) -> Runner:
     import jax
     import jaxmarl
     from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT
 
-    # JaxMARL's step_env sets done = (steps taken before this one) >= max_steps, so an episode
-    # lasts max_steps + 1 calls of step; max_steps = HORIZON - 1 gives HORIZON-step episodes.
-    env = jaxmarl.make("MPE_simple_spread_v3", num_agents=N_AGENTS, num_landmarks=N_AGENTS,
+    # JaxMARL ends an episode when the steps taken before this one reach max_steps, so an
+    # episode lasts max_steps + 1 calls of step: max_steps = HORIZON - 1 gives HORIZON steps.
+    env = jaxmarl.make("MPE_simple_spread_v3", num_agents=n, num_landmarks=n,
                        action_type=CONTINUOUS_ACT, max_steps=HORIZON - 1)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
     key = jax.random.PRNGKey(seed)
     key, k_reset, k_act, k_step = jax.random.split(key, 4)
-    _, state = reset(jax.random.split(k_reset, batch_size))
+    _, state = reset(jax.random.split(k_reset, batch))
     act_keys = jax.random.split(k_act, len(env.agents))
-    actions = [
-        {a: jax.random.uniform(jax.random.fold_in(k, t), (batch_size, 5))
-         for a, k in zip(env.agents, act_keys, strict=True)}
-        for t in range(HORIZON)
-    ]
-    keys = jax.random.split(k_step, HORIZON * batch_size)
-    step_keys = list(keys.reshape(HORIZON, batch_size, *keys.shape[1:]))
+    actions = [{a: jax.random.uniform(jax.random.fold_in(k, t), (batch, 5))
+                for a, k in zip(env.agents, act_keys, strict=True)} for t in range(HORIZON)]
+    keys = jax.random.split(k_step, HORIZON * batch)
+    step_keys = list(keys.reshape(HORIZON, batch, *keys.shape[1:]))
     jax.block_until_ready((actions, step_keys))
-    # Compile outside every timed region (measure()'s warm-up episode would include it).
-    out = step(step_keys[0], state, actions[0])
-    jax.block_until_ready(out)
-    holder = [state]
+    jax.block_until_ready(step(step_keys[0], state, actions[0]))  # compile outside the timing
+    holder = [state, 0]
 
-    def run(n_episodes: int) -> None:
-        # env.step resets an episode itself when it ends (after max_steps = HORIZON steps), so
-        # HORIZON steps per episode include the reset, as for the other implementations.
-        s = holder[0]
-        for _ in range(n_episodes):
-            for k, a in zip(step_keys, actions, strict=True):
-                _, s, _, _, _ = step(k, s, a)
+    def body(units: int) -> None:
+        s, t = holder
+        for _ in range(units):
+            _, s, _, _, _ = step(step_keys[t], s, actions[t])
+            t = (t + 1) % HORIZON
         jax.block_until_ready(s)
-        holder[0] = s
+        holder[0], holder[1] = s, t
+    return timed(body)
 
-    return run
+
+def step_bytes(n: int, batch: int, itemsize: int = 4) -> int:
+    """The least bytes one fused step touches at N = K agents: read pos, vel, action [B, N, 2],
+    goals [B, K, 2] and the assignment [B, N] (int64); write pos, vel, the observation
+    [B, N, D], the reward [B, N], the contact counts [B, N] (int64) and the goals' copy."""
+    d = EnvConfig(n_agents=n, n_goals=n).obs_dim
+    xy = batch * n * 2 * itemsize
+    read = 3 * xy + xy + batch * n * 8
+    write = 2 * xy + batch * n * d * itemsize + batch * n * itemsize + batch * n * 8 + xy
+    return read + write
+
+
+def copy_runner(nbytes: int) -> Runner:
+    """Copies of nbytes / 2 bytes (so nbytes are touched: half read, half written)."""
+    src = torch.rand(max(nbytes // 8, 1))
+    dst = torch.empty_like(src)
+
+    def body(units: int) -> None:
+        for _ in range(units):
+            dst.copy_(src)
+    return timed(body)
+
+
+def dram_bandwidth(repeats: int = 5) -> float:
+    """Bytes per second touched by a copy of 256 MB (read + written), median of repeats."""
+    n = 2 ** 28 // 4
+    src, dst = torch.rand(n), torch.empty(n)
+    dst.copy_(src)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        dst.copy_(src)
+        times.append(time.perf_counter() - start)
+    return 2 * n * 4 / statistics.median(times)
 
 
 def jaxmarl_available() -> bool:
@@ -192,80 +237,149 @@ def jaxmarl_available() -> bool:
     return True
 
 
-def print_table(results: list[Measurement]) -> None:
-    base = next(m.median for m in results if m.implementation == MPE2)
-    jax_at = {m.batch_size: m.median for m in results if m.implementation == JAXMARL}
-    header = f"{'implementation':<30} {'B':>6} {'env-steps/s':>14} {'vs mpe2':>9}"
-    if jax_at:
-        header += f" {'vs JaxMARL':>11}"
-    print("\n" + header)
-    print("-" * len(header))
-    for m in results:
-        line = (f"{m.implementation:<30} {m.batch_size:>6} {m.median:>14,.0f} "
-                f"{m.median / base:>8.1f}x")
-        if jax_at:
-            vs = (f"{m.median / jax_at[m.batch_size]:>10.2f}x"
-                  if m.implementation == OURS and m.batch_size in jax_at else f"{'':>11}")
-            line += " " + vs
-        print(line)
-    print("(env-steps/s: median over repeats; ratios against the baseline measured in this run)")
+def build_rows(agents: list[int], batches: dict[int, list[int]], seed: int,
+               with_jax: bool, with_previous: bool) -> list[Row]:
+    rows: list[Row] = []
+    for n in agents:
+        cfg = EnvConfig(n_agents=n, n_goals=n, horizon=HORIZON)
+        rows.append(Row(MPE2, n, 1, HORIZON, mpe2_runner(n, seed)))
+        for b in batches[n]:
+            actions = random_actions(b, n, seed)
+            ours = NavEnv(cfg, batch_size=b)
+            rows.append(Row(OURS, n, b, HORIZON * b, episodes(ours, actions)))
+            if b == 1:
+                rows.append(Row(OURS_EPISODE, n, b, HORIZON,
+                                rollout_episodes(NavEnv(cfg, batch_size=1), actions)))
+            else:
+                rows.append(Row(OURS_STEPS, n, b, HORIZON * b, steps_only(ours, actions)))
+            if with_previous:
+                rows.append(Row(PREVIOUS, n, b, HORIZON * b,
+                                episodes(PreviousNavEnv(cfg, batch_size=b), actions)))
+            if with_jax:
+                rows.append(Row(JAXMARL, n, b, b, jaxmarl_runner(n, b, seed)))
+            if b > 1:
+                rows.append(Row(FLOOR_COPY, n, b, 0, copy_runner(step_bytes(n, b))))
+    return rows
+
+
+def calibrate(row: Row, target: float) -> None:
+    row.run(1)  # warm-up: allocator, caches, compiled kernels
+    one = row.run(1)
+    row.units = max(1, round(target / max(one, 1e-9)))
+
+
+def fmt_rate(x: float) -> str:
+    return f"{x:>14,.0f}"
+
+
+def report(rows: list[Row], dram_bw: float) -> dict[str, Any]:
+    """Print the tables; return the acceptance ratios."""
+    ratios: dict[str, Any] = {}
+    for n in sorted({r.n_agents for r in rows}):
+        mine = [r for r in rows if r.n_agents == n]
+        mpe2 = next((r.rate for r in mine if r.implementation == MPE2), None)
+        jax_at = {r.batch_size: r.rate for r in mine if r.implementation == JAXMARL}
+        prev_at = {r.batch_size: r.rate for r in mine if r.implementation == PREVIOUS}
+        header = (f"{'N=' + str(n):<6}{'implementation':<32} {'B':>6} {'env-steps/s':>14} "
+                  f"{'vs mpe2':>9} {'vs JaxMARL':>11} {'vs previous':>12}")
+        print("\n" + header + "\n" + "-" * len(header))
+        for r in mine:
+            if not r.env_steps_per_unit:
+                continue
+            vs_jax = (f"{r.rate / jax_at[r.batch_size]:>10.1f}x"
+                      if r.implementation in (OURS, OURS_EPISODE, OURS_STEPS) and r.batch_size in jax_at
+                      else f"{'':>11}")
+            vs_prev = (f"{r.rate / prev_at[r.batch_size]:>11.1f}x"
+                       if r.implementation in (OURS, OURS_EPISODE, OURS_STEPS) and r.batch_size in prev_at
+                       else f"{'':>12}")
+            vs_mpe2 = f"{r.rate / mpe2:>8.1f}x" if mpe2 else f"{'':>9}"
+            print(f"{'':<6}{r.implementation:<32} {r.batch_size:>6} {fmt_rate(r.rate)} {vs_mpe2} "
+                  f"{vs_jax} {vs_prev}")
+            key = f"N={n},B={r.batch_size},{r.implementation}"
+            ratios[key] = {"env_steps_per_s": r.rate,
+                           "vs_mpe2": r.rate / mpe2 if mpe2 else None,
+                           "vs_jaxmarl": r.rate / jax_at[r.batch_size] if r.batch_size in jax_at else None,
+                           "vs_previous": r.rate / prev_at[r.batch_size] if r.batch_size in prev_at else None}
+        for b in sorted({r.batch_size for r in mine if r.implementation == FLOOR_COPY}):
+            at_b = {r.implementation: r.per_unit for r in mine if r.batch_size == b}
+            step_t, copy_t = at_b[OURS_STEPS] / HORIZON, at_b[FLOOR_COPY]
+            nbytes = step_bytes(n, b)
+            dram_t = nbytes / dram_bw
+            print(f"{'':<6}memory floor at B={b}: a step touches >= {nbytes / 1e6:.2f} MB; NavEnv step "
+                  f"{step_t * 1e6:,.0f} us = {step_t / copy_t:.1f}x a copy of those bytes "
+                  f"({copy_t * 1e6:,.0f} us), {step_t / dram_t:.1f}x them at DRAM bandwidth "
+                  f"({dram_t * 1e6:,.0f} us at {dram_bw / 1e9:.1f} GB/s)")
+            ratios[f"N={n},B={b},floor"] = {"bytes": nbytes, "step_s": step_t, "copy_s": copy_t,
+                                            "dram_s": dram_t, "step_over_copy": step_t / copy_t,
+                                            "step_over_dram": step_t / dram_t}
+    print("(medians over interleaved rounds; every ratio between rows of this run)")
+    return ratios
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="shorter repeats, fewer of them")
-    parser.add_argument("--json", type=Path, default=None, metavar="PATH",
-                        help="write every measurement and the machine details to PATH")
-    parser.add_argument("--target", type=float, default=None,
-                        help="seconds per timed repeat (default 1.0, or 0.2 with --quick)")
-    parser.add_argument("--repeats", type=int, default=None,
-                        help="timed repeats per row (default 5, or 3 with --quick)")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch intra-op threads (default: torch's own default)")
+    parser.add_argument("--quick", action="store_true", help="shorter repeats, 3 rounds")
+    parser.add_argument("--agents", default="3,10,20", help="comma-separated N values")
+    parser.add_argument("--batch-sizes", default=None,
+                        help="comma-separated B values for every N (default: 1,1024,16384 for "
+                             "N = 3 and 1024,16384 otherwise)")
+    parser.add_argument("--json", type=Path, default=None, metavar="PATH")
+    parser.add_argument("--target", type=float, default=None, help="seconds per repeat (0.5; 0.2 quick)")
+    parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (5; 3 quick)")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    parser.add_argument("--no-previous", action="store_true", help="skip the previous NavEnv")
+    parser.add_argument("--no-jax", action="store_true", help="skip JaxMARL even if installed")
+    parser.add_argument("--jax-default-threads", action="store_true",
+                        help="let XLA use its default thread pool (default: one thread)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.threads is not None:
-        if args.threads < 1:
-            parser.error("--threads must be >= 1")
-        torch.set_num_threads(args.threads)
-    target = args.target if args.target is not None else (0.2 if args.quick else 1.0)
-    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 5)
-    if target <= 0 or repeats < 1:
-        parser.error("--target must be > 0 and --repeats >= 1")
-
-    t_start = time.perf_counter()
-    threads = torch.get_num_threads()
-    meta: dict[str, Any] = {
-        "python": sys.version.split()[0], "platform": platform.platform(),
-        "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": threads,
-        "numpy": np.__version__, "quick": args.quick, "target_s": target, "repeats": repeats,
-        "n_agents": N_AGENTS, "horizon": HORIZON, "statistic": "median",
-        "load_average_at_start": list(os.getloadavg()),
-    }
-    print(f"torch {torch.__version__}, {threads} torch threads, {os.cpu_count()} CPUs "
-          f"(1-min load average {os.getloadavg()[0]:.2f}); N={N_AGENTS}, {HORIZON}-step "
-          f"episodes, ~{target:g} s x {repeats} repeats per row")
-
-    results: list[Measurement] = []
-    for b in BATCH_SIZES:
-        results.append(measure(OURS, b, navenv_runner(b, args.seed), target, repeats))
-    results.append(measure(MPE2, 1, mpe2_runner(args.seed), target, repeats))
-    if jaxmarl_available():
-        import jax
-
-        meta["jax"] = jax.__version__
-        meta["jax_devices"] = [str(d) for d in jax.devices()]
-        for b in BATCH_SIZES:
-            results.append(measure(JAXMARL, b, jaxmarl_runner(b, args.seed), target, repeats))
+    if not args.jax_default_threads:
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false "
+                                   "intra_op_parallelism_threads=1").strip()
+    torch.set_num_threads(args.threads)
+    target = args.target if args.target is not None else (0.2 if args.quick else 0.5)
+    rounds = args.rounds if args.rounds is not None else (3 if args.quick else 5)
+    agents = [int(a) for a in args.agents.split(",")]
+    if args.batch_sizes:
+        batches = {n: [int(b) for b in args.batch_sizes.split(",")] for n in agents}
     else:
-        print("jaxmarl not installed (pip install 'lga[jaxmarl]')")
+        batches = {n: [1, 1024, 16384] if n <= 3 else [1024, 16384] for n in agents}
+    with_jax = not args.no_jax and jaxmarl_available()
 
-    print_table(results)
-    print(f"total wall time {time.perf_counter() - t_start:.0f} s")
+    loads = [os.getloadavg()[0]]
+    start = time.perf_counter()
+    print(f"torch {torch.__version__} on {torch.get_num_threads()} thread(s), {os.cpu_count()} CPUs, "
+          f"1-min load average {loads[0]:.2f}; {HORIZON}-step episodes; ~{target:g} s per repeat, "
+          f"{rounds} interleaved rounds" + ("" if with_jax else "; JaxMARL not installed"))
+    rows = build_rows(agents, batches, args.seed, with_jax, not args.no_previous)
+    for row in rows:
+        calibrate(row, target)
+    dram_bw = dram_bandwidth()
+    for k in range(rounds):
+        for row in rows:
+            row.seconds.append(row.run(row.units))
+        loads.append(os.getloadavg()[0])
+        print(f"  round {k + 1}/{rounds} done, load average {loads[-1]:.2f}", flush=True)
+    ratios = report(rows, dram_bw)
+    loads.append(os.getloadavg()[0])
+    print(f"total wall time {time.perf_counter() - start:.0f} s; load average at the end {loads[-1]:.2f}")
     if args.json is not None:
+        meta: dict[str, Any] = {
+            "python": sys.version.split()[0], "platform": platform.platform(),
+            "cpu_count": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "numpy": np.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "rounds": rounds,
+            "target_s": target, "horizon": HORIZON, "statistic": "median over rounds",
+            "load_average_1min": loads, "dram_copy_bandwidth_bytes_per_s": dram_bw,
+        }
+        if with_jax:
+            import jax
+
+            meta.update(jax=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""))
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        payload = {"meta": meta, "results": [m.to_dict() for m in results]}
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        args.json.write_text(json.dumps({"meta": meta, "rows": [r.to_dict() for r in rows],
+                                         "ratios": ratios}, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 

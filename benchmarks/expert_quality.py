@@ -13,17 +13,26 @@ later cannot be reached in time); for relay, "completed": the share of agents th
 every one of their K / N landmarks at least once (relay's "success" is near zero by design: an
 agent that arrives turns to its next landmark, so only an arrival in the very last step counts).
 
+With --vs-agents: success and collisions of the expert (noise 0.1) against N = K in three
+settings of the static task: the paper's fixed arena [-1, 1]^2 with 25 steps; the arena scaled
+as sqrt(N / 3) with 25 steps; and `lga.env.scaled_env_config` (arena and horizon scaled).
+Colliding pairs are summed over an episode's steps; per agent-step they compare across horizons.
+
     .venv/bin/python benchmarks/expert_quality.py [--episodes 20000] [--noise 0.1] [--scenario swap]
+    .venv/bin/python benchmarks/expert_quality.py --vs-agents [--episodes 1000] [--agents 3,10,20,50]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import time
+from dataclasses import replace
 
 import torch
 
 from lga.config import SCENARIOS, EnvConfig, ModelConfig, scenario_config
-from lga.env import NavEnv
+from lga.env import NavEnv, scaled_env_config
 from lga.evaluate import random_network
 from lga.expert import PDExpert
 from lga.rollout import Policy, rollout
@@ -43,6 +52,7 @@ def quality(policy: Policy, config: EnvConfig, episodes: int, seed: int, noise: 
         "colliding pairs": float(tr.collisions.sum(dim=(1, 2)).float().mean() / 2),
         "success": float(reached.float().mean()),
     }
+    row["pairs per agent-step"] = row["colliding pairs"] / (config.n_agents * config.horizon)
     if config.scenario != "static":
         row["switches/agent"] = float((z[:, 1:] != z[:, :-1]).sum(1).float().mean())
         row["changed steps"] = float((z != z[:, :1]).float().mean())
@@ -60,6 +70,29 @@ def quality(policy: Policy, config: EnvConfig, episodes: int, seed: int, noise: 
     return row
 
 
+def agents_table(agents: list[int], episodes: int, seed: int, noise: float) -> None:
+    """The expert against N = K: fixed arena, scaled arena with 25 steps, scaled arena and horizon."""
+    print(f"PD expert, noise {noise:g}, {episodes} episodes per cell (a quarter for N >= 50), "
+          f"seed {seed}; 1-min load average {os.getloadavg()[0]:.2f}")
+    header = (f"{'N':>3} {'setting':<28} {'arena':>6} {'H':>4} {'success':>8} {'colliding pairs':>16} "
+              f"{'per agent-step':>15} {'final dist':>11}")
+    print(header + "\n" + "-" * len(header))
+    for n in agents:
+        scaled = scaled_env_config(n)
+        settings = {
+            "fixed arena (paper)": EnvConfig(n_agents=n, n_goals=n),
+            "scaled arena, 25 steps": replace(scaled, horizon=EnvConfig().horizon),
+            "scaled arena and horizon": scaled,
+        }
+        m = episodes if n < 50 else max(episodes // 4, 1)
+        for name, cfg in settings.items():
+            start = time.perf_counter()
+            r = quality(PDExpert(), cfg, m, seed, noise)
+            print(f"{n:>3} {name:<28} {cfg.arena:>6.2f} {cfg.horizon:>4} {r['success']:>8.3f} "
+                  f"{r['colliding pairs']:>16.1f} {r['pairs per agent-step']:>15.4f} "
+                  f"{r['final distance']:>11.3f}   ({time.perf_counter() - start:.0f} s)", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=20000)
@@ -68,8 +101,14 @@ def main() -> None:
     p.add_argument("--scenario", default="static", choices=SCENARIOS)
     p.add_argument("--goals", type=int, default=None, help="K (default: the scenario's)")
     p.add_argument("--horizon", type=int, default=None, help="H (default: the scenario's)")
+    p.add_argument("--vs-agents", action="store_true", help="the expert against N, fixed and scaled arena")
+    p.add_argument("--agents", default="3,5,8,10,12,20,50", help="N values for --vs-agents")
     args = p.parse_args()
     torch.set_num_threads(1)
+    if args.vs_agents:
+        episodes = 1000 if args.episodes == p.get_default("episodes") else args.episodes
+        agents_table([int(a) for a in args.agents.split(",")], episodes, args.seed, args.noise)
+        return
     given = {k: v for k, v in (("n_goals", args.goals), ("horizon", args.horizon)) if v is not None}
     cfg = scenario_config(args.scenario, **given)
     m, seed = args.episodes, args.seed

@@ -1,4 +1,8 @@
-"""Our batched physics against Farama mpe2 simple_spread_v3, step by step, in float64."""
+"""Our batched physics against Farama mpe2 simple_spread_v3, step by step, in float64.
+
+For N = 2, 3 and 5 agents and both step implementations (the fused numba kernels and the torch
+formulation): positions and velocities to 1e-9, contact indicators exactly.
+"""
 
 from __future__ import annotations
 
@@ -10,21 +14,22 @@ from mpe2 import simple_spread_v3
 from lga.config import EnvConfig
 from lga.env import NavEnv, to_mpe2_action
 
-N = 3
-EPISODES = 200
+HORIZON = 25
+EPISODES = {2: 80, 3: 100, 5: 40}  # per N; crowded halves make every N collide often
 
 
-def scenes(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Half uniform starts, half crowded starts (agents within 0.25 of each other)."""
-    pos = rng.uniform(-1, 1, size=(EPISODES, N, 2))
-    crowded = EPISODES // 2
-    pos[:crowded] = rng.uniform(-0.12, 0.12, size=(crowded, N, 2)) + rng.uniform(-0.5, 0.5, (crowded, 1, 2))
-    landmarks = rng.uniform(-1, 1, size=(EPISODES, N, 2))
+def scenes(rng: np.random.Generator, n: int, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Half uniform starts, half crowded starts (agents within about 0.25 of each other)."""
+    pos = rng.uniform(-1, 1, size=(episodes, n, 2))
+    crowded = episodes // 2
+    pos[:crowded] = rng.uniform(-0.12, 0.12, size=(crowded, n, 2)) + rng.uniform(-0.5, 0.5, (crowded, 1, 2))
+    landmarks = rng.uniform(-1, 1, size=(episodes, n, 2))
     return pos, landmarks
 
 
 def mpe2_episode(pos0: np.ndarray, landmarks: np.ndarray, actions: np.ndarray, seed: int):
-    env = simple_spread_v3.parallel_env(N=N, continuous_actions=True, max_cycles=25)
+    n = pos0.shape[0]
+    env = simple_spread_v3.parallel_env(N=n, continuous_actions=True, max_cycles=HORIZON)
     env.reset(seed=seed)
     world = env.unwrapped.world
     scenario = env.unwrapped.scenario
@@ -45,32 +50,38 @@ def mpe2_episode(pos0: np.ndarray, landmarks: np.ndarray, actions: np.ndarray, s
     return np.array(pos), np.array(vel), np.array(hits)
 
 
-@pytest.fixture(scope="module")
-def rollouts():
-    rng = np.random.default_rng(1234)
-    pos0, landmarks = scenes(rng)
-    actions = rng.uniform(-1.3, 1.3, size=(EPISODES, 25, N, 2))  # beyond [-1, 1] to test clipping
-    ours = NavEnv(EnvConfig(), batch_size=EPISODES, dtype=torch.float64)
-    ours.reset(seed=0, options={"agent_pos": pos0, "landmark_pos": landmarks})
-    our_pos, our_vel, our_hits = [], [], []
-    for t in range(25):
-        out = ours.step(torch.from_numpy(actions[:, t]))
-        our_pos.append(ours.state.pos.numpy().copy())
-        our_vel.append(ours.state.vel.numpy().copy())
-        our_hits.append(out.collisions.numpy().copy())
-    ref = [mpe2_episode(pos0[e], landmarks[e], actions[e], seed=e) for e in range(EPISODES)]
-    return (np.stack(our_pos, 1), np.stack(our_vel, 1), np.stack(our_hits, 1),
+@pytest.fixture(scope="module", params=sorted(EPISODES))
+def reference(request):
+    """Scenes, actions and mpe2's rollout of them for one N (computed once per module)."""
+    n = request.param
+    rng = np.random.default_rng(1234 + n)
+    pos0, landmarks = scenes(rng, n, EPISODES[n])
+    actions = rng.uniform(-1.3, 1.3, size=(EPISODES[n], HORIZON, n, 2))  # beyond [-1, 1]: clipping
+    ref = [mpe2_episode(pos0[e], landmarks[e], actions[e], seed=e) for e in range(EPISODES[n])]
+    return (n, pos0, landmarks, actions,
             np.stack([r[0] for r in ref]), np.stack([r[1] for r in ref]), np.stack([r[2] for r in ref]))
 
 
-def test_positions_and_velocities_match_mpe2(rollouts):
-    our_pos, our_vel, _, ref_pos, ref_vel, _ = rollouts
+def ours(reference, backend: str):
+    n, pos0, landmarks, actions = reference[:4]
+    env = NavEnv(EnvConfig(n_agents=n, n_goals=n), batch_size=len(pos0), dtype=torch.float64,
+                 backend=backend)
+    env.reset(seed=0, options={"agent_pos": pos0, "landmark_pos": landmarks})
+    pos, vel, hits = [], [], []
+    for t in range(HORIZON):
+        out = env.step(torch.from_numpy(actions[:, t]))
+        pos.append(env.state.pos.numpy().copy())
+        vel.append(env.state.vel.numpy().copy())
+        hits.append(out.collisions.numpy().copy())
+    return np.stack(pos, 1), np.stack(vel, 1), np.stack(hits, 1)
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_positions_velocities_and_contacts_match_mpe2(reference, backend):
+    ref_pos, ref_vel, ref_hits = reference[4:]
+    our_pos, our_vel, our_hits = ours(reference, backend)
     np.testing.assert_allclose(our_pos, ref_pos, rtol=0, atol=1e-9)
     np.testing.assert_allclose(our_vel, ref_vel, rtol=0, atol=1e-9)
-
-
-def test_collision_indicator_matches_mpe2(rollouts):
-    _, _, our_hits, _, _, ref_hits = rollouts
     assert ref_hits.sum() > 100, "the crowded starts must produce collisions for the test to bite"
     np.testing.assert_array_equal(our_hits, ref_hits)
 

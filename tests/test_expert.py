@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from lga.env import NavEnv
+from lga.env import NavEnv, scaled_env_config
 from lga.expert import PDExpert
 from lga.rollout import rollout
 
@@ -25,3 +25,17 @@ def test_expert_follows_the_assignment_not_the_nearest_landmark():
     b = rollout(env, PDExpert(), options={**scene, "assignment": [1, 2, 0]})
     assert (a.final_distance < 0.1).all() and (b.final_distance < 0.1).all()
     assert torch.linalg.vector_norm(a.positions[0, -1] - b.positions[0, -1], dim=-1).min() > 0.5
+
+
+def test_expert_succeeds_with_many_agents_in_the_scaled_arena():
+    cfg = scaled_env_config(10)
+    tr = rollout(NavEnv(cfg, batch_size=200), PDExpert(), seed=0, noise=0.1)
+    assert (tr.final_distance < cfg.success_radius).float().mean().item() > 0.9
+
+
+def test_expert_reaches_its_landmark_among_spare_ones():
+    cfg = scaled_env_config(5, n_goals=8)  # K > N: three landmarks nobody is assigned
+    tr = rollout(NavEnv(cfg, batch_size=300), PDExpert(), seed=1, noise=0.1)
+    assert tr.observations.shape == (300, cfg.horizon, 5, cfg.obs_dim)
+    assert tr.goals.shape == (300, cfg.horizon, 8, 2)
+    assert (tr.final_distance < cfg.success_radius).float().mean().item() > 0.9

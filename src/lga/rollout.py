@@ -2,37 +2,32 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from lga.env import NavEnv, assigned_goal
+from lga.env import NavEnv, Policy, Trajectories, assigned_goal
 
-# pi(a | o, g): obs [B, N, D], assigned goal [B, N, 2] (absolute) -> action [B, N, 2]
-Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-@dataclass
-class Trajectories:
-    """B recorded episodes of horizon H. `assignments` is the hidden label: evaluation only."""
-
-    observations: torch.Tensor  # [B, H, N, D]
-    actions: torch.Tensor  # [B, H, N, 2] executed (noisy, clipped) actions
-    goals: torch.Tensor  # [B, H, K, 2] G^t seen at step t
-    rewards: torch.Tensor  # [B, H, N]
-    collisions: torch.Tensor  # [B, H, N]
-    assignments: torch.Tensor  # [B, H, N] z^t
-    positions: torch.Tensor  # [B, H + 1, N, 2] including the start
-    final_distance: torch.Tensor  # [B, N] to the assigned landmark after the last step
+__all__ = ["Policy", "Trajectories", "rollout", "rollout_stepwise"]
 
 
-@torch.no_grad()
 def rollout(env: NavEnv, policy: Policy, seed: int | None = None,
             options: dict[str, Any] | None = None, noise: float = 0.0,
             noise_generator: torch.Generator | None = None) -> Trajectories:
-    """Run one episode in each of the env's B slots with the policy following z^t."""
+    """Run one episode in each of the env's B slots with the policy following z^t.
+
+    Through `NavEnv.rollout_episode`: with the numba backend a whole episode costs one kernel
+    call per step; the result is `rollout_stepwise`'s, bit for bit.
+    """
+    return env.rollout_episode(policy, seed=seed, options=options, noise=noise,
+                               noise_generator=noise_generator)
+
+
+@torch.no_grad()
+def rollout_stepwise(env: NavEnv, policy: Policy, seed: int | None = None,
+                     options: dict[str, Any] | None = None, noise: float = 0.0,
+                     noise_generator: torch.Generator | None = None) -> Trajectories:
+    """`rollout` through the public `reset` / `step` API, one step at a time (the reference)."""
     obs, goals = env.reset(seed=seed, options=options)
     h = env.config.horizon
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in
