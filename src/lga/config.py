@@ -171,6 +171,9 @@ class TrainConfig:
     settle_tol: float = opt(0.002, "share of (step, agent) argmax goals changing between E-steps "
                                    "below which the assignment counts as settled")
     steps_per_iteration: int = opt(200, "Adam updates per M-step (when tol is unset)")
+    step_epochs: float | None = opt(None, "cap those updates at this many passes over the (step, agent) "
+                                          "pairs: on little data a decoder fitted longer memorises each "
+                                          "observation's action and stops telling goals apart")
     tol: float | None = opt(None, "paper: repeat M-step epochs until the loss improves by less")
     max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs")
     lr: float = opt(1e-3, "Adam learning rate")
@@ -210,6 +213,8 @@ class TrainConfig:
         if self.max_iterations is not None and self.max_iterations < self.iterations:
             raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
                              "give a cap of at least iterations, or none")
+        if self.step_epochs is not None and not self.step_epochs > 0:
+            raise ValueError(f"step_epochs={self.step_epochs}: must be > 0 (or unset for no cap)")
         if not 0 <= self.settle_tol < 1:
             raise ValueError(f"settle_tol={self.settle_tol}: a share, use [0, 1)")
         if not self.lr > 0:

@@ -45,6 +45,15 @@ def _loss(model: GaussianPolicy, kind: Loss, x: torch.Tensor, a: torch.Tensor,
     return (w * per_row).sum() / w.sum()
 
 
+def fixed_updates(cfg: TrainConfig, data: TrainingData) -> int:
+    """Adam updates of a fixed-length M-step: steps_per_iteration, capped at step_epochs passes of
+    batch_size over the T N (step, agent) pairs (at least one update)."""
+    if cfg.step_epochs is None:
+        return cfg.steps_per_iteration
+    t, n, _ = data.shape
+    return max(1, min(cfg.steps_per_iteration, math.ceil(cfg.step_epochs * t * n / cfg.batch_size)))
+
+
 def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Tensor, data: TrainingData,
            kind: Loss, cfg: TrainConfig, generator: torch.Generator) -> tuple[float, int]:
     """Fit the decoder to weighted (step, agent, goal) rows; returns (objective, Adam updates).
@@ -85,8 +94,9 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
         # The objective reported is the mean minibatch loss of this M-step: a full pass over
         # the data would cost as much as the E-step itself.
         stream = batches()
-        losses = torch.stack([update(next(stream)) for _ in range(cfg.steps_per_iteration)])
-        return float(losses.mean()), cfg.steps_per_iteration
+        updates = fixed_updates(cfg, data)
+        losses = torch.stack([update(next(stream)) for _ in range(updates)])
+        return float(losses.mean()), updates
     previous, ran = objective(), 0
     per_epoch = -(-len(keep) // cfg.batch_size)
     for _ in range(cfg.max_epochs_per_iteration):
