@@ -16,8 +16,8 @@ from lga.data import Demonstrations
 from lga.generate import generate_demonstrations
 from lga.runs import load_run
 
-TINY = ["--iterations", "2", "--steps-per-iteration", "20", "--batch-size", "128", "--hidden", "16",
-        "--quiet"]
+TINY = ["--iterations", "2", "--max-iterations", "none", "--steps-per-iteration", "20", "--batch-size",
+        "128", "--hidden", "16", "--quiet"]
 
 
 def fails(capsys, argv, needle):
@@ -36,11 +36,12 @@ def test_every_config_field_is_an_option_with_help_and_default():
         assert flag in text, flag
     assert "(paper preset: 0.0005) (default: 0.001)" in " ".join(text.split())
     args = parser.parse_args(["train", "--method", "lga", "--data", "d", "--out", "o", "--lr", "0.01",
-                              "--hidden", "8", "--no-one-goal-per-agent"])
+                              "--hidden", "8", "--posterior", "step", "--no-one-goal-per-agent"])
     from lga.cli import train_config
 
     cfg = train_config(args)
     assert (cfg.lr, cfg.model.hidden, cfg.one_goal_per_agent, cfg.iterations) == (0.01, 8, False, 10)
+    assert (cfg.step_epochs, cfg.max_iterations) == (7.0, 30)  # the default preset's EM settings
     paper = train_config(parser.parse_args(["train", "--method", "lga", "--preset", "paper", "--data", "d",
                                             "--out", "o", "--iterations", "3"]))
     assert (paper.iterations, paper.tol, paper.posterior) == (3, 1e-4, "step")
@@ -148,7 +149,7 @@ def test_infer_reports_each_methods_own_assignment(tmp_path: Path, capsys):
             assert (lam == lam[:, :1]).all()
     assert reports["oracle"]["acc_step"] == 1.0
     assert reports["bc"]["acc_step"] < 0.6 < reports["hard-em"]["acc_step"]
-    assert reports["lga"]["posterior"] == "episode"
+    assert reports["lga"]["posterior"] == "chain"
     assert main(["infer", str(tmp_path / "lga"), "--data", str(data), "--out", str(tmp_path / "s.npz"),
                  "--posterior", "step", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["posterior"] == "step"

@@ -22,7 +22,7 @@ from lga.experiments import DATA_SEED_OFFSET, GridConfig, done_cells, reproduce,
 from lga.generate import generate_demonstrations
 
 TINY = GridConfig(methods=("bc", "lga"), demos=(20, 30), seeds=(0, 1), eval_episodes=10,
-                  overrides=dict(iterations=2, steps_per_iteration=20, batch_size=256,
+                  overrides=dict(iterations=2, max_iterations=None, steps_per_iteration=20, batch_size=256,
                                  model=ModelConfig(hidden=32)))
 VOLATILE = {"train_seconds", "git_commit"}
 

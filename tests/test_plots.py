@@ -38,7 +38,7 @@ from lga.plots import (
 from lga.render import render_gif
 
 GRID = GridConfig(methods=("bc", "lga", "oracle"), demos=(20, 40), seeds=(0, 1), eval_episodes=10,
-                  overrides=dict(iterations=2, steps_per_iteration=20, batch_size=256,
+                  overrides=dict(iterations=2, max_iterations=None, steps_per_iteration=20, batch_size=256,
                                  model=ModelConfig(hidden=32)))
 MIN_PX = 300
 
@@ -227,8 +227,8 @@ def test_steps_from_switch_is_the_signed_distance_to_the_nearest_change():
 def test_dynamic_figures_from_a_swap_grid(tmp_path: Path) -> None:
     grid = GridConfig(methods=("hard-em-viterbi", "lga"), presets=("default", "episode"), demos=(20,),
                       seeds=(0,), eval_episodes=5, scenarios=("swap",),
-                      overrides=dict(iterations=3, steps_per_iteration=30, batch_size=256,
-                                     posterior="chain", model=ModelConfig(hidden=32)))
+                      overrides=dict(iterations=3, max_iterations=None, steps_per_iteration=30,
+                                     batch_size=256, posterior="chain", model=ModelConfig(hidden=32)))
     reproduce(tmp_path, grid, progress=False)
     paths = {p.name for p in plot_all(tmp_path)}
     assert {"fig_switches.png", "fig_assignment_swap.png", "fig_switches.pdf"} <= paths

@@ -19,7 +19,8 @@ from lga.methods.lga import posterior_of
 from lga.train import train
 
 M = 80
-TINY = dict(iterations=6, steps_per_iteration=80, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64))
+TINY = dict(iterations=6, steps_per_iteration=80, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64),
+            max_iterations=None)
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +85,7 @@ def test_same_seed_same_weights_other_seed_differs(demos):
     assert weights_bytes(a.model) == weights_bytes(b.model) != weights_bytes(c.model)
 
 
-@pytest.mark.parametrize("method, extra", [("lga", dict(update_prior=True)), ("bc", {}),
+@pytest.mark.parametrize("method, extra", [("lga", dict(update_prior=True, posterior="episode")), ("bc", {}),
                                            ("lga", dict(posterior="chain")), ("hard-em-viterbi", {})])
 def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, extra):
     cfg = tiny(method, iterations=4, **extra)

@@ -343,8 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true", help="replace an existing run")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _threads_option(t)
-    add_fields(t.add_argument_group("training (defaults of the default preset)"), TrainConfig,
-               skip=("method", "preset", "threads"), also=("paper preset", preset_config("lga", "paper")))
+    add_fields(t.add_argument_group("training (defaults of lga's default preset)"), TrainConfig,
+               defaults=preset_config("lga"), skip=("method", "preset", "threads"),
+               also=("paper preset", preset_config("lga", "paper")))
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="roll a trained policy out (Section 4 protocol)")
@@ -386,8 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plot", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     add_fields(r.add_argument_group("grid"), GridConfig, skip=("overrides", "env"))
-    add_fields(r.add_argument_group("training of every cell (defaults of the cell's preset)"),
-               TrainConfig, skip=RUN_FIELDS, also=("paper preset", preset_config("lga", "paper")))
+    add_fields(r.add_argument_group("training of every cell (defaults of lga's default preset)"),
+               TrainConfig, defaults=preset_config("lga"), skip=RUN_FIELDS,
+               also=("paper preset", preset_config("lga", "paper")))
     r.set_defaults(func=cmd_reproduce)
 
     pl = sub.add_parser("plot", help="draw Fig. 2, Fig. 3 and the assignment figure from a results folder")

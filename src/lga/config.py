@@ -178,7 +178,7 @@ class TrainConfig:
     max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs")
     lr: float = opt(1e-3, "Adam learning rate")
     batch_size: int = opt(512, "rows per Adam update")
-    posterior: Posterior = opt("episode", "lga: E-step per step (eq. 7), tied over each episode, or a "
+    posterior: Posterior = opt("chain", "lga: E-step per step (eq. 7), tied over each episode, or a "
                                           "chain over steps with switch rate eps (needs one goal per agent)")
     one_goal_per_agent: bool = opt(True, "lga: posterior over injective agent -> goal maps")
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
@@ -252,15 +252,30 @@ def scenario_config(scenario: Scenario = "static", **fields: Any) -> EnvConfig:
     return EnvConfig(scenario=scenario, **{**defaults, **fields})
 
 
+EM_METHODS: tuple[MethodName, ...] = ("lga", "hard-em", "hard-em-viterbi")
+
+# What the default preset adds for the methods that infer the assignment (DESIGN.md, ablation):
+# M-steps capped at 7 passes over the data (little data: a decoder fitted longer memorises each
+# observation's action and stops telling goals apart), and EM that goes on past 10 steps while
+# more than 0.2 % of the assignment still changes, up to 30 (switching goals settle slowly).
+EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30)
+
+
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:
-    """The training configuration of a named preset; `paper` is Appendix C verbatim."""
+    """The training configuration of a named preset; `paper` is Appendix C verbatim.
+
+    default: the TrainConfig defaults (lga's chain posterior with a learned switch rate), plus
+    EM_DEFAULTS for the EM methods. episode / step: the same with lga's posterior tied over the
+    episode or per step (the ablations of the chain).
+    """
     base: dict[str, Any] = {}
     if preset == "paper":
         # Appendix C: 200 EM steps, per-step mean-field E-step (7), M-step (8) with Adam at
         # 5e-4 repeated until the improvement drops below 1e-4.
         base = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
                     one_goal_per_agent=False, update_prior=False)
-    elif preset in ("episode", "step"):
-        # The posterior ablations of lga: tied over the episode, or per step; one goal per agent.
-        base = dict(posterior=preset)
+    else:
+        base = dict(EM_DEFAULTS) if method in EM_METHODS else {}
+        if preset in ("episode", "step"):
+            base["posterior"] = preset
     return TrainConfig(method=method, preset=preset, **{**base, **overrides})
