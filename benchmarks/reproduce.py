@@ -1,13 +1,16 @@
-"""Reproduce-grid speed: the default preset against the paper preset (Appendix C), one run.
+"""Reproduce-grid speed: the default preset against another preset (the paper's, Appendix C,
+unless --presets says otherwise), one run.
 
-Runs the same reduced grid (lga, the given demonstration counts and seeds) twice in this run,
-once per preset, into a fresh results folder, and prints seconds per cell, the ratio
-paper / default and the quality of both (normalised reward, success, assignment accuracy),
-so speed is only claimed at equal quality. With --full it also times the full default grid
-(4 methods x 4 counts x 5 seeds), which takes about an hour on 2 cores.
+Runs the same reduced grid (lga, the given demonstration counts and seeds) once per preset in
+this run, into a fresh results folder, and prints seconds per cell, the ratio other / default
+and the quality of both (normalised reward, success, assignment accuracy), so speed is only
+claimed at equal quality. `--presets default,episode` times the chain posterior against the
+episode-tied one it replaced as the default. With --full it also times the full default grid
+(4 methods x 4 counts x 5 seeds).
 
     .venv/bin/python benchmarks/reproduce.py                      # lga, 500 demos, seed 0
     .venv/bin/python benchmarks/reproduce.py --demos 500 --seeds 0,1 --workers 2
+    .venv/bin/python benchmarks/reproduce.py --presets default,episode --demos 500,3500 --seeds 0,1
     .venv/bin/python benchmarks/reproduce.py --full --workers 2
 """
 
@@ -40,6 +43,7 @@ def main() -> None:
     p.add_argument("--demos", default="500")
     p.add_argument("--seeds", default="0")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--presets", default="default,paper", help="the baseline first, then the other")
     p.add_argument("--full", action="store_true", help="also time the full default grid")
     p.add_argument("--out", default=None, help="results folder (default: a fresh temporary one)")
     p.add_argument("--json", default=None)
@@ -49,7 +53,8 @@ def main() -> None:
                          seeds=tuple(int(v) for v in args.seeds.split(",")))
     print(f"results in {out}; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     report: dict = {}
-    for preset in ("default", "paper"):
+    presets = tuple(args.presets.split(","))
+    for preset in presets:
         wall, records = timed(out, dataclasses.replace(reduced, presets=(preset,)), args.workers)
         report[preset] = {"wall_seconds": wall, "cells": len([r for r in records if r["preset"] == preset])}
         report[preset].update({k: mean(records, k, preset) for k in
@@ -59,9 +64,10 @@ def main() -> None:
     for preset, r in report.items():
         print(f"{preset:8s} {r['cells']:5d} {r['wall_seconds']:8.1f} {r['train_seconds']:13.1f} "
               f"{r['normalised_reward']:13.3f} {r['success']:8.3f} {r['acc_step']:9.3f}")
-    ratio = report["paper"]["train_seconds"] / report["default"]["train_seconds"]
-    print(f"paper / default train time per cell: {ratio:.1f}x")
-    report["ratio_paper_over_default"] = ratio
+    base, other = presets[0], presets[-1]
+    ratio = report[other]["train_seconds"] / report[base]["train_seconds"]
+    print(f"{other} / {base} train time per cell: {ratio:.2f}x")
+    report[f"ratio_{other}_over_{base}"] = ratio
     if args.full:
         wall, records = timed(out / "full", GridConfig(), args.workers)
         report["full_default_grid"] = {"wall_seconds": wall, "cells": len(records)}
