@@ -258,6 +258,7 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
         "random_team_reward": ev["random_init"]["team_reward"],
         "zero_team_reward": ev["zero_action"]["team_reward"],
         "acc_step": float(last.get("acc_step", "nan")), "acc_episode": float(last.get("acc_episode", "nan")),
+        "acc_near_switch": float(last["acc_near_switch"]) if last.get("acc_near_switch") else None,
         "iterations": len(metrics), "train_seconds": round(train_seconds, 2),
         "data_sha256": run.info["data"]["sha256"], "n_goals": demos.n_goals,
         "dataset": dataset_path(root, cell.seed, grid, cell.scenario).relative_to(root).as_posix(),
