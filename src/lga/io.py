@@ -1,13 +1,108 @@
-"""Atomic file writes: a temporary file in the target's folder, renamed into place."""
+"""Atomic file writes: a temporary file in the target's folder, renamed into place, and the
+sweep that removes the temporary files a killed process left behind.
+
+A temporary file is named `.<name>.lga-<pid>-<random>.tmp` (the name cut so the whole stays
+within the file system's limit), so a later run can tell our own leftovers from anything else
+and from the files a live process is still writing: only files of that pattern whose writing
+process is gone are removed.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import re
+import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
+
+from lga.errors import InputError
+
+NAME_MAX = 255  # bytes per file name on the usual file systems (os.pathconf says for a folder)
+_TEMP = re.compile(r"^\.(?P<stem>.*)\.lga-(?P<pid>\d{1,10})-[0-9a-f]{8}\.tmp$", re.DOTALL)
+_SUFFIX_BYTES = len(".lga-4294967295-01234567.tmp") + 1  # the pattern's bytes beyond the stem
+
+
+def name_max(folder: Path) -> int:
+    """The longest file name (in bytes) the file system under `folder` takes."""
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return NAME_MAX
+
+
+def _stem(name: str, limit: int) -> str:
+    """`name` cut to leave room for the temporary pattern, on a character boundary."""
+    room = max(limit - _SUFFIX_BYTES, 1)
+    return os.fsencode(name)[:room].decode("utf-8", "ignore") or "_"
+
+
+def temp_name(path: Path) -> str:
+    return f".{_stem(path.name, name_max(path.parent))}.lga-{os.getpid()}-{secrets.token_hex(4)}.tmp"
+
+
+def check_target(path: str | Path, field: str = "--out") -> None:
+    """Refuse, before any work, a path the file system cannot hold: a name over its length
+    limit, or a part of the path that is a file. What the OS alone can tell (permissions, a
+    full disk) is its error at the write, after which nothing under a final name has changed."""
+    path = Path(path)
+
+    def check_names(limit: int) -> None:
+        for part in path.parts:
+            if len(os.fsencode(part)) > limit:
+                raise InputError(f"{field} {str(path)[:40]}...: a name in it is {len(os.fsencode(part))} "
+                                 f"bytes; this file system takes at most {limit}; use a shorter name")
+
+    check_names(NAME_MAX)  # before any stat, which would fail on it
+    ancestor = path.absolute().parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"{field} {path}: {ancestor} is a file, not a folder; fix the path")
+    check_names(name_max(ancestor))
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (one we may not signal counts as alive)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return pid < 2**31  # someone else's live process; an impossible id is nobody's
+    return True
+
+
+def sweep_temp(folder: str | Path, target: str | None = None) -> list[Path]:
+    """Remove our temporary files in `folder` whose writing process is gone; returns them.
+
+    With `target`, only those of that final file name. Files of other patterns, and those
+    of a live process (which may still rename them into place), are left alone.
+    """
+    folder = Path(folder)
+    stem = None if target is None else _stem(target, name_max(folder))
+    removed: list[Path] = []
+    try:
+        entries = list(os.scandir(folder))
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for entry in entries:
+        m = _TEMP.match(entry.name)
+        if m is None or (stem is not None and m["stem"] != stem) or pid_alive(int(m["pid"])):
+            continue
+        if entry.is_file(follow_symlinks=False):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+    return removed
+
+
+def temp_files(root: str | Path) -> list[Path]:
+    """Every file of our temporary pattern under `root` (any process's), for checks and tests."""
+    return sorted(p for p in Path(root).rglob(".*.tmp") if _TEMP.match(p.name))
 
 
 @contextlib.contextmanager
@@ -15,14 +110,14 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
     """Open a temporary sibling of `path` for writing; rename it over `path` only on success.
 
     An interrupted or failing write leaves any existing file at `path` untouched and no
-    half-written file under the final name.
+    half-written file under the final name; leftovers of killed writers of the same file are
+    swept first. The file gets the usual permissions (0666 less the umask).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes files private; give the usual permissions
+    sweep_temp(path.parent, path.name)
+    tmp = path.parent / temp_name(path)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
     try:
         with os.fdopen(fd, mode) as f:
             yield f

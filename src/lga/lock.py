@@ -1,0 +1,143 @@
+"""Folder locks: one owner writes a folder (a run, a grid cell) at a time, and readers never
+see it mid-write.
+
+A lock is `fcntl.flock` on FOLDER/.lock, held for as long as the owner works there. The kernel
+releases it when the process ends, however it ends (kill -9 included), so no lock is ever
+stale; the owner writes its PID and what it does into the file for the message another
+process gets ("R is in use by PID 123 (lga train)"). Readers take the lock shared, for the
+moment they read. Locks are re-entrant within a process (the CLI takes a run's lock, then the
+trainer takes it again).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from lga.errors import InputError
+from lga.io import pid_alive
+
+LOCK = ".lock"
+_held: dict[str, tuple[int, int, bool]] = {}  # folder -> (fd, depth, exclusive), this process
+
+
+class InUse(InputError):
+    """Another process owns the folder."""
+
+
+def _key(folder: Path) -> str:
+    return str(folder.resolve())
+
+
+def owner(folder: str | Path) -> tuple[int | None, str]:
+    """(PID, what it does) recorded in FOLDER/.lock by its last exclusive owner, if any."""
+    try:
+        text = (Path(folder) / LOCK).read_text(errors="replace")[:400]
+    except OSError:
+        return None, ""
+    pid, _, what = text.strip().partition(" ")
+    return (int(pid) if pid.isdigit() else None), what.strip()
+
+
+def in_use_message(folder: Path) -> str:
+    pid, what = owner(folder)
+    if pid is not None and pid != os.getpid() and pid_alive(pid):
+        return f"{folder} is in use by PID {pid}" + (f" ({what})" if what else "") + \
+            "; wait for it to finish or stop that process"
+    return f"{folder} is in use by another process (reading it); try again in a moment"
+
+
+def is_locked(folder: str | Path) -> bool:
+    """Whether another process holds the folder's lock (exclusively); creates nothing."""
+    folder = Path(folder)
+    if folder.exists() and _key(folder) in _held:
+        return False  # this process owns it
+    try:
+        fd = os.open(folder / LOCK, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    except OSError:
+        return False  # no lock file: nobody has ever owned it, or it cannot be opened
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # closing drops the probe's shared lock
+    return False
+
+
+@contextlib.contextmanager
+def hold(folder: str | Path, what: str, shared: bool = False, wait: bool = False) -> Iterator[None]:
+    """Own `folder` (exclusively, or `shared` for a reader) for the body of the with-block.
+
+    Not `wait`: another owner is an `InUse` error naming its PID. `wait`: block until it is
+    done (a process that dies releases the lock). An exclusive hold creates the folder and its
+    lock file; a shared one on a folder without a lock file holds nothing (nobody writes it).
+    """
+    folder = Path(folder)
+    if folder.exists() and (key := _key(folder)) in _held:
+        fd, depth, exclusive = _held[key]
+        if not shared and not exclusive:
+            raise RuntimeError(f"{folder}: cannot upgrade a shared lock")  # a bug, not input
+        _held[key] = (fd, depth + 1, exclusive)
+        try:
+            yield
+        finally:
+            fd, depth, exclusive = _held[key]
+            _held[key] = (fd, depth - 1, exclusive)
+        return
+    if shared:
+        try:
+            fd = os.open(folder / LOCK, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        except FileNotFoundError:
+            yield
+            return
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    try:
+        _acquire(fd, folder, shared, wait)
+        if not shared:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()} {what}\n".encode(), 0)
+        key = _key(folder)
+        _held[key] = (fd, 1, not shared)
+        try:
+            yield
+        finally:
+            del _held[key]
+            if not shared:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, 0)  # a clean end leaves no owner behind
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _forget_in_child() -> None:
+    """A forked child does not own its parent's folders: close its copies of the lock files
+    (the parent's locks stay: a flock lives until every copy of its file is closed)."""
+    for fd, _, _ in _held.values():
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _held.clear()
+
+
+os.register_at_fork(after_in_child=_forget_in_child)
+
+
+def _acquire(fd: int, folder: Path, shared: bool, wait: bool) -> None:
+    kind = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
+    deadline = time.monotonic() + 2.0  # a reader holds the lock for milliseconds: wait it out
+    while True:
+        try:
+            fcntl.flock(fd, kind | (0 if wait else fcntl.LOCK_NB))
+            return
+        except BlockingIOError:
+            pid, _ = owner(folder)
+            reader = pid is None or not pid_alive(pid)
+            if not (reader and time.monotonic() < deadline):
+                raise InUse(in_use_message(folder)) from None
+            time.sleep(0.02)
