@@ -53,7 +53,7 @@ def test_bad_option_values_are_one_line_errors(tmp_path: Path, capsys):
     fails(capsys, ["generate", "--out", out, "--agents", "4", "--goals", "3"], "n_goals=3 < n_agents=4")
     fails(capsys, ["train", "--method", "lga", "--data", out, "--out", "r", "--posterior", "x"],
           "invalid choice")
-    fails(capsys, ["train", "--method", "lga", "--data", out, "--out", "r", "--lr", "-1"], "lr=-1.0")
+    fails(capsys, ["train", "--method", "lga", "--data", out, "--out", "r", "--lr", "-1"], "--lr must be > 0")
     fails(capsys, ["reproduce", "--out", "r", "--methods", "bc,gail"], "unknown gail")
     assert not (tmp_path / "d.npz").exists() and not Path("r").exists()
 

@@ -124,7 +124,7 @@ def test_cli_generate_inspect_and_errors(tmp_path: Path, capsys):
     assert "--force" in err and len(err.splitlines()) == 1
     assert out.read_bytes() == before
     assert main(["generate", "--episodes", "5", "--agents", "1", "--out", str(tmp_path / "e.npz")]) == 2
-    assert "n_agents=1" in capsys.readouterr().err
+    assert "--agents must be >= 2" in capsys.readouterr().err
     assert main(["generate", "--episodes", "5", "--agents", "3", "--goals", "2",
                  "--out", str(tmp_path / "e.npz")]) == 2
     assert "--goals >= --agents" in capsys.readouterr().err

@@ -114,7 +114,7 @@ def test_cli_train_evaluate_infer_and_errors(demos, tmp_path: Path, capsys):
         assert needle in err and len(err.splitlines()) == 1, err
 
     fails(["train", "--method", "gail", "--data", str(data), "--out", str(run)], "invalid choice")
-    fails(["train", "--method", "bc", "--data", str(data), "--out", str(run)], "--resume")
+    fails(["train", "--method", "bc", "--data", str(data), "--out", str(run)], "a finished run is there")
     if not torch.cuda.is_available():
         fails(["train", "--method", "bc", "--data", str(data), "--out", str(tmp_path / "r2"),
                "--device", "cuda"], "CUDA is not available")

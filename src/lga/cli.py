@@ -1,15 +1,22 @@
 """The `lga` command line: generate, inspect, train, evaluate, infer, reproduce, plot, render, demo.
 
 The options of each verb are derived from the configuration dataclasses (lga.options), so
-every field has its help text and default. Bad input is one line on stderr and exit code 2.
+every field has its help text, default and accepted range. `main` is the one error boundary:
+bad input of any kind (an option, a file, the OS refusing a path) is one line on stderr naming
+the field and the fix, exit code 2; Ctrl-C is one line with how to continue, exit code 130;
+`--debug` (or LGA_DEBUG=1) adds the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import math
+import os
 import sys
 import time
+import traceback
 import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -29,7 +36,7 @@ from lga.config import (
     scenario_defaults,
 )
 from lga.errors import InputError
-from lga.options import add_fields, apply, given
+from lga.options import SEED_MAX, add_fields, apply, given, in_range
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
 RUN_FIELDS = ("method", "preset", "seed", "threads", "device")
@@ -37,16 +44,26 @@ SCHEDULE_HELP = ("re-task mid-episode: STEP:GOALS;STEP:GOALS, e.g. 0:2,0,1;12:0,
                  "step 0, 0,2,1 from step 12); overrides the scenario's own switching")
 
 
-def _int_at_least(name: str, low: int) -> Callable[[str], int]:
+MAX_GENERATE = 1_000_000  # episodes one `lga generate` writes (and the size cap of lga.data)
+MAX_EVALUATE = 100_000  # episodes one evaluation rolls out at once
+MAX_WORKERS = 256
+
+
+def _int_at_least(name: str, low: int, high: int = 2**31 - 1) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text[:40]!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"{name} must be at least {low}, got {value}")
+        in_range(name, value, (low, high, False))
         return value
     return parse
+
+
+def _seed(name: str = "--seed") -> Callable[[str], int]:
+    return _int_at_least(name, 0, SEED_MAX)
 
 
 def _threads(args: argparse.Namespace) -> int:
@@ -56,11 +73,44 @@ def _threads(args: argparse.Namespace) -> int:
 
 
 def check_new_file(path: Path, force: bool, field: str = "--out") -> None:
-    """Refuse to replace an existing file unless --force; a folder is never replaced."""
+    """Refuse to replace an existing file unless --force; a folder is never replaced; a path
+    the file system cannot hold is refused before any work is done."""
+    from lga.io import check_target
+
+    check_target(path, field)
     if path.is_dir():
         raise InputError(f"{field} {path}: is a folder; give a file name")
+    if path.exists() and not path.is_file():
+        raise InputError(f"{field} {path}: not a regular file; give a file name")
     if path.exists() and not force:
         raise InputError(f"{field} {path}: file exists; pass --force to overwrite it")
+
+
+def dataset_bytes(episodes: int, env: EnvConfig) -> int:
+    """What a generated dataset's arrays take (observations, actions, rewards, assignments, goals)."""
+    per_step = env.n_agents * (env.obs_dim + 2 + 1) * 4 + env.n_agents * 8 + env.n_goals * 2 * 4
+    return episodes * env.horizon * per_step
+
+
+def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
+    from lga.data import MAX_DATA_BYTES, gib
+
+    need = dataset_bytes(episodes, env)
+    if need > MAX_DATA_BYTES:
+        raise InputError(f"{field} {episodes}: {episodes} episodes of {env.horizon} steps with "
+                         f"{env.n_agents} agents would take {gib(need)}, over the {gib(MAX_DATA_BYTES)} "
+                         "a dataset may hold; use fewer episodes")
+
+
+def json_safe(value: Any) -> Any:
+    """`value` with NaN and infinities as null, so --json output is always valid JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
 
 
 # ----------------------------------------------------------------------------------------- verbs
@@ -80,6 +130,7 @@ def cmd_generate(args: argparse.Namespace) -> None:
     expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
     if expert_config.noise < 0:
         raise InputError(f"--noise {expert_config.noise}: must be >= 0 (std of the action noise)")
+    check_dataset_size(args.episodes, env_config, "--episodes")
     demos = generate_demonstrations(args.episodes, seed=args.seed, env_config=env_config,
                                     expert_config=expert_config, progress=not args.quiet)
     demos.save(out, force=True)
@@ -90,7 +141,34 @@ def cmd_generate(args: argparse.Namespace) -> None:
 def cmd_inspect(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
 
-    print(Demonstrations.load(args.file, field="FILE").summary())
+    path = Path(args.file)
+    if path.is_dir():
+        print(describe_run(path))
+        return
+    print(Demonstrations.load(path, field="FILE").summary())
+
+
+def describe_run(run: Path) -> str:
+    """One line on a run folder: its state (empty, running, interrupted, finished) and what it is."""
+    from lga.lock import owner
+    from lga.runs import CONFIG, INTERRUPTED, RUNNING, read_metrics, read_run_info, run_state
+
+    state = run_state(run)
+    if state == RUNNING:
+        pid, what = owner(run)
+        return f"{run}: running (PID {pid}, {what})"
+    if not (run / CONFIG).is_file():
+        raise InputError(f"FILE {run}: is a folder but neither a run nor a dataset; give a dataset "
+                         "file or a run folder")
+    info = read_run_info(run)
+    cfg = TrainConfig.from_dict(info["train"])
+    data = info["data"]
+    done = len(read_metrics(run)) if state == INTERRUPTED else None
+    hint = {"empty": " (stopped before its first checkpoint; `lga train` starts it again)",
+            "interrupted": f" at iteration {done} of {cfg.iterations} (continue with `lga train "
+                           f"--out {run} --resume`)"}.get(state, "")
+    return (f"{run}: {state}{hint}: {cfg.method} ({cfg.preset} preset), data {data.get('episodes')} "
+            f"episodes N={data['n_agents']} K={data['n_goals']} sha256 {data['sha256'][:12]}")
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -104,25 +182,29 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 def cmd_train(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
     from lga.evaluate import label_monitor
-    from lga.runs import CHECKPOINT, CONFIG, check_data_fits, read_run_info
-    from lga.train import resolve_device, train
+    from lga.io import check_target
+    from lga.lock import hold
+    from lga.runs import check_data_fits, plan_run, read_run_info
+    from lga.train import check_trainable, resolve_device, train
 
     cfg = train_config(args)
     resolve_device(cfg.device)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: is a file; give a folder for the run")
+    check_target(out, "--out")
     demos = Demonstrations.load(args.data)
-    if args.resume:
-        if not (out / CHECKPOINT).is_file():
-            raise InputError(f"--resume {out}: no checkpoint.pt there; start the run without --resume"
-                             + (" (pass --force to replace what is there)" if out.exists() else ""))
+    check_trainable(demos)
+    # Decide before taking the lock, so a refusal leaves the folder as it was; decide again
+    # holding it, as another process may have started meanwhile.
+    resume = plan_run(out, args.resume, args.force)
+    if resume:
         check_data_fits(read_run_info(out), demos)
-    elif (out / CONFIG).exists() and not args.force:
-        raise InputError(f"--out {out}: a run exists there; pass --resume to continue it "
-                         "or --force to replace it")
-    result = train(demos, cfg, run_dir=out, resume=args.resume, monitor=label_monitor(demos),
-                   progress=not args.quiet)
+    with hold(out, "lga train"):
+        resume = plan_run(out, args.resume, args.force)
+        if args.resume and not resume:
+            print(f"note: nothing to resume in {out} (no checkpoint yet); starting the run",
+                  file=sys.stderr)
+        result = train(demos, cfg, run_dir=out, resume=resume, monitor=label_monitor(demos),
+                       progress=not args.quiet)
     last = result.metrics[-1]
     print(f"trained {cfg.method} ({cfg.preset}) for {len(result.metrics)} iterations into {out}: "
           + "  ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "iteration"))
@@ -163,12 +245,13 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     run = load_run(args.run)
     env_config, expert_config = run_env(run, builtin=args.builtin_env)
     z, schedule = parse_retasking(args, env_config)
+    check_dataset_size(args.episodes, env_config, "--episodes")  # what one rollout records
     result = evaluate(run.model, env_config, episodes=args.episodes, seed=args.seed, assignment=z,
                       expert_config=expert_config, schedule=schedule)
     result["run"] = str(args.run)
     result["method"] = run.config.method
     if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False))
+        print(json.dumps(json_safe(result), indent=2, allow_nan=False))
         return
     p, e = result["policy"], result["expert"]
     print(f"{run.config.method} on {args.episodes} {env_config.scenario} episodes (seed {args.seed})"
@@ -212,7 +295,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
     if demos.hidden_assignments is not None:
         report.update(assignment_accuracy(lam, demos.hidden_assignments))
     if args.json:
-        print(json.dumps(report, indent=2, allow_nan=False))
+        print(json.dumps(json_safe(report), indent=2, allow_nan=False))
     else:
         what = f"lga's posterior ({cfg.posterior})" if cfg.method == "lga" else f"{cfg.method}'s assignment"
         print(f"wrote {what} lambda {tuple(lam.shape)} to {out}")
@@ -249,9 +332,13 @@ def grid_config(args: argparse.Namespace, base: Any) -> Any:
 def cmd_reproduce(args: argparse.Namespace) -> None:
     from lga.experiments import markdown_table, reproduce, summarise
 
+    grids = grid_configs(args)
+    for grid in grids:
+        for scenario in grid.scenarios:
+            check_dataset_size(max(grid.demos), grid.env_config(scenario), "--demos")
     t0 = time.perf_counter()
     records: list[dict[str, Any]] = []
-    for grid in grid_configs(args):
+    for grid in grids:
         records = reproduce(args.out, grid, backend=args.backend, workers=args.workers,
                             address=args.address, progress=not args.quiet)
     print(markdown_table(summarise(records)))
@@ -302,7 +389,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def _threads_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--threads", type=_int_at_least("--threads", 1), default=None,
+    p.add_argument("--threads", type=_int_at_least("--threads", 1, 256), default=None,
                    help="torch CPU threads (default: OMP_NUM_THREADS if set, else 1; "
                         f"now {default_threads()})")
 
@@ -313,14 +400,30 @@ def _builtin_env_option(p: argparse.ArgumentParser) -> None:
                         "from elsewhere")
 
 
+class _Subparsers(argparse._SubParsersAction):
+    """Every verb also takes --debug (as `lga --debug VERB` does)."""
+
+    def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        parser = super().add_parser(name, **kwargs)
+        _debug_option(parser)
+        return parser
+
+
+def _debug_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show the traceback of an error (also: LGA_DEBUG=1)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="lga", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _debug_option(p)
+    p.register("action", "parsers", _Subparsers)
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     g = sub.add_parser("generate", help="write expert demonstrations to a dataset file")
-    g.add_argument("--episodes", type=_int_at_least("--episodes", 1), default=500,
-                   help="number of demonstrations M (default: 500)")
-    g.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="dataset seed (default: 0)")
+    g.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
+                   help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
+    g.add_argument("--seed", type=_seed(), default=0, help="dataset seed (default: 0)")
     g.add_argument("--out", required=True, help="dataset file to write (.npz)")
     g.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -339,8 +442,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="named defaults the options below change (default: default; paper = Appendix C)")
     t.add_argument("--data", required=True, help="dataset file (lga generate, or your own)")
     t.add_argument("--out", required=True, help="run folder")
-    t.add_argument("--resume", action="store_true", help="continue an interrupted run")
-    t.add_argument("--force", action="store_true", help="replace an existing run")
+    how = t.add_mutually_exclusive_group()
+    how.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    how.add_argument("--force", action="store_true", help="replace an existing run")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _threads_option(t)
     add_fields(t.add_argument_group("training (defaults of the default preset)"), TrainConfig,
@@ -349,9 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="roll a trained policy out (Section 4 protocol)")
     e.add_argument("run", help="run folder")
-    e.add_argument("--episodes", type=_int_at_least("--episodes", 1), default=100,
-                   help="evaluation episodes (default: 100)")
-    e.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="episode seed (default: 0)")
+    e.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_EVALUATE), default=100,
+                   help=f"evaluation episodes, at most {MAX_EVALUATE} (default: 100)")
+    e.add_argument("--seed", type=_seed(), default=0, help="episode seed (default: 0)")
     e.add_argument("--assignment", help="re-task: goal index per agent, e.g. 2,0,1")
     e.add_argument("--schedule", help=SCHEDULE_HELP)
     e.add_argument("--json", action="store_true", help="print the full result as JSON")
@@ -380,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dynamic: every scenario x oracle, bc, hard-em (per step and Viterbi), lga with "
                         "each posterior at 500 demonstrations, and 20 / 50 on the static task")
     r.add_argument("--backend", default="local", choices=("local", "ray"), help="(default: local)")
-    r.add_argument("--workers", type=_int_at_least("--workers", 1), default=1,
+    r.add_argument("--workers", type=_int_at_least("--workers", 1, MAX_WORKERS), default=1,
                    help="parallel cells, local processes or ray CPUs (default: 1)")
     r.add_argument("--address", default=None, help="ray: join this cluster instead of starting one")
     r.add_argument("--no-plot", action="store_true", help="skip the figures")
@@ -398,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd = sub.add_parser("render", help="an animated GIF of one rollout of a trained run")
     rd.add_argument("run", help="run folder")
     rd.add_argument("--out", required=True, help="GIF file to write")
-    rd.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, help="scene seed (default: 0)")
+    rd.add_argument("--seed", type=_seed(), default=0, help="scene seed (default: 0)")
     rd.add_argument("--assignment", default=None, help="re-task: goal index per agent, e.g. 2,0,1")
     rd.add_argument("--schedule", default=None, help=SCHEDULE_HELP)
     rd.add_argument("--force", action="store_true", help="overwrite an existing --out file")
@@ -408,10 +512,70 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the main job on an embedded default (the quick grid)")
     d.add_argument("--out", default="runs/demo", help="results folder (default: runs/demo)")
-    d.add_argument("--workers", type=_int_at_least("--workers", 1), default=2,
+    d.add_argument("--workers", type=_int_at_least("--workers", 1, MAX_WORKERS), default=2,
                    help="parallel cells (default: 2)")
     d.set_defaults(func=cmd_demo)
     return p
+
+
+# ------------------------------------------------------------------------------- error boundary
+
+_OS_FIX = {
+    errno.ENOSPC: "the disk is full; free space or write elsewhere",
+    errno.EDQUOT: "the disk quota is used up; free space or write elsewhere",
+    errno.EFBIG: "the file is larger than this file system or the process's limit (ulimit -f) takes; "
+                 "write elsewhere",
+    errno.EACCES: "permission denied; choose a location you may use",
+    errno.EPERM: "not permitted; choose a location you may use",
+    errno.EROFS: "the file system is read-only; write elsewhere",
+    errno.ENAMETOOLONG: "a name in the path is too long (most file systems take 255 bytes); shorten it",
+    errno.ENOTDIR: "a part of the path is a file, not a folder; fix the path",
+    errno.EISDIR: "is a folder; give a file name",
+    errno.ENOENT: "no such file or folder; check the path",
+    errno.EEXIST: "already exists; choose another name",
+    errno.ELOOP: "too many symbolic links; fix the path",
+    errno.EIO: "input/output error; check the disk",
+}
+_INTERRUPTED = {
+    "train": "the last checkpoint is kept; continue with the same command and --resume",
+    "reproduce": "finished cells are kept; run the same command again to continue",
+    "demo": "finished cells are kept; run the same command again to continue",
+    "generate": "nothing was written; run it again",
+    "infer": "nothing was written; run it again",
+    "render": "nothing was written; run it again",
+    "plot": "figures already written are complete; run it again for the rest",
+}
+
+
+def _field_of(args: argparse.Namespace, filename: str | None) -> str:
+    """The option (or argument) whose path holds `filename`, for an OS error's message."""
+    if not filename:
+        return ""
+    target = Path(filename).absolute()
+    for dest, label in (("out", "--out"), ("data", "--data"), ("run", "RUN"), ("file", "FILE"),
+                        ("results", "RESULTS")):
+        value = getattr(args, dest, None)
+        if value:
+            given_path = Path(value).absolute()
+            if target == given_path or given_path in target.parents or target in given_path.parents:
+                return label + " "
+    return ""
+
+
+def os_error_message(e: OSError, args: argparse.Namespace) -> str:
+    fix = _OS_FIX.get(e.errno or 0, "")
+    what = e.strerror or type(e).__name__
+    name = e.filename if isinstance(e.filename, str) else None
+    text = f"{_field_of(args, name)}{name}: {what}" if name else what
+    if fix and fix.split(";")[0] not in what.lower():
+        text += f"; {fix}"
+    if args.command == "train":
+        text += "; no finished file was damaged (continue with --resume once fixed)"
+    return text
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -419,11 +583,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # argparse has printed its one-line error or the help
         return int(e.code or 0)
+    debug = getattr(args, "debug", False) or os.environ.get("LGA_DEBUG", "") not in ("", "0")
+    verb = args.command
+
+    def fail(code: int, message: str) -> int:
+        if debug:
+            traceback.print_exc()
+        print(f"lga {verb}: {message}", file=sys.stderr)
+        return code
+
     try:
         args.func(args)
+        sys.stdout.flush()
     except InputError as e:
-        print(f"lga {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return fail(2, f"error: {_one_line(str(e))}")
+    except KeyboardInterrupt:
+        hint = _INTERRUPTED.get(verb, "nothing was changed")
+        return fail(130, f"interrupted; {hint}")
+    except BrokenPipeError:  # the reader went away (`lga inspect f | head -1`): stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        if debug:
+            traceback.print_exc()
+        return 128 + 13  # as a process ended by SIGPIPE
+    except OSError as e:
+        return fail(2, f"error: {_one_line(os_error_message(e, args))}")
+    except MemoryError:
+        return fail(2, "error: not enough memory for this; use fewer episodes, agents or a smaller model")
+    except Exception as e:  # a bug: still one line, the traceback with --debug
+        return fail(1, f"internal error ({type(e).__name__}: {_one_line(str(e))[:200]}); this is a bug "
+                       "in lga: rerun with --debug for the traceback and report it")
     return 0
 
 

@@ -8,16 +8,28 @@ data for the same count. Every cell trains in its own run folder RESULTS_DIR/run
 atomically to RESULTS_DIR/cells/<cell>.json naming its dataset's SHA-256 and its full config;
 the tables results.csv / results.json are rebuilt from those records. A finished cell is
 skipped only if its record was made on the very data the grid would give it now.
+
+A cell is claimed by holding its run folder's lock (lga.lock) while it trains and is
+evaluated, so two `lga reproduce` processes on one folder share the cells instead of training
+each twice: a process skips the cells another holds, and at the end waits for them (and
+finishes any whose owner died). Pool workers die with the process that started them.
 """
 
 from __future__ import annotations
 
 import csv
+import ctypes
 import hashlib
 import io
 import json
+import math
+import multiprocessing
+import os
 import platform
+import signal
 import subprocess
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -47,8 +59,10 @@ from lga.data import Demonstrations, checksum
 from lga.errors import InputError
 from lga.evaluate import evaluate, label_monitor
 from lga.generate import generate_demonstrations
-from lga.io import atomic_write
-from lga.runs import CHECKPOINT, is_finished, load_run, run_env
+from lga.io import atomic_write, sweep_temp
+from lga.lock import InUse, hold
+from lga.runs import CHECKPOINT, is_finished, load_run, read_metrics, run_env
+from lga.schema import NAN_OK, parse_json, require, validate
 from lga.train import train
 
 PAPER_DEMOS = (500, 1500, 2500, 3500)
@@ -231,19 +245,31 @@ def cell_data(results: Path, grid: GridConfig, cell: Cell) -> Demonstrations:
     return Demonstrations.load(dataset_path(results, cell.seed, grid, cell.scenario)).subset(cell.n_demos)
 
 
-def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
-    """Train (or resume) and evaluate one cell in its run folder; writes and returns its record."""
+def run_cell(results: str, grid: GridConfig, cell: Cell, wait: bool = False) -> dict[str, Any] | None:
+    """Claim one cell, train (or resume) and evaluate it in its run folder; writes and returns
+    its record. None if another process holds the cell (with `wait`: wait for it instead, then
+    return its record, or finish the cell if that process died)."""
     torch.set_num_threads(grid.threads)
     root = Path(results)
+    run_dir = run_path(root, cell)
+    try:
+        with hold(run_dir, f"lga reproduce, cell {cell.id}", wait=wait):
+            if record_path(root, cell).is_file():  # finished by another process meanwhile
+                return read_record(record_path(root, cell))
+            return _run_claimed_cell(root, grid, cell, run_dir)
+    except InUse:
+        return None
+
+
+def _run_claimed_cell(root: Path, grid: GridConfig, cell: Cell, run_dir: Path) -> dict[str, Any]:
     demos = cell_data(root, grid, cell)
     cfg = grid.train_config(cell)
-    run_dir = run_path(root, cell)
     t0 = time.perf_counter()
     if not is_finished(run_dir):
         train(demos, cfg, run_dir=run_dir, resume=(run_dir / CHECKPOINT).is_file(),
               monitor=label_monitor(demos))
     run = load_run(run_dir)
-    metrics = list(csv.DictReader(io.StringIO((run_dir / "metrics.csv").read_text())))
+    metrics = read_metrics(run_dir)
     train_seconds = float(metrics[-1]["seconds"]) if metrics else time.perf_counter() - t0
     env_config, expert_config = run_env(run)
     ev = evaluate(run.model, env_config, episodes=grid.eval_episodes, seed=EVAL_SEED,
@@ -257,7 +283,8 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
         "expert_team_reward": ev["expert"]["team_reward"], "expert_success": ev["expert"]["success"],
         "random_team_reward": ev["random_init"]["team_reward"],
         "zero_team_reward": ev["zero_action"]["team_reward"],
-        "acc_step": float(last.get("acc_step", "nan")), "acc_episode": float(last.get("acc_episode", "nan")),
+        "acc_step": float(last.get("acc_step", math.nan)),
+        "acc_episode": float(last.get("acc_episode", math.nan)),
         "iterations": len(metrics), "train_seconds": round(train_seconds, 2),
         "data_sha256": run.info["data"]["sha256"], "n_goals": demos.n_goals,
         "dataset": dataset_path(root, cell.seed, grid, cell.scenario).relative_to(root).as_posix(),
@@ -271,23 +298,83 @@ def run_cell(results: str, grid: GridConfig, cell: Cell) -> dict[str, Any]:
     return record
 
 
-def _init_worker(threads: int) -> None:
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent: int, use_prctl: bool = True) -> None:
+    """End this process when process `parent` ends, however it ends (kill -9 included).
+
+    Linux: the kernel sends SIGKILL on the parent's death (prctl PR_SET_PDEATHSIG). Elsewhere,
+    or if that fails, a watchdog thread polls the parent's id. A parent already gone when this
+    runs ends the process at once.
+    """
+    armed = False
+    if use_prctl and sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(PR_SET_PDEATHSIG, ctypes.c_ulong(signal.SIGKILL), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent:
+        os._exit(1)
+    if not armed:
+        threading.Thread(target=_watch_parent, args=(parent,), name="lga-parent-watchdog",
+                         daemon=True).start()
+
+
+def _watch_parent(parent: int, interval: float = 0.5) -> None:
+    while os.getppid() == parent:
+        time.sleep(interval)
+    os._exit(1)
+
+
+def _init_worker(threads: int, parent: int | None) -> None:
+    """A pool worker: fixed torch threads, Ctrl-C left to the parent (which ends the pool), and
+    no life beyond its parent's."""
     torch.set_num_threads(threads)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent if parent is not None else os.getppid())
 
 
 def done_cells(results: Path) -> set[str]:
     return {p.stem for p in (results / "cells").glob("*.json")}
 
 
+RECORD_SCHEMA: dict[str, Any] = {
+    "cell": str, "method": str, "preset": str, "n_demos": int, "seed": int, "variant": str,
+    **{k: NAN_OK for k in ("normalised_reward", "normalised_vs_zero", "success", "final_distance",
+                           "collisions", "team_reward", "expert_team_reward", "expert_success",
+                           "random_team_reward", "zero_team_reward", "acc_step", "acc_episode")},
+    "iterations": int, "train_seconds": float, "data_sha256": str, "n_goals": int, "scenario": str,
+    "dataset": str,
+    "record_version": int, "git_commit": str, "versions": str, "config": str,
+}
+RECORD_REQUIRED = ("cell", "method", "preset", "n_demos", "seed", "normalised_reward",
+                   "normalised_vs_zero", "success", "acc_step", "acc_episode", "train_seconds")
+MAX_RECORD_BYTES = 1024**2
+
+
+def check_record(record: Any, where: str, fix: str) -> dict[str, Any]:
+    """A cell record with every field the tables and figures read, of the right type."""
+    validate(record, RECORD_SCHEMA, where, fix)
+    require(record, RECORD_REQUIRED, where, fix)
+    for key, allowed in (("method", METHODS), ("preset", PRESETS)):
+        if record[key] not in allowed:
+            raise InputError(f"{where}: {key}={record[key]!r} is none of {', '.join(allowed)}; {fix}")
+    return record
+
+
 def read_record(path: Path) -> dict[str, Any]:
+    fix = "delete it to re-run that cell"
     try:
-        record = json.loads(path.read_text())
-        if not isinstance(record, dict):
-            raise ValueError("not an object")
-        return record
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise InputError(f"{path}: damaged cell record ({type(e).__name__}); delete it to re-run "
-                         "that cell") from None
+        with open(path, "rb") as f:
+            text = f.read(MAX_RECORD_BYTES + 1)
+    except OSError as e:
+        raise InputError(f"{path}: unreadable cell record ({e.strerror}); {fix}") from None
+    if len(text) > MAX_RECORD_BYTES:
+        raise InputError(f"{path}: cell record larger than 1 MiB; {fix}")
+    return check_record(parse_json(text, f"{path}: damaged cell record", fix, nan_ok=True),
+                        f"{path}: damaged cell record", fix)
 
 
 def load_records(results: Path) -> list[dict[str, Any]]:
@@ -317,6 +404,11 @@ def check_finished(results: Path, grid: GridConfig, cells: list[Cell]) -> list[C
 
 def write_tables(results: Path) -> list[dict[str, Any]]:
     """Rebuild results.csv and results.json from the cell records."""
+    with hold(results, "lga reproduce, tables", wait=True):
+        return _write_tables(results)
+
+
+def _write_tables(results: Path) -> list[dict[str, Any]]:
     records = load_records(results)
     if not records:
         return records
@@ -332,22 +424,34 @@ def write_tables(results: Path) -> list[dict[str, Any]]:
 
 
 def _run_local(results: Path, grid: GridConfig, cells: list[Cell], workers: int,
-               on_done: Callable[[Cell, dict[str, Any]], None]) -> None:
+               on_done: Callable[[Cell, dict[str, Any] | None], None]) -> None:
     if workers <= 1:
         for cell in cells:
             on_done(cell, run_cell(str(results), grid, cell))
         return
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                             initargs=(grid.threads,)) as pool:
+    # fork on Linux: the workers' parent is this process, whose death they are armed against.
+    linux = sys.platform.startswith("linux")
+    context = multiprocessing.get_context("fork") if linux else None
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                               initargs=(grid.threads, os.getpid() if linux else None))
+    try:
         pending = {pool.submit(run_cell, str(results), grid, c): c for c in cells}
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
                 on_done(pending.pop(fut), fut.result())
+    except BaseException:
+        # Ctrl-C or a failed cell: end the workers now instead of waiting for their cells
+        # (their run folders stay resumable). There is no public way to do this before 3.14.
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.kill()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _run_ray(results: Path, grid: GridConfig, cells: list[Cell], address: str | None,
-             workers: int, on_done: Callable[[Cell, dict[str, Any]], None]) -> None:
+             workers: int, on_done: Callable[[Cell, dict[str, Any] | None], None]) -> None:
     try:
         import ray
     except ImportError:
@@ -384,6 +488,16 @@ def record_invocation(results: Path, grid: GridConfig) -> None:
         json.dump([*history, entry], f, indent=2)
 
 
+def sweep_results(results: Path) -> None:
+    """Remove the temporary files killed processes left in a results folder (only ours)."""
+    for folder in (results, results / "cells", results / "data"):
+        sweep_temp(folder)
+    runs = results / "runs"
+    if runs.is_dir():
+        for run in runs.iterdir():
+            sweep_temp(run)
+
+
 def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "local", workers: int = 1,
               address: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run every cell of the grid not yet done; returns all records."""
@@ -394,20 +508,27 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "loc
                          f"{', '.join(grid.methods)}, presets {', '.join(grid.presets)}); add "
                          "--methods lga or --presets default")
     (results / "cells").mkdir(parents=True, exist_ok=True)
-    record_invocation(results, grid)
-    prepare_datasets(results, grid)
+    sweep_results(results)
+    with hold(results, "lga reproduce", wait=True):
+        record_invocation(results, grid)
+    with hold(results / "data", "lga reproduce, datasets", wait=True):
+        prepare_datasets(results, grid)
     todo = check_finished(results, grid, cells)
     bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="cells",
                unit="cell", disable=not progress)
 
     remaining = list(todo)  # in submission order: the first `workers` of them are running
+    elsewhere: list[Cell] = []  # cells another process holds
 
     def show(last: str = "") -> None:
         running = ", ".join(c.id for c in remaining[:max(workers, 1)])
         bar.set_postfix_str(f"running {running}" + (f" | last {last}" if last else ""))
 
-    def on_done(cell: Cell, record: dict[str, Any]) -> None:
+    def on_done(cell: Cell, record: dict[str, Any] | None) -> None:
         remaining.remove(cell)
+        if record is None:
+            elsewhere.append(cell)
+            return
         bar.update(1)
         show(f"{cell.id}: norm {record['normalised_reward']:.3f}")
         write_tables(results)
@@ -420,6 +541,10 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "loc
         _run_ray(results, grid, todo, address, workers, on_done)
     else:
         raise InputError(f"--backend {backend}: use local or ray")
+    for cell in elsewhere:  # wait for the other process's cells; finish those whose owner died
+        bar.set_postfix_str(f"waiting for {cell.id} (another process)")
+        run_cell(str(results), grid, cell, wait=True)
+        bar.update(1)
     bar.close()
     return write_tables(results)
 

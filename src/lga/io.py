@@ -64,7 +64,8 @@ def check_target(path: str | Path, field: str = "--out") -> None:
 
 
 def pid_alive(pid: int) -> bool:
-    """Whether a process with this id exists (one we may not signal counts as alive)."""
+    """Whether a process with this id is running (one we may not signal counts as running; a
+    zombie, ended but not yet reaped by its parent, does not)."""
     if pid <= 0:
         return False
     try:
@@ -73,7 +74,11 @@ def pid_alive(pid: int) -> bool:
         return False
     except (PermissionError, OverflowError):
         return pid < 2**31  # someone else's live process; an impossible id is nobody's
-    return True
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True  # no /proc (not Linux): it exists
+    return state not in ("Z", "X")
 
 
 def sweep_temp(folder: str | Path, target: str | None = None) -> list[Path]:

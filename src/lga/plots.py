@@ -13,7 +13,6 @@ itself so that tests and notebooks can inspect or restyle it; the others write t
 from __future__ import annotations
 
 import functools
-import json
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -35,7 +34,7 @@ from lga.data import Demonstrations
 from lga.env import NavEnv
 from lga.errors import InputError
 from lga.evaluate import episode_scores
-from lga.experiments import dataset_path, summarise
+from lga.experiments import check_record, dataset_path, summarise
 from lga.expert import PDExpert
 from lga.io import atomic_write
 from lga.methods.base import TrainingData, log_likelihood, uniform_log_prior
@@ -44,6 +43,7 @@ from lga.models import GaussianPolicy
 from lga.pettingzoo_env import landmark_color
 from lga.rollout import Policy, Trajectories, rollout
 from lga.runs import Run, is_finished, load_run, run_env
+from lga.schema import parse_json
 
 FORMATS = ("png", "pdf")
 DPI = 150
@@ -571,18 +571,16 @@ def fig_dynamic_assignment(results_dir: str | Path, out_dir: str | Path, scenari
 
 
 def read_results(results_dir: str | Path) -> list[dict[str, Any]]:
-    """The cell records of RESULTS_DIR/results.json; a missing or damaged table is an InputError."""
+    """The cell records of RESULTS_DIR/results.json, each checked; a missing or damaged table is
+    an InputError naming it."""
     table = Path(results_dir) / "results.json"
     if not table.is_file():
         raise InputError(f"{table}: not found; run `lga reproduce --out {results_dir}` first")
-    try:
-        records = json.loads(table.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{table}: not valid JSON ({type(e).__name__}); re-run `lga reproduce` "
-                         "to rebuild it from the cell records") from None
+    fix = f"re-run `lga reproduce --out {results_dir}` to rebuild it from the cell records"
+    records = parse_json(table.read_bytes(), str(table), fix, nan_ok=True)
     if not isinstance(records, list) or not records:
         raise InputError(f"{table}: holds no cell records; run `lga reproduce --out {results_dir}`")
-    return records
+    return [check_record(r, f"{table}: record {i}", fix) for i, r in enumerate(records)]
 
 
 def plot_all(results_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:

@@ -1,10 +1,17 @@
-"""Run folders on disk: what a training run writes and how every CLI verb reads it back.
+"""Run folders on disk: what a training run writes, the state a folder is in, and how every
+CLI verb reads it back.
 
 A run folder holds `config.json` (the training configuration, the dataset it saw with its
 SHA-256 and environment, versions), `metrics.csv` (one row per iteration), `checkpoint.pt`
 (model, optimiser, RNG and method state; a resume is exact) and, once finished, `model.pt`.
-Every file is written atomically and loaded with `weights_only=True`. `lga train` and the
-cells of `lga reproduce` write the same format.
+Every file is written atomically; checkpoints are loaded with `weights_only=True` after their
+zip directory is checked, and every file read back is validated, so a damaged or hand-edited
+one is an InputError naming it. `lga train` and the cells of `lga reproduce` write the same
+format, each holding the folder's lock (lga.lock) for the run's life.
+
+A folder is in one of four states (`run_state`), read the same way by every verb:
+empty (no checkpoint and no model: nothing to lose), running (another process holds its
+lock), interrupted (a checkpoint but no model: `--resume` continues it) and finished (model.pt).
 """
 
 from __future__ import annotations
@@ -12,6 +19,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import pickle
+import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -20,13 +29,69 @@ import numpy as np
 import torch
 
 from lga import __version__
-from lga.config import EnvConfig, ExpertConfig, TrainConfig
-from lga.data import Demonstrations, checksum
+from lga.config import EnvConfig, ExpertConfig, ModelConfig, TrainConfig
+from lga.data import Demonstrations, check_zip_directory, checksum, gib
 from lga.errors import InputError
-from lga.io import atomic_write
+from lga.io import atomic_write, temp_files
+from lga.lock import LOCK, InUse, hold, in_use_message, is_locked
 from lga.models import GaussianPolicy
+from lga.schema import of_dataclass, parse_json, require, validate
 
 CONFIG, METRICS, CHECKPOINT, MODEL = "config.json", "metrics.csv", "checkpoint.pt", "model.pt"
+RUN_FILES = (CONFIG, METRICS, CHECKPOINT, MODEL, LOCK)
+EMPTY, RUNNING, INTERRUPTED, FINISHED = "empty", "running", "interrupted", "finished"
+MAX_CONFIG_BYTES = 1024**2
+MAX_CHECKPOINT_BYTES = 4 * 1024**3
+MAX_CHECKPOINT_ENTRIES = 10_000
+RETRAIN = "retrain the run (lga train ... --force)"
+
+CONFIG_SCHEMA: dict[str, Any] = {
+    "train": of_dataclass(TrainConfig),
+    "data": {"episodes": int, "n_agents": int, "n_goals": int, "horizon": int, "sha256": str,
+             "env": of_dataclass(EnvConfig), "expert": {**of_dataclass(ExpertConfig), "name": str}},
+    "torch_threads": int, "versions": {"*": str},
+}
+
+
+def run_state(run: str | Path) -> str:
+    """empty, running, interrupted or finished (see the module's docstring); creates nothing."""
+    run = Path(run)
+    if is_locked(run):
+        return RUNNING
+    if (run / MODEL).is_file():
+        return FINISHED
+    if (run / CHECKPOINT).is_file():
+        return INTERRUPTED
+    return EMPTY
+
+
+def check_run_folder(run: Path, field: str = "--out") -> None:
+    """`run` may become a run folder: not a file, and not a folder of other things."""
+    if run.exists() and not run.is_dir():
+        raise InputError(f"{field} {run}: is a file; give a folder for the run")
+    if run.is_dir() and not (run / CONFIG).exists():
+        ours = set(RUN_FILES) | {p.name for p in temp_files(run)}
+        other = sorted(p.name for p in run.iterdir() if p.name not in ours)
+        if other:
+            raise InputError(f"{field} {run}: not a run folder (it holds {', '.join(other[:3])}"
+                             f"{', ...' if len(other) > 3 else ''}); give a new or empty folder")
+
+
+def plan_run(run: Path, resume: bool, force: bool, field: str = "--out") -> bool:
+    """Whether `lga train` on `run` resumes (True) or starts afresh (False), from the folder's
+    state and the flags; a refusal names the fix. Run before and again under the lock."""
+    check_run_folder(run, field)
+    state = run_state(run)
+    if state == RUNNING:
+        raise InUse(in_use_message(run))
+    if state == EMPTY or force:
+        return False  # nothing to lose (a run killed before its first checkpoint), or replaced
+    if resume:
+        return True
+    if state == FINISHED:
+        raise InputError(f"{field} {run}: a finished run is there; pass --force to replace it")
+    raise InputError(f"{field} {run}: an interrupted run is there; pass --resume to continue it "
+                     "or --force to replace it")
 
 
 def data_info(demos: Demonstrations) -> dict[str, Any]:
@@ -37,8 +102,9 @@ def data_info(demos: Demonstrations) -> dict[str, Any]:
 
 
 def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:
-    """Make `run` a fresh run folder: the artefacts of any earlier run there go first, then the
-    new config.json, so no verb can read an old model under a new configuration."""
+    """Make `run` a fresh run folder: the artefacts of any earlier run there go first (the model
+    first, so every moment in between is a consistent state), then the new config.json, so no
+    verb can read an old model under a new configuration. Call it holding the run's lock."""
     run.mkdir(parents=True, exist_ok=True)
     for name in (MODEL, CHECKPOINT, METRICS, CONFIG):
         (run / name).unlink(missing_ok=True)
@@ -65,16 +131,77 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         torch.save(state, f)
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint with weights_only=True; a missing or corrupt file is an InputError."""
+def _load_torch_file(path: Path, what: str) -> dict[str, Any]:
+    """torch.load(weights_only=True) of a file whose zip directory was checked first: at most
+    MAX_CHECKPOINT_BYTES, stored entries only (torch writes no compressed ones), so what it
+    holds can be no larger than the file."""
+    fix = RETRAIN
+    if not path.exists():
+        raise InputError(f"{path}: {what} not found; train the run first (lga train --out ...)")
     if not path.is_file():
-        raise InputError(f"{path}: checkpoint not found; train the run first (lga train --out ...)")
+        raise InputError(f"{path}: not a regular file; {fix}")
+    size = path.stat().st_size
+    if size > MAX_CHECKPOINT_BYTES:
+        raise InputError(f"{path}: {gib(size)} is over the {gib(MAX_CHECKPOINT_BYTES)} a {what} may take")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises several types for a damaged file
-        raise InputError(f"{path}: corrupt checkpoint ({type(e).__name__}); retrain the run") from None
+        with open(path, "rb") as fp:
+            check_zip_directory(fp, size, f"{path}: corrupt checkpoint", fix, MAX_CHECKPOINT_ENTRIES)
+            with zipfile.ZipFile(fp) as zf:
+                infos = zf.infolist()
+            if any(i.compress_type != zipfile.ZIP_STORED for i in infos) or \
+                    sum(i.file_size for i in infos) > size:
+                raise InputError(f"{path}: not a {what} written by torch (compressed entries); {fix}")
+            fp.seek(0)
+            state = torch.load(fp, map_location="cpu", weights_only=True)
+    except InputError:
+        raise
+    except pickle.UnpicklingError:
+        raise InputError(f"{path}: holds objects other than tensors and numbers, which lga does not "
+                         f"load (weights_only); {fix}") from None
+    except Exception as e:  # torch and zipfile raise many types for a damaged file
+        raise InputError(f"{path}: corrupt checkpoint ({type(e).__name__}); {fix}") from None
     if not isinstance(state, dict):
-        raise InputError(f"{path}: not an lga checkpoint; retrain the run")
+        raise InputError(f"{path}: not an lga {what}; {fix}")
+    return state
+
+
+def _require_state(path: Path, state: dict[str, Any], types: dict[str, type | tuple[type, ...]],
+                   what: str, hint: str) -> None:
+    missing = [k for k in types if k not in state]
+    if missing:
+        raise InputError(f"{path}: not an lga {what} (no {', '.join(missing)}){hint}; {RETRAIN}")
+    for key, kind in types.items():
+        if not isinstance(state[key], kind) or isinstance(state[key], bool):
+            raise InputError(f"{path}: {key} is a {type(state[key]).__name__}, not what a {what} holds; "
+                             f"{RETRAIN}")
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """A training checkpoint (model, optimiser, RNG, method state, metrics), checked for its keys."""
+    state = _load_torch_file(path, "checkpoint")
+    swapped = " (it looks like a model.pt)" if "in_dim" in state else ""
+    _require_state(path, state, {"iteration": int, "model": dict, "optimizer": dict,
+                                 "generator": torch.Tensor, "method": dict, "metrics": list},
+                   "checkpoint", swapped)
+    rows_ok = all(isinstance(r, dict) and {"seconds", "changed"} <= set(r) and all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in r.values()) for r in state["metrics"])
+    if state["iteration"] < 0 or not rows_ok:
+        raise InputError(f"{path}: damaged checkpoint (iteration or metrics); {RETRAIN}")
+    argmax = state.get("argmax")
+    if argmax is not None and not (isinstance(argmax, torch.Tensor) and argmax.ndim == 2
+                                   and not argmax.is_floating_point()):
+        raise InputError(f"{path}: damaged checkpoint (argmax); {RETRAIN}")
+    return state
+
+
+def load_model_state(path: Path) -> dict[str, Any]:
+    """A finished model's weights and input width, checked for its keys."""
+    state = _load_torch_file(path, "model")
+    swapped = " (it looks like a checkpoint.pt)" if "optimizer" in state else ""
+    _require_state(path, state, {"model": dict, "in_dim": int}, "model", swapped)
+    if not isinstance(state.get("method", {}), dict):
+        raise InputError(f"{path}: the method state is a {type(state['method']).__name__}, not what a "
+                         f"model holds; {RETRAIN}")
     return state
 
 
@@ -83,6 +210,19 @@ def save_model(run: Path, model: GaussianPolicy, method_state: dict[str, Any] | 
     inference on new data uses what training learned."""
     save_checkpoint(run / MODEL, {"model": model.state_dict(), "in_dim": model.in_dim,
                                   "method": method_state or {}})
+
+
+def read_metrics(run: Path) -> list[dict[str, float]]:
+    """RUN/metrics.csv as numbers; a damaged file is an InputError."""
+    path = run / METRICS
+    try:
+        text = path.read_text()
+        rows = [{k: float(v) for k, v in row.items() if v != ""}  # a metric some rows lack
+                for row in csv.DictReader(io.StringIO(text))]
+    except (OSError, UnicodeDecodeError, ValueError, TypeError, csv.Error) as e:
+        raise InputError(f"{path}: damaged metrics ({type(e).__name__}); continue the run with "
+                         "--resume (it rewrites them) or retrain it") from None
+    return rows
 
 
 @dataclass
@@ -97,20 +237,40 @@ class Run:
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
-    """RUN/config.json, checked to hold a valid training configuration."""
+    """RUN/config.json, checked field by field to hold a valid training configuration."""
     run = Path(run_dir)
-    cfg_path = run / CONFIG
-    if not cfg_path.is_file():
+    path = run / CONFIG
+    if run.exists() and not run.is_dir():
+        raise InputError(f"RUN {run}: is a file; give the run's folder")
+    if not path.is_file():
         raise InputError(f"RUN {run}: no config.json; train it first with `lga train --out {run}`")
+    fix = RETRAIN
+    where = f"RUN {run}: config.json"
+    with open(path, "rb") as f:
+        text = f.read(MAX_CONFIG_BYTES + 1)
+    if len(text) > MAX_CONFIG_BYTES:
+        raise InputError(f"{where}: larger than {gib(MAX_CONFIG_BYTES)}; {fix}")
+    info = parse_json(text, where, fix)
+    validate(info, CONFIG_SCHEMA, where, fix)
+    require(info, ("train", "data"), where, fix)
+    require(info["data"], ("n_agents", "n_goals", "sha256"), f"{where}: data", fix)
+    train = info["train"]
+    missing = [f.name for f in fields(TrainConfig) if f.name not in train] + \
+        [f"model.{f.name}" for f in fields(ModelConfig) if f.name not in train.get("model", {})]
+    unknown = sorted(set(train) - {f.name for f in fields(TrainConfig)}) + \
+        [f"model.{k}" for k in sorted(set(train.get("model", {})) - {f.name for f in fields(ModelConfig)})]
+    if missing or unknown:
+        raise InputError(f"{where}: written by another lga version ("
+                         + "; ".join(x for x in (f"missing {', '.join(missing)}" if missing else "",
+                                                 f"unknown {', '.join(unknown)}" if unknown else "") if x)
+                         + "); retrain the run with this version")
     try:
-        info = json.loads(cfg_path.read_text())
-        TrainConfig.from_dict(info["train"])
-        info["data"]["n_agents"], info["data"]["n_goals"]  # noqa: B018 - presence check
-    except TypeError as e:  # a field this version's TrainConfig does not have, or lacks
-        raise InputError(f"RUN {run}: config.json was written by another lga version ({e}); "
-                         "retrain the run with this version") from None
-    except (json.JSONDecodeError, KeyError, ValueError) as e:
-        raise InputError(f"RUN {run}: config.json is damaged ({type(e).__name__}); retrain the run") from None
+        TrainConfig.from_dict(train)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{where}: invalid training configuration ({e}); {fix}") from None
+    n, k = info["data"]["n_agents"], info["data"]["n_goals"]
+    if n < 2 or k < n:
+        raise InputError(f"{where}: data.n_agents={n}, data.n_goals={k}: need 2 <= N <= K; {fix}")
     return info
 
 
@@ -119,23 +279,33 @@ def is_finished(run_dir: str | Path) -> bool:
 
 
 def load_run(run_dir: str | Path) -> Run:
-    """Load RUN/config.json and RUN/model.pt; a missing or damaged run is an InputError."""
+    """Load RUN/config.json and RUN/model.pt of a finished run, holding the run's lock shared so
+    no trainer replaces them meanwhile; a missing, running or damaged run is an InputError."""
     run = Path(run_dir)
-    info = read_run_info(run)
-    cfg = TrainConfig.from_dict(info["train"])
-    if not is_finished(run) and (run / CHECKPOINT).is_file():
-        raise InputError(f"RUN {run}: training has not finished (no model.pt); continue it with "
-                         f"`lga train --out {run} --resume`")
-    state = load_checkpoint(run / MODEL)
+    with hold(run, "reading", shared=True):
+        info = read_run_info(run)
+        cfg = TrainConfig.from_dict(info["train"])
+        if not is_finished(run):
+            if (run / CHECKPOINT).is_file():
+                raise InputError(f"RUN {run}: training has not finished (no model.pt); continue it "
+                                 f"with `lga train --out {run} --resume`")
+            raise InputError(f"RUN {run}: no model.pt; the run was stopped before its first "
+                             f"iteration, start it again with `lga train --out {run}`")
+        state = load_model_state(run / MODEL)
+    n = info["data"]["n_agents"]
+    want = 4 + 2 * (n - 1) + 2  # observation (own velocity, position, others) and goal
+    if state["in_dim"] != want:
+        raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but config.json "
+                         f"says N={n} agents (width {want}); {RETRAIN}")
     try:
-        model = GaussianPolicy(int(state["in_dim"]), cfg.model)
+        model = GaussianPolicy(state["in_dim"], cfg.model)
         model.load_state_dict(state["model"])
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "
-                         "retrain the run") from None
+                         f"{RETRAIN}") from None
     method_state = state.get("method", {})
     if not isinstance(method_state, dict):
-        raise InputError(f"RUN {run}: model.pt holds no valid method state; retrain the run")
+        raise InputError(f"RUN {run}: model.pt holds no valid method state; {RETRAIN}")
     return Run(path=run, model=model.eval(), config=cfg, info=info, method_state=method_state)
 
 

@@ -7,11 +7,13 @@ the K candidate goals; `m_step` fits the shared Gaussian decoder on those weight
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from tqdm import tqdm
@@ -19,6 +21,8 @@ from tqdm import tqdm
 from lga.config import Device, TrainConfig
 from lga.data import Demonstrations, checksum
 from lga.errors import InputError
+from lga.io import sweep_temp
+from lga.lock import hold
 from lga.methods import make_method
 from lga.methods.base import CHUNK, Loss, Method, Monitor, TrainingData
 from lga.models import GaussianPolicy
@@ -150,19 +154,61 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
     return changed <= cfg.settle_tol  # False for NaN: no two E-steps compared yet
 
 
+def check_trainable(demos: Demonstrations) -> None:
+    """Refuse data no method can train on yet: fewer goals than agents."""
+    if demos.n_goals < demos.n_agents:
+        raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents; each agent "
+                         "needs its own goal (one-goal-per-agent assignment), so give K >= N")
+
+
+def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch.optim.Optimizer,
+             generator: torch.Generator, method: Method, cfg: TrainConfig) -> None:
+    """Load a checkpoint's states into the fresh objects; one that does not fit is an InputError."""
+    fresh = method.state_dict()
+    try:
+        for key, value in fresh.items():  # the method's state must have the shapes it would have
+            saved = state["method"][key]
+            if isinstance(value, torch.Tensor) and not (isinstance(saved, torch.Tensor) and
+                                                        saved.shape == value.shape and
+                                                        saved.dtype == value.dtype):
+                raise ValueError(f"method state {key}")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        method.load_state_dict(state["method"])
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as e:
+        raise InputError(f"--resume {run}: checkpoint.pt does not fit the run's configuration "
+                         f"({type(e).__name__}); start the run again with --force") from None
+    cap = cfg.max_iterations or cfg.iterations
+    if not 0 <= state["iteration"] <= cap or len(state["metrics"]) != state["iteration"]:
+        raise InputError(f"--resume {run}: checkpoint.pt is at iteration {state['iteration']} of "
+                         f"{cap} with {len(state['metrics'])} metric rows; start the run again "
+                         "with --force")
+
+
 def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = None,
           resume: bool = False, monitor: Monitor | None = None, progress: bool = False,
           stop_after: int | None = None, method: Method | None = None) -> TrainResult:
     """Train `cfg.method` (or the given `method` object) on demos.
 
-    With `run_dir`, checkpoint every iteration and write metrics there (lga.runs); `resume`
-    continues from its checkpoint to exactly the result of an uninterrupted run.
+    With `run_dir`, hold the folder's lock, checkpoint every iteration and write metrics there
+    (lga.runs); `resume` continues from its checkpoint to exactly the result of an
+    uninterrupted run (a folder with no checkpoint yet starts afresh).
     `stop_after` ends the loop after that many iterations, as an interruption would (for tests).
     """
     torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
+    check_trainable(demos)
     if method is None:
         method = make_method(cfg, demos)
+    run = Path(run_dir) if run_dir is not None else None
+    with hold(run, f"training {cfg.method}") if run is not None else contextlib.nullcontext():
+        return _train(demos, cfg, device, method, run, resume, monitor, progress, stop_after)
+
+
+def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
+           run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
+           stop_after: int | None) -> TrainResult:
     data = TrainingData.from_demonstrations(demos, device)
     torch.manual_seed(cfg.seed)
     model = GaussianPolicy(data.in_dim, cfg.model).to(device)
@@ -171,10 +217,9 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
     metrics: list[dict[str, float]] = []
     start = 0
     previous: torch.Tensor | None = None  # [T, N] argmax goals of the last E-step
-    run = Path(run_dir) if run_dir is not None else None
     if run is not None:
-        if resume:
-            state = load_checkpoint(run / CHECKPOINT)
+        sweep_temp(run)  # what killed writers left here; we hold the folder's lock
+        if resume and (run / CHECKPOINT).is_file():
             info = read_run_info(run)
             diff = config_difference(TrainConfig.from_dict(info["train"]), cfg)
             if diff:
@@ -182,10 +227,12 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
                                  "resume with the same settings or start a new run")
             if info["data"]["sha256"] != checksum(demos.unlabeled().arrays()):
                 raise InputError(f"--resume {run}: --data differs from the dataset the run started on")
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
-            generator.set_state(state["generator"])
-            method.load_state_dict(state["method"])
+            state = load_checkpoint(run / CHECKPOINT)
+            _restore(run, state, model, opt, generator, method, cfg)
+            argmax = state.get("argmax")
+            if argmax is not None and tuple(argmax.shape) != data.shape[:2]:
+                raise InputError(f"--resume {run}: checkpoint.pt's argmax has shape {tuple(argmax.shape)}, "
+                                 f"not the data's {data.shape[:2]}; start the run again with --force")
             metrics = list(state["metrics"])
             start = int(state["iteration"])
             previous = state.get("argmax")
