@@ -59,7 +59,7 @@ from lga.data import Demonstrations, checksum
 from lga.errors import InputError
 from lga.evaluate import evaluate, label_monitor
 from lga.generate import generate_demonstrations
-from lga.io import atomic_write, sweep_temp
+from lga.io import atomic_write, check_target, sweep_temp
 from lga.lock import InUse, hold
 from lga.runs import CHECKPOINT, is_finished, load_run, read_metrics, run_env
 from lga.schema import NAN_OK, parse_json, require, validate
@@ -507,13 +507,20 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "loc
         raise InputError(f"no cells to run: the paper preset applies only to lga (methods "
                          f"{', '.join(grid.methods)}, presets {', '.join(grid.presets)}); add "
                          "--methods lga or --presets default")
+    # Everything that can refuse runs before anything is written (grid.json included).
+    check_target(results, "--out")
+    if results.exists() and not results.is_dir():
+        raise InputError(f"--out {results}: is a file; give a folder for the results")
+    for cell in cells:
+        if record_path(results, cell).is_file():
+            read_record(record_path(results, cell))
+    with hold(results / "data", "lga reproduce, datasets", wait=True):
+        prepare_datasets(results, grid)
+    todo = check_finished(results, grid, cells)
     (results / "cells").mkdir(parents=True, exist_ok=True)
     sweep_results(results)
     with hold(results, "lga reproduce", wait=True):
         record_invocation(results, grid)
-    with hold(results / "data", "lga reproduce, datasets", wait=True):
-        prepare_datasets(results, grid)
-    todo = check_finished(results, grid, cells)
     bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="cells",
                unit="cell", disable=not progress)
 

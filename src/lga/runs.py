@@ -271,6 +271,14 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     n, k = info["data"]["n_agents"], info["data"]["n_goals"]
     if n < 2 or k < n:
         raise InputError(f"{where}: data.n_agents={n}, data.n_goals={k}: need 2 <= N <= K; {fix}")
+    env = info["data"].get("env") or {}
+    try:
+        EnvConfig(**_known(EnvConfig, env))
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{where}: data.env is not a valid environment ({e}); {fix}") from None
+    if env and (env.get("n_agents", n), env.get("n_goals", k)) != (n, k):
+        raise InputError(f"{where}: data.env has N={env.get('n_agents')}, K={env.get('n_goals')} but "
+                         f"data says N={n}, K={k}; {fix}")
     return info
 
 

@@ -215,7 +215,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     metrics: list[dict[str, float]] = []
-    start = 0
+    start, resumed_at = 0, -1
     previous: torch.Tensor | None = None  # [T, N] argmax goals of the last E-step
     if run is not None:
         sweep_temp(run)  # what killed writers left here; we hold the folder's lock
@@ -234,7 +234,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
                 raise InputError(f"--resume {run}: checkpoint.pt's argmax has shape {tuple(argmax.shape)}, "
                                  f"not the data's {data.shape[:2]}; start the run again with --force")
             metrics = list(state["metrics"])
-            start = int(state["iteration"])
+            start = resumed_at = int(state["iteration"])
             previous = state.get("argmax")
         else:
             start_run(run, cfg, demos)
@@ -245,7 +245,14 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     bar = tqdm(range(start, cap), desc=cfg.method, unit="it", disable=not progress, initial=start, total=cap)
     for it in bar:
         # E-step (or the fixed assignment of bc / oracle), then M-step.
-        assignment = method.assign(model, data, it)
+        if resumed_at == it:  # the first use of a checkpoint's method state tells if it fits
+            try:
+                assignment = method.assign(model, data, it)
+            except (RuntimeError, ValueError, IndexError) as e:
+                raise InputError(f"--resume {run}: checkpoint.pt's method state does not fit the run "
+                                 f"({type(e).__name__}); start the run again with --force") from None
+        else:
+            assignment = method.assign(model, data, it)
         objective, steps = m_step(model, opt, assignment.weights, data, method.loss, cfg, generator)
         argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
         changed = math.nan if previous is None or it < 2 else float((argmax != previous).float().mean())
@@ -266,6 +273,8 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
             write_metrics(run / METRICS, metrics)
         if settled(cfg, it, changed) or (stop_after is not None and it + 1 >= stop_after):
             break
+    if run is not None and resumed_at == len(metrics):  # a resume that had nothing left to train:
+        write_metrics(run / METRICS, metrics)  # a kill may have left it a row behind the checkpoint
     done = bool(metrics) and (len(metrics) >= cap or settled(cfg, len(metrics) - 1, metrics[-1]["changed"]))
     if run is not None and done:
         save_model(run, model, method.state_dict())
