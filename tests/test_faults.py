@@ -386,10 +386,13 @@ DATASETS: dict[str, Callable[[Path, Base], Path]] = {
     "npy-bad-magic": _npy_entry("actions.npy", b"\x93NUMPX\x01\x00" + bytes(200)),
     "npy-version-3": _npy_entry("actions.npy", npy_header((12, 25, 3, 2), version=(3, 0))),
     "npy-header-2.2TiB": _npy_entry("actions.npy", npy_header((300_000_000_000,), "<f8") + bytes(64)),
+    "npy-header-1GiB": _npy_entry("actions.npy", npy_header((2**28,)) + bytes(64)),  # allocatable: a lie
     "npy-header-negative-shape": _npy_entry("actions.npy", npy_header((-1, 25, 3, 2)) + bytes(64)),
     "npy-header-garbage": _npy_entry("actions.npy", npy_header((), raw="{'descr': os.system}")),
     "npy-header-not-dict": _npy_entry("actions.npy", npy_header((), raw="[1, 2, 3]")),
     "npy-header-object-descr": _npy_entry("actions.npy", npy_header((12, 25, 3, 2), "|O") + bytes(4800)),
+    # object pointers of exactly the declared size: only the dtype check stands between them and numpy
+    "npy-object-exact-size": _npy_entry("actions.npy", npy_header((12, 25, 3, 2), "|O") + b"A" * 14400),
     "npy-shorter-than-header": _npy_entry("actions.npy", npy_header((12, 25, 3, 2)) + bytes(100)),
     "npy-longer-than-header": _npy_entry("actions.npy", npy_header((12, 25, 3, 1)) + bytes(12 * 25 * 3 * 8)),
     "npy-header-only": _npy_entry("actions.npy", npy_header((12, 25, 3, 2))),
@@ -772,7 +775,8 @@ def test_damaged_results_folder_is_refused(tmp_path: Path, capsys, base: Base, n
     damage, verb = RESULTS[name]
     damage(results)
     argv = ["reproduce", "--out", str(results), *GRID] if verb == "reproduce" else ["plot", str(results)]
-    refuses(capsys, argv, [tmp_path, base.root])
+    named = f"{results}/cells/" if name.startswith("cell-") else None  # the record at fault
+    refuses(capsys, argv, [tmp_path, base.root], named)
 
 
 # ----------------------------------------------------------------- catalogue 5: paths and the OS
@@ -946,8 +950,8 @@ def test_evaluate_json_prints_null_for_nan(base: Base, capsys, monkeypatch):
 
 # ------------------------------------------------------------------------------------ bombs
 
-BOMBS = ["zip-bomb-3GB-npy", "zip-bomb-3GB-metadata", "npy-header-2.2TiB", "lying-size-1GiB-declared-7KiB",
-         "zip-bomb-100MiB-under-cap", "sparse-3GiB"]
+BOMBS = ["zip-bomb-3GB-npy", "zip-bomb-3GB-metadata", "npy-header-2.2TiB", "npy-header-1GiB",
+         "lying-size-1GiB-declared-7KiB", "zip-bomb-100MiB-under-cap", "sparse-3GiB"]
 
 
 @pytest.mark.parametrize("name", BOMBS)
@@ -1086,6 +1090,9 @@ def _kill_trials() -> list[Any]:
             nbytes = rng.randint(1, 40_000)
             trials.append(pytest.param(kind, (phase, n, nbytes), id=f"{kind}-write{n}-{phase}"))
     trials.append(pytest.param("reproduce-2-workers", ("time", 0.6), id="reproduce-2-workers-at-60%"))
+    # The window that once hid a bug: the last checkpoint renamed, its metrics.csv not yet.
+    trials.append(pytest.param("train", ("before", 13, 0), id="train-before-its-last-metrics"))
+    trials.append(pytest.param("reproduce", ("before", 7, 0), id="reproduce-before-a-cells-last-metrics"))
     return trials
 
 
@@ -1136,8 +1143,9 @@ def test_force_killed_before_its_first_checkpoint_leaves_no_old_model(tmp_path: 
         assert proc.exitcode == -signal.SIGKILL
         assert run_state(run) == EMPTY and not (run / "model.pt").exists()
         refuses(capsys, ["evaluate", str(run)], [tmp_path, base.root], "RUN")
-        code, _, err = lga_child.run([*argv, "--resume"], tmp_path, f"{phase}-resume")
-        assert code == 0 and "nothing to resume" in err, err
+        again = [*argv, "--resume"] if phase == "before" else argv  # either way: it starts afresh
+        code, _, err = lga_child.run(again, tmp_path, f"{phase}-again")
+        assert code == 0 and ("nothing to resume" in err) == (phase == "before"), err
         assert read_run_info(run)["train"]["seed"] == 5
         assert not temp_files(tmp_path)
 
