@@ -1303,6 +1303,23 @@ def test_ctrl_c_of_reproduce_ends_its_workers(tmp_path: Path):
     _wait_for(lambda: all(_gone(w) for w in workers), seconds=5)
 
 
+def test_a_killed_worker_is_one_line_and_the_grid_resumes(tmp_path: Path):
+    results = tmp_path / "R"
+    grid = ["reproduce", "--out", str(results), "--methods", "bc,lga", "--demos", "12", "--seeds", "0",
+            *TINY, "--eval-episodes", "3", "--no-plot", "--workers", "2"]
+    parent = lga_child.start(grid, tmp_path, "parent", pause_at=(4, 60.0))
+    _wait_for(lambda: len(_cell_owners(results) & set(_children(parent.pid))) == 2)
+    workers = _children(parent.pid)
+    os.kill(workers[0], signal.SIGKILL)  # as the OOM killer would
+    parent.join(30)
+    err = parent.err.read_text()
+    assert parent.exitcode == 2 and len(err.strip().splitlines()) == 1, err
+    assert "a worker process died" in err and "run the same command again" in err
+    _wait_for(lambda: all(_gone(w) for w in workers), seconds=5)
+    code, _, err = lga_child.run(grid, tmp_path, "again")
+    assert code == 0 and len(json.loads((results / "results.json").read_text())) == 2, err
+
+
 def test_a_closed_stdout_is_quiet(tmp_path: Path, base: Base):
     """`lga inspect f | head -1`, in the real interpreter: no BrokenPipeError traceback."""
     proc = subprocess.Popen([sys.executable, "-m", "lga.cli", "inspect", str(base.data)],

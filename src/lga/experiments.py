@@ -33,6 +33,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -439,7 +440,14 @@ def _run_local(results: Path, grid: GridConfig, cells: list[Cell], workers: int,
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
-                on_done(pending.pop(fut), fut.result())
+                cell = pending.pop(fut)
+                try:
+                    record = fut.result()
+                except BrokenProcessPool:
+                    raise InputError(f"a worker process died while running cell {cell.id} (killed, or out "
+                                     "of memory?); run the same command again: finished cells are kept "
+                                     "and the others resume") from None
+                on_done(cell, record)
     except BaseException:
         # Ctrl-C or a failed cell: end the workers now instead of waiting for their cells
         # (their run folders stay resumable). There is no public way to do this before 3.14.
