@@ -19,6 +19,7 @@ milliseconds of start-up instead of seconds; kill -9 is a real SIGKILL of a real
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -1229,6 +1230,14 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _end(pids: list[int]) -> None:
+    """SIGKILL those of `pids` (processes this test started) still running."""
+    for pid in pids:
+        if not _gone(pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
 def _cell_owners(results: Path) -> set[int | None]:
     return {owner(r)[0] for r in (results / "runs").glob("*")}
 
@@ -1252,8 +1261,11 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path: Path):
     workers = _children(parent.pid)
     os.kill(parent.pid, signal.SIGKILL)
     t0 = time.monotonic()
-    _wait_for(lambda: all(_gone(w) for w in workers), seconds=5)
-    print(f"{len(workers)} workers gone {time.monotonic() - t0:.3f} s after kill -9 of their parent")
+    try:
+        _wait_for(lambda: all(_gone(w) for w in workers), seconds=5)
+        print(f"{len(workers)} workers gone {time.monotonic() - t0:.3f} s after kill -9 of their parent")
+    finally:
+        _end(workers)  # survivors of a failure, so they do not outlive the test
     parent.join()
 
 
@@ -1265,8 +1277,11 @@ def test_the_watchdog_ends_a_worker_without_prctl(tmp_path: Path):
     grandchild = int(pid_file.read_text())
     os.kill(middle.pid, signal.SIGKILL)
     t0 = time.monotonic()
-    _wait_for(lambda: _gone(grandchild), seconds=5)
-    print(f"watchdog: gone {time.monotonic() - t0:.3f} s after its parent")
+    try:
+        _wait_for(lambda: _gone(grandchild), seconds=5)
+        print(f"watchdog: gone {time.monotonic() - t0:.3f} s after its parent")
+    finally:
+        _end([grandchild])
     middle.join()
 
 

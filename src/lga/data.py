@@ -283,7 +283,11 @@ class Demonstrations:
 
 
 def gib(n: int) -> str:
-    return f"{n / 1024**3:.3g} GiB" if n >= 1024**3 else f"{n / 1024**2:.3g} MiB"
+    """A byte count for a message: MiB, GiB or TiB."""
+    for unit, size in (("TiB", 1024**4), ("GiB", 1024**3)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 1024**2:.3g} MiB"
 
 
 def check_zip_directory(fp: IO[bytes], size: int, where: str, fix: str = FIX_FILE,
