@@ -849,6 +849,28 @@ PATHS: dict[str, Callable[[Path, Base], list[str]]] = {
                                                str(_copy(b.run, t / "run")), "--resume", *TINY],
 }
 CATALOGUE += [f"path:{k}" for k in PATHS]
+SCHEDULE = ["0:0,1,2;x:1,2,0", "garbage", "", "0:0,1,2;99999:1,2,0", "5:0,1,2", "0:0,0,0", "0:0,1",
+            "0:0,1,2;3:0,1,2;2:1,2,0", "0:0,1,9"]
+for i, text in enumerate(SCHEDULE):
+    PATHS[f"evaluate-schedule-{i}"] = lambda t, b, text=text: ["evaluate", str(b.run), "--schedule", text]
+PATHS["render-schedule-dup"] = lambda t, b: ["render", str(b.run), "--out", str(t / "g.gif"), "--schedule",
+                                             "0:0,1,2;4:1,1,0"]
+PATHS["schedule-and-assignment"] = lambda t, b: ["evaluate", str(b.run), "--schedule", "0:0,1,2",
+                                                 "--assignment", "0,1,2"]
+for name, extra in (("scenario-fly", ["--scenario", "fly"]),
+                    ("swap-rate-2", ["--scenario", "swap", "--swap-rate", "2"]),
+                    ("speed-crosses-arena", ["--scenario", "moving", "--speed-max", "100"]),
+                    ("speed-min-gt-max", ["--scenario", "moving", "--speed-min", ".5", "--speed-max", ".2"]),
+                    ("relay-goals-not-multiple", ["--scenario", "relay", "--goals", "4"]),
+                    ("relay-radius-0", ["--scenario", "relay", "--relay-radius", "0", "--goals", "6"])):
+    PATHS[f"generate-{name}"] = lambda t, b, extra=extra: [*GEN2, "--out", str(t / "x.npz"), *extra]
+for name, extra in (("max-below-iterations", ["--max-iterations", "1", "--iterations", "5"]),
+                    ("settle-tol-1", ["--settle-tol", "1"]), ("switch-rate-1", ["--switch-rate", "1"]),
+                    ("posterior-chain-bc", ["--posterior", "fly"])):
+    PATHS[f"train-{name}"] = lambda t, b, extra=extra: _train_out(b, t / "run", *TINY, *extra)
+PATHS["infer-posterior-x"] = lambda t, b: _infer_out(b, t / "l.npz", "--posterior", "x")
+PATHS["reproduce-suite-fly"] = lambda t, b: ["reproduce", "--out", str(t / "R"), "--suite", "fly"]
+CATALOGUE += [f"path:{k}" for k in PATHS if f"path:{k}" not in CATALOGUE]
 
 
 def _n2(t: Path) -> Path:
