@@ -866,7 +866,7 @@ for name, extra in (("scenario-fly", ["--scenario", "fly"]),
     PATHS[f"generate-{name}"] = lambda t, b, extra=extra: [*GEN2, "--out", str(t / "x.npz"), *extra]
 for name, extra in (("max-below-iterations", ["--max-iterations", "1", "--iterations", "5"]),
                     ("settle-tol-1", ["--settle-tol", "1"]), ("switch-rate-1", ["--switch-rate", "1"]),
-                    ("posterior-chain-bc", ["--posterior", "fly"])):
+                    ("posterior-fly", ["--posterior", "fly"])):
     PATHS[f"train-{name}"] = lambda t, b, extra=extra: _train_out(b, t / "run", *TINY, *extra)
 PATHS["infer-posterior-x"] = lambda t, b: _infer_out(b, t / "l.npz", "--posterior", "x")
 PATHS["reproduce-suite-fly"] = lambda t, b: ["reproduce", "--out", str(t / "R"), "--suite", "fly"]
