@@ -1088,6 +1088,7 @@ def references(base: Base, tmp_path_factory) -> dict[str, Any]:
     """Uninterrupted runs of each command, and how long each took in a warm child."""
     root = tmp_path_factory.mktemp("ref")
     refs: dict[str, Any] = {}
+    assert lga_child.run(["inspect", str(base.data)], root, "warm")[0] == 0  # the server's start-up
     for kind in ("generate", "train", "reproduce"):
         out = root / kind
         t0 = time.perf_counter()
@@ -1133,9 +1134,12 @@ def test_kill_9_then_resume_is_bit_identical(tmp_path: Path, base: Base, referen
     if when[0] == "time":
         proc = lga_child.start(argv, tmp_path, "killed")
         time.sleep(when[1] * duration)
-        if proc.is_alive():
+        alive = proc.is_alive()
+        if alive:
             os.kill(proc.pid, signal.SIGKILL)
         proc.join()
+        print(f"{kind}: kill -9 at {when[1] * duration:.2f} s of a {duration:.2f} s run: "
+              + ("landed mid-run" if alive and proc.exitcode == -signal.SIGKILL else "it had ended"))
     else:
         proc = lga_child.start(argv, tmp_path, "killed", kill_at=when)
         proc.join()
