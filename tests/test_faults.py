@@ -1010,8 +1010,8 @@ def test_a_checkpoint_bomb_is_refused_before_torch_reads_it(tmp_path: Path, base
 # --------------------------------------------------------------------- kill -9 and resumes
 
 GEN = ["generate", "--episodes", "600", "--seed", "7", "--quiet"]
-TRAIN = ["train", "--method", "lga", "--iterations", "6", "--steps-per-iteration", "10", "--hidden", "16",
-         "--batch-size", "128", "--quiet"]
+TRAIN = ["train", "--method", "lga", "--iterations", "6", "--max-iterations", "6", "--steps-per-iteration",
+         "10", "--hidden", "16", "--batch-size", "128", "--quiet"]
 REPRO = ["reproduce", "--methods", "bc,lga", "--demos", "12", "--seeds", "0", "--iterations", "2",
          "--steps-per-iteration", "10", "--hidden", "16", "--batch-size", "128", "--eval-episodes", "3",
          "--no-plot", "--quiet"]
@@ -1215,7 +1215,8 @@ def TINY_TRAIN(base: Base, run: Path) -> list[str]:
 def test_two_trains_started_together(tmp_path: Path, base: Base):
     run = tmp_path / "R"
     procs = [lga_child.start([*TRAIN, "--data", str(base.data), "--out", str(run), "--seed", str(s),
-                              "--iterations", str(6 + s)], tmp_path, f"p{s}", pause_at=(1, 1.0))
+                              "--iterations", str(6 + s), "--max-iterations", str(6 + s)],
+                              tmp_path, f"p{s}", pause_at=(1, 1.0))
              for s in (0, 1)]
     for p in procs:
         p.join()
