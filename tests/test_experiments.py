@@ -163,3 +163,22 @@ def test_a_cell_killed_mid_training_resumes_to_the_uninterrupted_record(tmp_path
     wa, wb = (torch.load(d / "runs" / a["cell"] / "model.pt", weights_only=True)["model"]
               for d in (full, cut))
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_tables_hold_records_from_an_older_lga_that_lack_a_newer_field(local_records, tmp_path: Path):
+    import csv
+    import shutil
+
+    from lga.experiments import write_tables
+
+    out, records = local_records
+    copy = tmp_path / "R"
+    shutil.copytree(out, copy)
+    oldest = sorted((copy / "cells").glob("*.json"))[0]
+    record = json.loads(oldest.read_text())
+    del record["acc_near_switch"]  # a field lga added after this record was written
+    oldest.write_text(json.dumps(record))
+    tables = write_tables(copy)
+    assert len(tables) == len(records)
+    rows = list(csv.DictReader((copy / "results.csv").open()))
+    assert len(rows) == len(records) and "acc_near_switch" in rows[0]

@@ -415,8 +415,11 @@ def _write_tables(results: Path) -> list[dict[str, Any]]:
     records = load_records(results)
     if not records:
         return records
+    # Records written by an older lga may lack a newer field: the header is the union, in order
+    # of first appearance, and a missing value is an empty cell.
+    fields = list(dict.fromkeys(key for record in records for key in record))
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(records[0]))
+    w = csv.DictWriter(buf, fieldnames=fields, restval="")
     w.writeheader()
     w.writerows(records)
     with atomic_write(results / "results.csv", "w") as f:
