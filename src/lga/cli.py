@@ -122,7 +122,7 @@ def cmd_generate(args: argparse.Namespace) -> None:
     _threads(args)
     out = Path(args.out)
     check_new_file(out, args.force)
-    changes = given(args, EnvConfig)
+    changes = env_changes(args)
     # A scenario's recommended K and H (lga.config.scenario_defaults) where none are given.
     env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
                                                          changes.get("n_agents", EnvConfig.n_agents)),
@@ -136,6 +136,17 @@ def cmd_generate(args: argparse.Namespace) -> None:
     demos.save(out, force=True)
     print(f"wrote {out}")
     print(demos.summary())
+
+
+def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The EnvConfig fields the user gave; with --scaled-arena, the scaled arena's half-side and
+    horizon for the given N (lga.env.scaled_arena) where --arena / --horizon are not given."""
+    from lga.env import scaled_arena
+
+    changes = given(args, EnvConfig, skip=skip)
+    if args.scaled_arena:
+        changes = {**scaled_arena(changes.get("n_agents", EnvConfig.n_agents)), **changes}
+    return changes
 
 
 def cmd_inspect(args: argparse.Namespace) -> None:
@@ -319,6 +330,9 @@ def grid_config(args: argparse.Namespace, base: Any) -> Any:
     from lga.experiments import GridConfig
 
     changes = given(args, GridConfig, skip=("overrides", "env"))
+    env = env_changes(args, skip=("scenario",))
+    if env:
+        changes["env"] = {**base.env, **env}
     overrides = given(args, TrainConfig, skip=RUN_FIELDS)
     if overrides:
         model = overrides.pop("model", None)
@@ -394,6 +408,12 @@ def _threads_option(p: argparse.ArgumentParser) -> None:
                         f"now {default_threads()})")
 
 
+def _scaled_arena_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scaled-arena", action="store_true",
+                   help="many agents: arena half-side and horizon grow as sqrt(N / 3) (stored as the "
+                        "numbers; --arena / --horizon given explicitly win)")
+
+
 def _builtin_env_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--builtin-env", action="store_true",
                    help="use lga's navigation env (with the run's N and K) for a run whose data came "
@@ -428,6 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     _threads_option(g)
+    _scaled_arena_option(g)
     add_fields(g.add_argument_group("environment"), EnvConfig)
     add_fields(g.add_argument_group("expert"), ExpertConfig)
     g.set_defaults(func=cmd_generate)
@@ -491,6 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plot", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     add_fields(r.add_argument_group("grid"), GridConfig, skip=("overrides", "env"))
+    _scaled_arena_option(r)
+    add_fields(r.add_argument_group("environment of every dataset"), EnvConfig, skip=("scenario",))
     add_fields(r.add_argument_group("training of every cell (defaults of lga's default preset)"),
                TrainConfig, defaults=preset_config("lga"), skip=RUN_FIELDS,
                also=("paper preset", preset_config("lga", "paper")))

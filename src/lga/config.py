@@ -182,6 +182,8 @@ class TrainConfig:
                                           "chain over steps with switch rate eps (needs one goal per agent)")
     one_goal_per_agent: bool = opt(True, "lga: posterior over injective agent -> goal maps")
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
+    candidates: int | None = opt(8, "goals scored per (episode, agent): the C an agent comes nearest to "
+                                    "(no labels read; all goals when K <= C, exact); unset: all K")
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from")
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
                                         "(or Viterbi) switch count; else eps stays fixed")
@@ -213,6 +215,8 @@ class TrainConfig:
         if self.max_iterations is not None and self.max_iterations < self.iterations:
             raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
                              "give a cap of at least iterations, or none")
+        if self.candidates is not None and self.candidates < 1:
+            raise ValueError(f"candidates={self.candidates}: must be at least 1 (or unset for all goals)")
         if self.step_epochs is not None and not self.step_epochs > 0:
             raise ValueError(f"step_epochs={self.step_epochs}: must be > 0 (or unset for no cap)")
         if not 0 <= self.settle_tol < 1:

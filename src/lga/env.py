@@ -76,11 +76,17 @@ def scaled_env_config(n_agents: int, n_goals: int | None = None, **overrides: An
     steps (distance); with both, 0.95 at N = 10, 20 and 50, with 0.05 colliding pairs per
     agent-step (0.03 at N = 3). `overrides` set any other EnvConfig field.
     """
+    fields = {**scaled_arena(n_agents), **overrides}
+    return EnvConfig(n_agents=n_agents, n_goals=n_agents if n_goals is None else n_goals, **fields)
+
+
+def scaled_arena(n_agents: int) -> dict[str, Any]:
+    """The arena half-side and horizon of `scaled_env_config` for N agents, as explicit
+    EnvConfig values (what `lga generate --scaled-arena` stores, so a stored config never
+    scales twice)."""
     scale = max(1.0, math.sqrt(n_agents / PAPER_AGENTS))
     paper = EnvConfig()
-    fields = {"arena": paper.arena * scale, "horizon": math.ceil(paper.horizon * scale - 1e-9),
-              **overrides}
-    return EnvConfig(n_agents=n_agents, n_goals=n_agents if n_goals is None else n_goals, **fields)
+    return {"arena": paper.arena * scale, "horizon": math.ceil(paper.horizon * scale - 1e-9)}
 
 
 @dataclass

@@ -209,7 +209,7 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
 def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
            stop_after: int | None) -> TrainResult:
-    data = TrainingData.from_demonstrations(demos, device)
+    data = TrainingData.from_demonstrations(demos, device, cfg.candidates)
     torch.manual_seed(cfg.seed)
     model = GaussianPolicy(data.in_dim, cfg.model).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

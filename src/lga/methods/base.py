@@ -16,10 +16,12 @@ from typing import Any, Literal, Protocol
 import torch
 
 from lga.data import Demonstrations
-from lga.env import all_goal_inputs, policy_input
+from lga.env import policy_input
+from lga.methods.candidates import nearest_goals
 from lga.models import GaussianPolicy
 
-CHUNK = 65536  # (step, agent, goal) rows per forward pass when scoring the whole dataset
+CHUNK = 65536  # (step, agent, goal) rows per forward pass in an M-step's full objective
+SCORE_ROWS = 8192  # (step, agent, candidate) rows per chunk of the E-step (benchmarks/train_speed.py)
 
 Loss = Literal["nll", "mse"]  # Gaussian negative log-likelihood (eq. 8), or behaviour cloning
 
@@ -37,15 +39,23 @@ class TrainingData:
     actions: torch.Tensor  # [T, N, 2]
     n_episodes: int
     horizon: int
+    candidates: torch.Tensor | None = None  # [M, N, C] goals scored per (episode, agent); None: all
 
     @classmethod
-    def from_demonstrations(cls, demos: Demonstrations, device: str | torch.device = "cpu") -> TrainingData:
-        """Build from the unlabelled view: the hidden assignment cannot reach a learner from here."""
+    def from_demonstrations(cls, demos: Demonstrations, device: str | torch.device = "cpu",
+                            candidates: int | None = None) -> TrainingData:
+        """Build from the unlabelled view: the hidden assignment cannot reach a learner from here.
+
+        `candidates` C < K keeps, per episode and agent, the C goals the agent comes nearest to
+        (lga.methods.candidates); None or C >= K scores every goal."""
         d = demos.unlabeled()
-        return cls(obs=torch.from_numpy(d.observations).flatten(0, 1).to(device),
+        data = cls(obs=torch.from_numpy(d.observations).flatten(0, 1).to(device),
                    goals=torch.from_numpy(d.goals).flatten(0, 1).to(device),
                    actions=torch.from_numpy(d.actions).flatten(0, 1).to(device),
                    n_episodes=d.n_episodes, horizon=d.horizon)
+        if candidates is not None and candidates < d.n_goals:
+            data.candidates = nearest_goals(data.obs, data.goals, d.horizon, candidates)
+        return data
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -68,17 +78,36 @@ class TrainingData:
         return policy_input(self.obs[t, i], self.goals[t, g]), self.actions[t, i]
 
 
+    def step_candidates(self, start: int, stop: int) -> torch.Tensor | None:
+        """The candidate goals of steps start..stop-1  [stop - start, N, C], or None (all)."""
+        if self.candidates is None:
+            return None
+        episode = torch.arange(start, stop, device=self.device) // self.horizon
+        return self.candidates[episode]
+
+
 @torch.no_grad()
 def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
-    """log N(a_i^t; mu_ik^t, Sigma_ik^t) for every step, agent and candidate goal  [T, N, K]."""
+    """log N(a_i^t; mu_ik^t, Sigma_ik^t) for every step, agent and goal  [T, N, K].
+
+    Streams over chunks of steps with the decoder's split first layer (no [.., N, K, D+2]
+    input is built). With `data.candidates`, only those goals are scored; every other goal of
+    an agent-step gets the lowest candidate's value there (lga.methods.candidates says why).
+    """
     t, n, k = data.shape
-    steps = max(1, CHUNK // (n * k))
-    parts = []
+    c = k if data.candidates is None else data.candidates.shape[-1]
+    steps = max(1, SCORE_ROWS // (n * c))
+    out = torch.empty(t, n, k, dtype=data.obs.dtype, device=data.device)
     for s in range(0, t, steps):
-        x = all_goal_inputs(data.obs[s:s + steps], data.goals[s:s + steps])  # [c, N, K, D+2]
-        a = data.actions[s:s + steps, :, None, :].expand(*x.shape[:-1], 2)
-        parts.append(model.log_prob(x, a))  # [c, N, K]
-    return torch.cat(parts)
+        e = min(s + steps, t)
+        cand = data.step_candidates(s, e)  # [c, N, C] or None
+        scores = model.score_goals(data.obs[s:e], data.goals[s:e], data.actions[s:e], cand)
+        if cand is None:
+            out[s:e] = scores
+        else:
+            out[s:e] = scores.amin(-1, keepdim=True)  # the floor of the goals left out
+            out[s:e].scatter_(-1, cand, scores)
+    return out
 
 
 def uniform_log_prior(k: int, device: str | torch.device = "cpu") -> torch.Tensor:
@@ -87,9 +116,15 @@ def uniform_log_prior(k: int, device: str | torch.device = "cpu") -> torch.Tenso
 
 
 def uniform_weights(data: TrainingData) -> torch.Tensor:
-    """Every candidate goal weighted equally  [T, N, K]."""
+    """Every candidate goal weighted equally  [T, N, K] (all K, or the C candidates of each
+    (episode, agent) with data.candidates)."""
     t, n, k = data.shape
-    return torch.full((t, n, k), 1.0 / k, device=data.device)
+    if data.candidates is None:
+        return torch.full((t, n, k), 1.0 / k, device=data.device)
+    c = data.candidates.shape[-1]
+    weights = torch.zeros(data.n_episodes, n, k, device=data.device)
+    weights.scatter_(-1, data.candidates, 1.0 / c)
+    return weights.repeat_interleave(data.horizon, dim=0)
 
 
 @dataclass

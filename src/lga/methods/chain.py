@@ -47,6 +47,12 @@ EPS_FLOOR = 1e-6  # the M-step keeps eps here or above: eps = 0 would be a fixed
 CHUNK_ELEMENTS = 2 ** 23  # episodes go in chunks whose largest tensor has at most this many entries
 SINKHORN_ITERS = 30  # at most this many Sinkhorn iterations per segment (warm-started) ...
 SINKHORN_TOL = 1e-6  # ... stopping once its log column sums are this close to zero
+# Past the enumeration limit, the segment route while an episode's H (H + 1) / 2 segment problems
+# of K x K hold at most this many entries (N = K = 8 at H = 25 or 41: 21 k, 55 k), else the
+# one-reset route. Measured per E-step of 500 episodes (one thread): N = K = 10 at H = 46
+# (108 k entries) 14 s by segments, 4 s with one reset; N = 20 at H = 65, 57 s and ~10 s;
+# N = 50 at H = 103, 680 s and 38 s.
+MAX_SEGMENT_ENTRIES = 2 ** 16
 
 
 class ChainPosterior(NamedTuple):
@@ -453,6 +459,86 @@ def segment_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     return torch.from_numpy(goals)
 
 
+# --- many agents: the chain with at most one reset per episode ------------------------------------
+#
+# The segment route solves a Sinkhorn problem for every one of the H (H + 1) / 2 segments of an
+# episode: at N = K = 50 and H = 103 (the scaled arena) that is 680 s per E-step for 500
+# episodes (measured, benchmarks/estep_chain.py). Keeping only the paths with at most one reset
+# after the first step needs the H prefixes [0, b] and the H suffixes [a, H - 1], 2 H - 1
+# segments, each warm-started from its neighbour. This is a truncation of the prior: the
+# posterior is the chain's restricted to those paths (exact when H <= 2, and with
+# exact_segments), and the log evidence a lower bound on the chain's (the dropped paths count
+# zero). On static data EM drives eps toward its floor, where paths with two resets have prior
+# weight ~ (eps H)^2 / 2 (1e-2 at eps = 1e-3, H = 103); data whose goals switch more than once
+# per episode need the segment route.
+
+def _prefix_suffix_segments(log_lik: torch.Tensor, iters: int, tol: float, exact_segments: bool
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Static posteriors of every prefix [0, b] and suffix [a, H - 1]: (log Z of prefixes
+    [M, H] (index b), of suffixes [M, H] (index a), gamma of prefixes [M, H, N, K], of suffixes
+    [M, H, N, K]); log Z as in segment_chain_posterior (the mean over the P maps)."""
+    m, h, n, k = log_lik.shape
+    p = math.perm(k, n)
+    free = torch.zeros(m, k - n, k, dtype=log_lik.dtype)
+    out_z = [torch.empty(m, h, dtype=log_lik.dtype) for _ in range(2)]
+    out_gamma = [torch.empty_like(log_lik) for _ in range(2)]
+    for side, (z, gamma) in enumerate(zip(out_z, out_gamma, strict=True)):
+        total = torch.zeros(m, n, k, dtype=log_lik.dtype)
+        price = torch.zeros(m, k, dtype=log_lik.dtype)
+        for j in (range(h) if side == 0 else range(h - 1, -1, -1)):  # grow the segment a step
+            total = total + log_lik[:, j]
+            if exact_segments:
+                gamma[:, j], log_z = assignment_posterior(total)
+                z[:, j] = log_z - math.log(p)
+                continue
+            price, log_perm = _sinkhorn_bethe(torch.cat([total, free], 1), price, iters, tol)
+            z[:, j] = log_perm - math.lgamma(k + 1)
+            gamma[:, j] = torch.softmax(total + price[:, None, :], -1)
+    return out_z[0], out_z[1], out_gamma[0], out_gamma[1]
+
+
+def one_reset_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SINKHORN_ITERS,
+                              tol: float = SINKHORN_TOL, exact_segments: bool = False
+                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The chain restricted to paths with at most one reset after the first step:
+    (lambda [M, H, N, K], log evidence [M] (a lower bound on the chain's), switches [M]).
+
+    The path is either one piece [0, H - 1] or two, [0, a - 1] and [a, H - 1] for 1 <= a < H,
+    weighted as in `_reset_weights` (H - 2 keeps and a reset for two pieces, H - 1 keeps for
+    one); lambda_t mixes the pieces' static posteriors. O(H) Sinkhorn problems per episode.
+    """
+    m, h, n, k = log_lik.shape
+    p = math.perm(k, n)
+    pre_z, suf_z, pre_gamma, suf_gamma = _prefix_suffix_segments(log_lik, iters, tol, exact_segments)
+    rho = min(eps * p / (p - 1), 1.0) if p > 1 else 0.0
+    log_rho = math.log(rho) if rho > 0 else -math.inf
+    log_keep = math.log1p(-rho) if rho < 1 else -math.inf
+    whole = pre_z[:, h - 1] + ((h - 1) * log_keep if h > 1 else 0.0)  # one piece  [M]
+    split = pre_z[:, : h - 1] + suf_z[:, 1:] + log_rho + ((h - 2) * log_keep if h > 2 else 0.0)  # [M, H-1]
+    log_evidence = torch.logsumexp(torch.cat([whole[:, None], split], 1), 1)  # [M]
+    p_whole = torch.exp(whole - log_evidence)  # [M]
+    p_split = torch.exp(split - log_evidence[:, None])  # reset at a = 1..H-1  [M, H-1]
+
+    # lambda_t = p(one piece) gamma_whole + sum_{a > t} p_a gamma_[0, a-1]
+    #            + sum_{1 <= a <= t} p_a gamma_[a, H-1], accumulated in place in the gammas' memory
+    whole_gamma = p_whole[:, None, None] * pre_gamma[:, h - 1]  # [M, N, K]
+    before = pre_gamma  # [M, H, N, K]: p_a gamma_[0, a-1] at a - 1, then summed over a > t
+    before[:, : h - 1] *= p_split[..., None, None]
+    before[:, h - 1] = 0.0
+    after = suf_gamma  # p_a gamma_[a, H-1] at a, then summed over 1 <= a <= t
+    after[:, 1:] *= p_split[..., None, None]
+    after[:, 0] = 0.0
+    after.cumsum_(1)
+    for t in range(h - 2, -1, -1):
+        before[:, t] += before[:, t + 1]
+    lam = before.add_(after).add_(whole_gamma[:, None])
+
+    # a reset at a switches unless both pieces take the same map: p(same) = Z_whole / (P Z_pre Z_suf)
+    log_same = (pre_z[:, h - 1, None] - pre_z[:, : h - 1] - suf_z[:, 1:] - math.log(p)).clamp_max(0.0)
+    switches = (p_split * -torch.expm1(log_same)).sum(1)
+    return lam, log_evidence, switches
+
+
 # --- the dispatch ---------------------------------------------------------------------------------
 
 def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
@@ -482,23 +568,39 @@ def _working_size(h: int, n: int, k: int, exact: bool) -> int:
     return h * math.perm(k, n) if exact else h * k * max(h, k)
 
 
-def chain_posterior(log_lik: torch.Tensor, eps: float,
-                    max_exact_maps: int = EXACT_CHAIN_MAPS) -> ChainPosterior:
+def chain_route(h: int, n: int, k: int, max_exact_maps: int = EXACT_CHAIN_MAPS,
+                max_segment_entries: int = MAX_SEGMENT_ENTRIES) -> str:
+    """Which route `chain_posterior` takes for episodes of H steps, N agents and K goals:
+    'exact' (P <= max_exact_maps maps), 'segment' (the H (H + 1) / 2 segments' K x K Sinkhorn
+    problems hold at most max_segment_entries entries per episode) or 'one-reset'."""
+    if math.perm(k, n) <= max_exact_maps:
+        return "exact"
+    return "segment" if h * (h + 1) // 2 * k * k <= max_segment_entries else "one-reset"
+
+
+def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXACT_CHAIN_MAPS,
+                    max_segment_entries: int = MAX_SEGMENT_ENTRIES) -> ChainPosterior:
     """The chain's marginals, log evidence and expected switches for log_lik [M, H, N, K].
 
     Exact forward-backward over the maps when P = K!/(K-N)! <= max_exact_maps; otherwise the
     segment recursion with Sinkhorn segments, whose log evidence is then an estimate (a lower
-    bound once Sinkhorn has converged: the Bethe permanent is one, Gurvits 2011).
-    Requires 0 <= eps <= 1 - 1/P; returns float64.
+    bound once Sinkhorn has converged: the Bethe permanent is one, Gurvits 2011); and where even
+    that is too large (`chain_route`: many agents over long episodes), the chain with at most one
+    reset per episode (`one_reset_chain_posterior`). Requires 0 <= eps <= 1 - 1/P; returns float64.
     """
     log_lik = _checked(log_lik, eps)
     m, h, n, k = log_lik.shape
-    exact = math.perm(k, n) <= max_exact_maps
-    solve = exact_chain_posterior if exact else segment_chain_posterior
-    parts = [solve(log_lik[c], eps) for c in _chunks(m, _working_size(h, n, k, exact))]
-    lam = torch.cat([part[0] for part in parts])
-    log_evidence = float(sum(part[1].sum() for part in parts))
-    switches = float(sum(part[2].sum() for part in parts))
+    route = chain_route(h, n, k, max_exact_maps, max_segment_entries)
+    exact = route == "exact"
+    solve = {"exact": exact_chain_posterior, "segment": segment_chain_posterior,
+             "one-reset": one_reset_chain_posterior}[route]
+    size = h * n * k * 4 if route == "one-reset" else _working_size(h, n, k, exact)
+    lam = torch.empty_like(log_lik)  # [M, H, N, K], filled chunk by chunk
+    log_evidence = switches = 0.0
+    for c in _chunks(m, size):
+        lam[c], chunk_evidence, chunk_switches = solve(log_lik[c], eps)
+        log_evidence += float(chunk_evidence.sum())
+        switches += float(chunk_switches.sum())
     return ChainPosterior(lam, log_evidence, switches)
 
 

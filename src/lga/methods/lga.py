@@ -134,6 +134,6 @@ def posterior_of(model: GaussianPolicy, demos: Demonstrations, cfg: TrainConfig)
 
     Uses the run's posterior settings with a uniform prior; labels are never read.
     """
-    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device)
+    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device, cfg.candidates)
     lam, _ = LatentGoalAllocation(cfg).posterior(model, data)
     return lam.view(data.n_episodes, data.horizon, *lam.shape[1:]).cpu().numpy()

@@ -1,0 +1,54 @@
+"""Candidate pruning for many agents: which goals the E-step scores for each (episode, agent).
+
+With N agents and K goals, scoring every pair costs T N K decoder rows per E-step (at N = K = 50
+and 500 demonstrations of 103 steps, 129 M rows, ~4 TFLOP). A demonstrator heads for its goal,
+so its own goal is almost always among the few landmarks it comes nearest to during the
+episode, and that is read off the observations and G alone (its position in o^t, the goals
+G^t). So, per (episode, agent), only the C goals with the smallest distance to the agent over
+the episode are scored (`nearest_goals`); C >= K scores all, exactly as without pruning.
+Measured (200 expert episodes, `benchmarks/train_speed.py --coverage`): with C = 4 the hidden
+goal is a candidate at 100 % of agent-steps at N = 10 and 99.95 % at N = 20 in the scaled
+arena, and 99.5 % in relay with N = 10 (K = 20, each agent visiting two landmarks in turn),
+where the distance at the last step alone would give 57 %.
+
+A pruned goal of an agent-step gets the value of its lowest-scoring candidate there
+(lga.methods.base.log_likelihood): every one-goal-per-agent map stays possible (a pruned
+-inf could leave no injective map at all), and the posterior treats the pruned goals as no
+likelier than the least likely candidate. This is the approximation: the posterior is exact
+wherever the pruned goals are in truth at most that likely, and exact everywhere with C >= K.
+Nothing here reads the hidden assignment; `TrainingData` holds only the unlabelled arrays.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lga.env import obs_position
+
+EPISODES_PER_CHUNK = 256
+
+
+def nearest_goals(obs: torch.Tensor, goals: torch.Tensor, horizon: int, count: int) -> torch.Tensor:
+    """Per episode and agent, the `count` goals the agent comes nearest to  [M, N, C].
+
+    min over t of |p_i^t - G_k^t|, with p_i^t the position in obs [T, N, D] and goals
+    [T, K, 2], T = M H steps; ordered nearest first (ties by goal index).
+    """
+    t, n, _ = obs.shape
+    k = goals.shape[1]
+    m = t // horizon
+    parts = []
+    for e in range(0, m, EPISODES_PER_CHUNK):
+        steps = slice(e * horizon, min(e + EPISODES_PER_CHUNK, m) * horizon)
+        dist = torch.cdist(obs_position(obs[steps]).double(), goals[steps].double())  # [c H, N, K]
+        closest = dist.view(-1, horizon, n, k).amin(1)  # [c, N, K]
+        parts.append(torch.sort(closest, dim=-1, stable=True).indices[..., :min(count, k)])
+    return torch.cat(parts)
+
+
+def coverage(candidates: torch.Tensor, assignments: torch.Tensor) -> float:
+    """Share of (episode, step, agent) whose hidden goal is among its candidates (measurement
+    only: for benchmarks and tests, never for a learner). candidates [M, N, C], assignments
+    [M, H, N]."""
+    hit = (candidates[:, None] == assignments[..., None]).any(-1)  # [M, H, N]
+    return float(hit.double().mean())
