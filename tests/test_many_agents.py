@@ -72,7 +72,8 @@ def test_decoder_is_a_plain_mlp_whose_old_state_dict_loads_and_gives_the_same_fu
 def test_candidates_read_no_labels(many):
     shuffled = dataclasses.replace(many, hidden_assignments=np.roll(many.hidden_assignments, 1, axis=-1))
     unlabelled = Demonstrations.from_arrays(many.observations, many.actions, many.goals)
-    picked = [TrainingData.from_demonstrations(d, candidates=3).candidates for d in (many, shuffled, unlabelled)]
+    picked = [TrainingData.from_demonstrations(d, candidates=3).candidates
+              for d in (many, shuffled, unlabelled)]
     assert picked[0].shape == (12, 6, 3)
     assert torch.equal(picked[0], picked[1]) and torch.equal(picked[0], picked[2])
     a = train(many, preset_config("lga", iterations=2, steps_per_iteration=20, candidates=3,
@@ -83,7 +84,8 @@ def test_candidates_read_no_labels(many):
 
 
 def test_candidates_are_the_goals_each_agent_comes_nearest_to():
-    # One episode of 2 steps, 2 agents, 3 goals: agent 0 passes goal 2 then stops at goal 0; agent 1 stays nearer goal 2 than goal 1.
+    # One episode of 2 steps, 2 agents, 3 goals: agent 0 passes goal 2 then stops at goal 0;
+    # agent 1 stays nearer goal 2 than goal 1.
     obs = torch.zeros(2, 2, 6)
     obs[0, 0, 2:4] = torch.tensor([2.0, 2.0])
     obs[1, 0, 2:4] = torch.tensor([0.0, 0.1])
@@ -173,7 +175,8 @@ def test_one_reset_route_with_sinkhorn_recovers_a_planted_switch():
     first, second = torch.randperm(n), torch.randperm(n)
     truth = torch.stack([first if t < 17 else second for t in range(h)])  # [H, N]
     log_lik = torch.randn(m, h, n, n, dtype=torch.float64)
-    log_lik.scatter_add_(3, truth.expand(m, h, n)[..., None], torch.full((m, h, n, 1), 3.0, dtype=torch.float64))
+    bonus = torch.full((m, h, n, 1), 3.0, dtype=torch.float64)
+    log_lik.scatter_add_(3, truth.expand(m, h, n)[..., None], bonus)
     assert chain.chain_route(h, n, n, max_segment_entries=0) == "one-reset"
     post = chain.chain_posterior(log_lik, 0.01, max_segment_entries=0)
     assert torch.allclose(post.lam.sum(-1), torch.ones(m, h, n, dtype=torch.float64), atol=1e-8)

@@ -102,7 +102,7 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(memoryview(a).cast("B"))  # the bytes of a.tobytes(), without the copy
+        h.update(a.data.cast("B"))  # the bytes of a.tobytes(), without the copy
     return h.hexdigest()
 
 
