@@ -58,6 +58,37 @@ def fixed_updates(cfg: TrainConfig, data: TrainingData) -> int:
     return max(1, min(cfg.steps_per_iteration, math.ceil(cfg.step_epochs * t * n / cfg.batch_size)))
 
 
+def flat_adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
+    """Adam over one flat buffer that holds every parameter of `model` (each becomes a view into
+    it), and their gradients likewise: Adam's arithmetic is elementwise, so this is the same
+    bits as Adam over the separate tensors, in one set of kernels per update instead of one per
+    tensor (an M-step's 200 updates are small). Gradients must be zeroed in place."""
+    params = list(model.parameters())
+    flat = torch.nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
+    grad = torch.zeros_like(flat)
+    start = 0
+    for p in params:
+        size = p.numel()
+        p.data = flat.data[start:start + size].view_as(p)
+        p.grad = grad[start:start + size].view_as(p)
+        start += size
+    flat.grad = grad
+    return torch.optim.Adam([flat], lr=lr)
+
+
+def flat_optimizer_state(state: dict) -> dict:
+    """An Adam state_dict over the separate parameters (checkpoints before flat_adam) as one
+    over flat_adam's single buffer, in parameter order; a flat one is returned as it is."""
+    ids = state["param_groups"][0]["params"]
+    if len(ids) == 1:
+        return state
+    per = [state["state"][i] for i in ids]
+    merged = {"step": per[0]["step"]}
+    for key in ("exp_avg", "exp_avg_sq"):
+        merged[key] = torch.cat([s[key].reshape(-1) for s in per])
+    return {"state": {0: merged}, "param_groups": [{**state["param_groups"][0], "params": [0]}]}
+
+
 def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Tensor, data: TrainingData,
            kind: Loss, cfg: TrainConfig, generator: torch.Generator) -> tuple[float, int]:
     """Fit the decoder to weighted (step, agent, goal) rows; returns (objective, Adam updates).
@@ -82,7 +113,7 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
     def update(b: torch.Tensor) -> torch.Tensor:
         x, a = data.rows(keep[b])
         loss = _loss(model, kind, x, a, w[b])
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad(set_to_none=False)  # in place: flat_adam's gradients are views
         loss.backward()
         opt.step()
         return loss.detach()
@@ -173,7 +204,7 @@ def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch
                                                         saved.dtype == value.dtype):
                 raise ValueError(f"method state {key}")
         model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
+        opt.load_state_dict(flat_optimizer_state(state["optimizer"]))
         generator.set_state(state["generator"])
         method.load_state_dict(state["method"])
     except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as e:
@@ -212,7 +243,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     data = TrainingData.from_demonstrations(demos, device, cfg.candidates)
     torch.manual_seed(cfg.seed)
     model = GaussianPolicy(data.in_dim, cfg.model).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = flat_adam(model, cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     metrics: list[dict[str, float]] = []
     start, resumed_at = 0, -1
