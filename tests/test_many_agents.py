@@ -76,10 +76,9 @@ def test_candidates_read_no_labels(many):
               for d in (many, shuffled, unlabelled)]
     assert picked[0].shape == (12, 6, 3)
     assert torch.equal(picked[0], picked[1]) and torch.equal(picked[0], picked[2])
-    a = train(many, preset_config("lga", iterations=2, steps_per_iteration=20, candidates=3,
-                                  model=ModelConfig(hidden=16)))
-    b = train(shuffled, preset_config("lga", iterations=2, steps_per_iteration=20, candidates=3,
-                                      model=ModelConfig(hidden=16)))
+    cfg = preset_config("lga", iterations=2, max_iterations=2, steps_per_iteration=20, candidates=3,
+                        model=ModelConfig(hidden=16))
+    a, b = train(many, cfg), train(shuffled, cfg)
     assert weights_bytes(a.model) == weights_bytes(b.model)
 
 
@@ -112,7 +111,7 @@ def test_pruned_log_likelihood_scores_the_candidates_and_floors_the_rest(many):
 
 def test_all_goals_as_candidates_is_exactly_no_pruning(many):
     assert TrainingData.from_demonstrations(many, candidates=9).candidates is None
-    small = dict(iterations=2, steps_per_iteration=20, model=ModelConfig(hidden=16))
+    small = dict(iterations=2, max_iterations=2, steps_per_iteration=20, model=ModelConfig(hidden=16))
     a = train(many, preset_config("lga", candidates=9, **small))
     b = train(many, preset_config("lga", candidates=None, **small))
     assert weights_bytes(a.model) == weights_bytes(b.model)

@@ -102,7 +102,11 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.data.cast("B"))  # the bytes of a.tobytes(), without the copy
+        try:  # the bytes of a.tobytes(), without the copy
+            raw: Any = a.reshape(-1).view(np.uint8)
+        except (TypeError, ValueError):  # object arrays (hostile input): copy
+            raw = a.tobytes()
+        h.update(raw)
     return h.hexdigest()
 
 
