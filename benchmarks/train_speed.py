@@ -17,14 +17,18 @@ in ``--rounds`` interleaved rounds (medians reported, every ratio between rows o
 3. **posterior**: the default preset's E-step posterior on those log-likelihoods (lga's chain:
    exact, segments or one reset, ``lga.methods.chain.chain_route``).
 
-``--memory`` then runs, for each N, one subprocess that loads the dataset file and trains the
-default lga for ``--iterations`` EM iterations, and reports its peak resident memory
-(``resource.getrusage`` maxrss, the whole process: torch alone is ~270 MB), the peak of numpy's
-allocations (tracemalloc) and the seconds per EM iteration in the E-step (``assign``) and the
-M-step. The 1-minute load average is printed at the start, after every round and at the end.
+``--memory`` then runs, for each N (``--rounds 0``: only this), one subprocess that loads the
+dataset file and trains the default lga for ``--iterations`` EM iterations, and reports its peak
+resident memory (``resource.getrusage`` maxrss, the whole process: torch alone is ~270 MB), the
+peak of numpy's allocations (tracemalloc) and the seconds per EM iteration in the E-step
+(``assign``) and the M-step; with ``--against REF`` (e.g. main) the same subprocess again on git
+ref REF's source (exported with ``git archive``, on PYTHONPATH) and the ratios REF / today. The
+1-minute load average is printed at the start, after every round and at the end.
 
     .venv/bin/python benchmarks/train_speed.py --agents 3 --rounds 3
     .venv/bin/python benchmarks/train_speed.py --agents 3,10,20 --memory
+    .venv/bin/python benchmarks/train_speed.py --agents 10,20,50 --rounds 0 --memory --against main \\
+        --memory-episodes 500,500,50     # peak memory and s/iteration against main's code
     .venv/bin/python benchmarks/train_speed.py --coverage --agents 10,20,50   # pruning's reach
 """
 
@@ -197,22 +201,54 @@ print(json.dumps({"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrs
 """
 
 
-def memory(ns: list[int], episodes: int, iterations: int, folder: Path) -> None:
-    print(f"\nper N: one subprocess, default lga for {iterations} EM iterations on {episodes} "
-          "demonstrations (E-step: the iterations after the first, whose weights are uniform)")
-    print(f"{'N':>3} {'T N K rows':>12s} {'E-step s/it':>11s} {'M-step s/it':>11s} {'peak RSS MB':>11s} "
-          f"{'numpy peak MB':>13s}  load")
-    for n in ns:
-        path = dataset(n, episodes, folder)
-        out = subprocess.run([sys.executable, "-c", CHILD, str(path), str(iterations)], capture_output=True,
-                             text=True, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        res = json.loads(out.stdout.strip().splitlines()[-1])
-        k = n  # the scaled datasets here have K = N
-        t = episodes * env_for(n).horizon
-        print(f"{n:3d} {t * n * k:12,d} {statistics.median(res['e_step_s']):11.2f} "
-              f"{statistics.median(res['m_step_s']):11.2f} {res['maxrss_mb']:11.0f} "
-              f"{res['numpy_peak_mb']:13.0f}  "
-              f"{os.getloadavg()[0]:.2f}", flush=True)
+def source_of(ref: str, folder: Path) -> Path:
+    """The package source of git ref `ref` of this repository, exported under folder (for
+    PYTHONPATH): the baseline a --memory row is measured against."""
+    out = folder / f"src-{ref.replace('/', '_')}"
+    if not out.is_dir():
+        out.mkdir(parents=True)
+        repo = Path(__file__).resolve().parent.parent
+        archive = subprocess.run(["git", "-C", str(repo), "archive", ref, "src"], capture_output=True,
+                                 check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(out)], input=archive, check=True)
+    return out / "src"
+
+
+def _child(path: Path, iterations: int, src: Path | None) -> dict[str, Any]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if src is not None:
+        env["PYTHONPATH"] = str(src)
+    out = subprocess.run([sys.executable, "-c", CHILD, str(path), str(iterations)], capture_output=True,
+                         text=True, check=True, env=env)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def memory(ns: list[int], episodes: list[int], iterations: int, folder: Path, against: str | None) -> None:
+    print(f"\nper N: one subprocess, default lga for {iterations} EM iterations (E-step: the iterations "
+          "after the first, whose weights are uniform)" + (f"; then the same on git ref {against}, "
+                                                           "whose source is exported" if against else ""))
+    print(f"{'N':>3} {'M':>5} {'code':8s} {'T N K rows':>12s} {'E-step s/it':>11s} {'M-step s/it':>11s} "
+          f"{'peak RSS MB':>11s} {'numpy peak MB':>13s}  load")
+    codes: list[tuple[str, Path | None]] = [("today", None)]
+    if against:
+        codes.append((against, source_of(against, folder)))
+    for n, m in zip(ns, episodes, strict=True):
+        path = dataset(n, m, folder)
+        t = m * env_for(n).horizon
+        res = {}
+        for name, src in codes:
+            res[name] = r = _child(path, iterations, src)
+            print(f"{n:3d} {m:5d} {name:8s} {t * n * n:12,d} {statistics.median(r['e_step_s']):11.2f} "
+                  f"{statistics.median(r['m_step_s']):11.2f} {r['maxrss_mb']:11.0f} "
+                  f"{r['numpy_peak_mb']:13.0f}  {os.getloadavg()[0]:.2f}", flush=True)
+        if against:
+            a, b = res["today"], res[against]
+            print(f"{'':3s} {'':5s} {'ratio':8s} {'(' + against + ' / today)':>12s} "
+                  f"{statistics.median(b['e_step_s']) / statistics.median(a['e_step_s']):10.2f}x "
+                  f"{statistics.median(b['m_step_s']) / statistics.median(a['m_step_s']):10.2f}x "
+                  f"{b['maxrss_mb'] / a['maxrss_mb']:10.2f}x "
+                  f"{b['numpy_peak_mb'] / a['numpy_peak_mb']:12.2f}x",
+                  flush=True)
 
 
 def coverage_table(ns: list[int], episodes: int) -> None:
@@ -240,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--memory", action="store_true", help="also peak memory and time per iteration vs N")
     p.add_argument("--iterations", type=int, default=3, help="EM iterations per --memory run")
+    p.add_argument("--memory-episodes", default=None,
+                   help="--memory: demonstrations per N (a comma list, one per --agents; default --episodes)")
+    p.add_argument("--against", default=None, metavar="REF",
+                   help="--memory: also run git ref REF's code (e.g. main) on the same data")
     p.add_argument("--coverage", action="store_true", help="only the candidates' coverage of the labels")
     p.add_argument("--data-dir", type=Path, default=None, help="keep generated datasets here")
     args = p.parse_args(argv)
@@ -253,9 +293,12 @@ def main(argv: list[str] | None = None) -> int:
     folder = args.data_dir or Path(tempfile.mkdtemp(prefix="lga-train-speed-"))
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    measure(ns, args.episodes, args.rounds, folder)
+    if args.rounds > 0:
+        measure(ns, args.episodes, args.rounds, folder)
     if args.memory:
-        memory(ns, args.episodes, args.iterations, folder)
+        per_n = ([int(v) for v in args.memory_episodes.split(",")] if args.memory_episodes
+                 else [args.episodes] * len(ns))
+        memory(ns, per_n, args.iterations, folder, args.against)
     print(f"(medians over interleaved rounds; ratios between rows of this run)\ntotal "
           f"{time.perf_counter() - t0:.0f} s, load average at the end {os.getloadavg()[0]:.2f}")
     return 0
