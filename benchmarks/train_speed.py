@@ -19,7 +19,8 @@ in ``--rounds`` interleaved rounds (medians reported, every ratio between rows o
 
 ``--memory`` then runs, for each N (``--rounds 0``: only this), one subprocess that loads the
 dataset file and trains the default lga for ``--iterations`` EM iterations, and reports its peak
-resident memory (``resource.getrusage`` maxrss, the whole process: torch alone is ~270 MB), the
+resident memory (VmHWM of /proc/self/status, the whole process: torch alone is ~270 MB; not
+ru_maxrss, which Linux carries over exec from the forking parent), the
 peak of numpy's allocations (tracemalloc) and the seconds per EM iteration in the E-step
 (``assign``) and the M-step; with ``--against REF`` (e.g. main) the same subprocess again on git
 ref REF's source (exported with ``git archive``, on PYTHONPATH) and the ratios REF / today. The
@@ -195,7 +196,15 @@ def assign(*a, **k):
     times["e"].append(time.perf_counter() - t0); return out
 method.assign = assign
 T.train(demos, cfg, method=method)
-print(json.dumps({"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+def peak_rss_mb():
+    # VmHWM: this process's own high-water mark. ru_maxrss is not: Linux carries it over exec
+    # from the forking parent (here the benchmark, which may have generated a large dataset).
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) for l in f if l.startswith("VmHWM")) / 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"maxrss_mb": peak_rss_mb(),
                   "numpy_peak_mb": tracemalloc.get_traced_memory()[1] / 2**20,
                   "e_step_s": times["e"][1:], "m_step_s": times["m"]}))
 """
