@@ -129,7 +129,7 @@ INT, FLOAT = ("x", "1.5", "", "1e3", "0x10"), ("x", "nan", "inf", "-inf", "", "1
 OPTION_CASES: list[tuple[list[str], str, tuple[str, ...]]] = [
     (["generate", "--out", "o.npz"], "--episodes", (*INT, "0", "-5", "1000001", str(10**12))),
     (["generate", "--out", "o.npz"], "--seed", (*INT, "-1", str(2**32), str(2**64))),
-    (["generate", "--out", "o.npz"], "--agents", (*INT, "1", "0", "33", "10000")),
+    (["generate", "--out", "o.npz"], "--agents", (*INT, "1", "0", "51", "10000")),
     (["generate", "--out", "o.npz"], "--goals", ("x", "0", "65")),
     (["generate", "--out", "o.npz"], "--horizon", ("x", "0", "1001")),
     (["generate", "--out", "o.npz"], "--noise", (*FLOAT, "-0.1", "11")),

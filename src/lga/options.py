@@ -29,7 +29,7 @@ MAX_LIST = 1000  # values of one comma-separated option
 # classes check themselves (probabilities, the scenarios' constants) are not repeated here.
 RANGES: dict[str, tuple[float, float, bool]] = {
     # EnvConfig
-    "n_agents": (2, 32, False), "n_goals": (1, 64, False), "horizon": (1, 1000, False),
+    "n_agents": (2, 50, False), "n_goals": (1, 64, False), "horizon": (1, 1000, False),
     "dt": (0, 1, True), "damping": (0, 0.999, False), "mass": (0, 1e3, True),
     "sensitivity": (0, 1e3, False), "agent_radius": (0, 10, False), "contact_force": (0, 1e6, False),
     "contact_margin": (0, 10, True), "arena": (0, 1e3, True), "collision_penalty": (0, 1e3, False),
