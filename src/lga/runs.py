@@ -236,6 +236,12 @@ class Run:
     method_state: dict[str, Any] = field(default_factory=dict)  # e.g. lga's learned switch rate
 
 
+# TrainConfig fields added after run folders were first written, each with the value that gives
+# an older run's behaviour: no EM past `iterations`, no M-step pass cap, every goal scored.
+LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "step_epochs": None,
+                                "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None}
+
+
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     """RUN/config.json, checked field by field to hold a valid training configuration."""
     run = Path(run_dir)
@@ -251,6 +257,9 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     if len(text) > MAX_CONFIG_BYTES:
         raise InputError(f"{where}: larger than {gib(MAX_CONFIG_BYTES)}; {fix}")
     info = parse_json(text, where, fix)
+    if isinstance(info, dict) and isinstance(info.get("train"), dict):
+        for name, value in LATER_FIELDS.items():  # a run from before a field existed stays readable
+            info["train"].setdefault(name, value)
     validate(info, CONFIG_SCHEMA, where, fix)
     require(info, ("train", "data"), where, fix)
     require(info["data"], ("n_agents", "n_goals", "sha256"), f"{where}: data", fix)
