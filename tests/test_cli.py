@@ -83,7 +83,8 @@ def test_evaluate_and_render_rebuild_the_runs_environment(tmp_path: Path, capsys
 
 def test_a_run_on_data_from_elsewhere_needs_a_named_env(tmp_path: Path, capsys):
     gen = generate_demonstrations(12, seed=2)
-    mine = Demonstrations.from_arrays(gen.observations, gen.actions, gen.goals)  # no env metadata
+    mine = Demonstrations.from_arrays(gen.observations, gen.actions, gen.goals,  # no env metadata
+                                      positions=gen.positions)
     data = mine.save(tmp_path / "mine.npz")
     run = tmp_path / "run"
     assert main(["train", "--method", "bc", "--data", str(data), "--out", str(run), *TINY]) == 0
@@ -155,7 +156,8 @@ def test_infer_reports_each_methods_own_assignment(tmp_path: Path, capsys):
     assert json.loads(capsys.readouterr().out)["posterior"] == "step"
     fails(capsys, ["infer", str(tmp_path / "bc"), "--data", str(data), "--out", str(tmp_path / "x.npz"),
                    "--posterior", "step"], "only lga has a posterior")
-    unlabeled = Demonstrations.from_arrays(*(np.load(data)[k] for k in ("observations", "actions", "goals")))
+    unlabeled = Demonstrations.from_arrays(*(np.load(data)[k] for k in ("observations", "actions", "goals")),
+                                           positions=np.load(data)["positions"])
     plain = unlabeled.save(tmp_path / "plain.npz")
     fails(capsys, ["infer", str(tmp_path / "oracle"), "--data", str(plain), "--out", str(tmp_path / "o.npz")],
           "hidden labels")

@@ -52,7 +52,7 @@ def test_from_arrays_without_optional_fields(tmp_path: Path):
 @pytest.mark.parametrize("change, message", [
     (lambda a: a.update(actions=a["actions"][..., :1]), "actions: shape"),
     (lambda a: a.update(goals=a["goals"][:, :3]), "goals: shape"),
-    (lambda a: a.update(observations=a["observations"][0]), "observations: expected 4 dimensions"),
+    (lambda a: a.update(observations=a["observations"][0]), r"observations: expected \[M, H\+1, N"),
     (lambda a: a.update(observations=a["observations"].astype(np.int32)), "observations: expected floating"),
     (lambda a: a["actions"].__setitem__((0, 0, 0, 0), np.nan), "actions: contains NaN"),
     (lambda a: a["goals"].__setitem__((1, 2, 0, 1), np.inf), "goals: contains NaN or infinite"),

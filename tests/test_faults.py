@@ -92,6 +92,8 @@ class Base:
     run32: Path  # a finished lga run of another shape (hidden 32)
     bc: Path  # a finished bc run
     results: Path  # a finished one-cell grid (GRID)
+    data1: Path  # the same dataset as a format-1 file
+    demos1: Demonstrations
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +106,9 @@ def base(tmp_path_factory) -> Base:
                  "--hidden", "32"]) == 0
     assert main(["train", "--method", "bc", "--data", str(data), "--out", str(root / "bc"), *TINY]) == 0
     assert main(["reproduce", "--out", str(root / "R"), *GRID]) == 0
-    return Base(root, data, demos, root / "run", root / "run32", root / "bc", root / "R")
+    data1 = demos.as_v1().save(root / "d1.npz")
+    return Base(root, data, demos, root / "run", root / "run32", root / "bc", root / "R", data1,
+                Demonstrations.load(data1))
 
 
 def refuses(capsys, argv: list[str], roots: list[Path], needle: str | None = None) -> str:
@@ -210,18 +214,20 @@ def _good_arrays(d: Demonstrations) -> dict[str, np.ndarray]:
     return {k: v.copy() for k, v in d.arrays().items()}
 
 
-def _with(change: Callable[[dict[str, np.ndarray]], Any], **extra: Any) -> Callable[[Path, Base], Path]:
+def _with(change: Callable[[dict[str, np.ndarray]], Any], v1: bool = False,
+          **extra: Any) -> Callable[[Path, Base], Path]:
+    """The base dataset (format 2, or with `v1` the format-1 one) with its arrays changed."""
     def make(path: Path, b: Base) -> Path:
-        arrays = _good_arrays(b.demos)
+        arrays = _good_arrays(b.demos1 if v1 else b.demos)
         change(arrays)
-        return dataset_with(path, arrays, **extra)
+        return dataset_with(path, arrays, **{"format_version": 1 if v1 else 2, **extra})
     return make
 
 
 def _meta(change: Callable[[dict[str, Any]], Any] | None = None, raw: bytes | None = None,
-          ) -> Callable[[Path, Base], Path]:
+          v1: bool = False) -> Callable[[Path, Base], Path]:
     def make(path: Path, b: Base) -> Path:
-        entries = entries_of(b.data)
+        entries = entries_of(b.data1 if v1 else b.data)
         if raw is not None:
             entries["metadata.json"] = raw
         else:
@@ -333,7 +339,10 @@ DATASETS: dict[str, Callable[[Path, Base], Path]] = {
     "episodes-str": _meta(lambda m: m.__setitem__("episodes", "12")),
     "episodes-11": _meta(lambda m: m.__setitem__("episodes", 11)),
     "episodes-0": _meta(lambda m: m.__setitem__("episodes", 0)),
-    "format-version-2": _meta(lambda m: m.__setitem__("format_version", 2)),
+    "format-version-3": _meta(lambda m: m.__setitem__("format_version", 3)),
+    "format-version-1-of-format-2-arrays": _meta(lambda m: m.__setitem__("format_version", 1)),
+    "v1-format-version-2": _meta(lambda m: m.__setitem__("format_version", 2), v1=True),
+    "v1-format-version-3": _meta(lambda m: m.__setitem__("format_version", 3), v1=True),
     "format-version-str": _meta(lambda m: m.__setitem__("format_version", "1")),
     "format-version-missing": _meta(lambda m: m.pop("format_version")),
     "sha256-missing": _meta(lambda m: m.pop("sha256")),
@@ -362,9 +371,33 @@ DATASETS: dict[str, Callable[[Path, Base], Path]] = {
     "goals-neg-inf": _with(_poke("goals", (2, 3, 1, 0), -np.inf)),
     "rewards-nan": _with(_poke("rewards", (0, 0, 0), np.nan)),
     "obs-3d": _with(lambda a: a.__setitem__(OBS, a[OBS][0])),
-    "obs-5d": _with(lambda a: a.__setitem__(OBS, a[OBS][..., None])),
-    "obs-D-7": _with(lambda a: a.__setitem__(OBS, a[OBS][..., :7])),
-    "actions-3-dims": _with(lambda a: a.__setitem__("actions", np.tile(a["actions"], 2)[..., :3])),
+    "v1-obs-D-7": _with(lambda a: a.__setitem__(OBS, a[OBS][..., :7]), v1=True),
+    "v1-obs-5d": _with(lambda a: a.__setitem__(OBS, a[OBS][..., None]), v1=True),
+    "v1-obs-uint8": _with(lambda a: a.__setitem__(OBS, a[OBS].astype(np.uint8)), v1=True),
+    "v1-actions-3-dims": _with(lambda a: a.__setitem__("actions", np.tile(a["actions"], 2)[..., :3]),
+                               v1=True),
+    "v1-goals-3d-points": _with(lambda a: a.__setitem__("goals", np.tile(a["goals"], 2)[..., :3]), v1=True),
+    "v1-nan": _with(_poke(OBS, (1, 2, 0, 3), np.nan), v1=True),
+    "v1-K-lt-N": _with(lambda a: a.update(goals=a["goals"][:, :, :2],
+                                          assignments=np.minimum(a["assignments"], 1)), v1=True),
+    "obs-H-steps": _with(lambda a: a.__setitem__(OBS, a[OBS][:, :25])),
+    "obs-fewer-agents": _with(lambda a: a.__setitem__(OBS, a[OBS][:, :, :2])),
+    "positions-shape": _with(lambda a: a.__setitem__("positions", a["positions"][:, :25])),
+    "positions-nan": _with(_poke("positions", (0, 25, 1, 0), np.nan)),
+    "features-wrong-steps": _with(lambda a: a.__setitem__("features", a["positions"][:, :25])),
+    "lengths-0": _with(lambda a: a.__setitem__("lengths", np.zeros(12, np.int64))),
+    "lengths-26": _with(lambda a: a.__setitem__("lengths", np.full(12, 26))),
+    "lengths-float": _with(lambda a: a.__setitem__("lengths", np.full(12, 25.0))),
+    "lengths-short-flags-late": _with(lambda a: a.__setitem__("lengths", np.full(12, 20))),
+    "terminations-at-step-0": _with(_poke("terminations", (3, 0, 1), True)),
+    "terminations-int8": _with(lambda a: a.__setitem__("terminations", a["terminations"].astype(np.int8))),
+    "truncations-none": _with(lambda a: a.__setitem__("truncations", np.zeros_like(a["truncations"]))),
+    "terminations-shape": _with(lambda a: a.__setitem__("terminations", a["terminations"][:, :24])),
+    "actions-discrete-no-n_actions": _with(lambda a: a.__setitem__("actions",
+                                                                  np.zeros((12, 25, 3), np.int64))),
+    "actions-discrete-bad-n_actions": _with(lambda a: a.__setitem__("actions", np.full((12, 25, 3), 7)),
+                                            n_actions=5),
+    "n_actions-str": _meta(lambda m: m.__setitem__("n_actions", "5")),
     "actions-fewer-episodes": _with(lambda a: a.__setitem__("actions", a["actions"][:11])),
     "goals-fewer-steps": _with(lambda a: a.__setitem__("goals", a["goals"][:, :24])),
     "goals-3d-points": _with(lambda a: a.__setitem__("goals", np.tile(a["goals"], 2)[..., :3])),
@@ -470,6 +503,10 @@ LEGAL_DATASETS: dict[str, Callable[[Path, Base], Path]] = {
     "stored-entries": _entries(lambda e: None, method=zipfile.ZIP_STORED),
     "user-metadata": _meta(lambda m: m.__setitem__("source", {"lab": "x", "runs": [1, 2]})),
     "K-gt-N": _with(lambda a: a.update(goals=np.concatenate([a["goals"], a["goals"][:, :, :1] + 1], 2))),
+    "v1-file": lambda p, b: b.data1,
+    "v1-no-optional-arrays": _with(lambda a: (a.pop("rewards"), a.pop("assignments")), v1=True),
+    "no-flags": _with(lambda a: (a.pop("terminations"), a.pop("truncations"))),
+    "goals-H-steps": _with(lambda a: a.__setitem__("goals", a["goals"][:, :25])),
 }
 
 
@@ -882,7 +919,8 @@ def _n2(t: Path) -> Path:
 def _mine(t: Path) -> Path:
     """A finished run on data from elsewhere (no env in its metadata)."""
     gen = generate_demonstrations(8, seed=2)
-    data = Demonstrations.from_arrays(gen.observations, gen.actions, gen.goals).save(t / "mine.npz")
+    data = Demonstrations.from_arrays(gen.observations, gen.actions, gen.goals,
+                                      positions=gen.positions).save(t / "mine.npz")
     assert main(["train", "--method", "bc", "--data", str(data), "--out", str(t / "mine-run"), *TINY]) == 0
     return t / "mine-run"
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -31,11 +32,12 @@ def switches(z: torch.Tensor) -> torch.Tensor:
 
 
 def test_static_datasets_are_bit_identical_to_before_scenarios():
-    # Array checksums of `generate_demonstrations` at commit cb6c35c, before scenarios existed.
-    assert checksum(generate_demonstrations(40, seed=3).arrays()) == (
+    # Array checksums of `generate_demonstrations` at commit cb6c35c, before scenarios existed
+    # (format 1: `as_v1()` is what that format held of the same data).
+    assert checksum(generate_demonstrations(40, seed=3).as_v1().arrays()) == (
         "c0fbf4f17f8b45c3097e892995ea4b3605601eb2675f9e6a99ff549fa89e7db7")
     four = EnvConfig(n_agents=4, n_goals=5, horizon=12)
-    assert checksum(generate_demonstrations(20, seed=5, env_config=four).arrays()) == (
+    assert checksum(generate_demonstrations(20, seed=5, env_config=four).as_v1().arrays()) == (
         "71e0ba0f2ff26ddda887ed6a418078e5c918685c9e124872be1036c43e499df8")
     assert scenario_config() == EnvConfig()
 
@@ -98,10 +100,13 @@ def test_reward_measures_the_goal_acted_on_and_nothing_advances_after_the_last_s
 
 def test_dataset_records_goals_and_assignments_per_step_and_the_scenario():
     demos = generate_demonstrations(12, seed=0, env_config=scenario_config("relay", horizon=30))
-    assert demos.goals.shape == (12, 30, 6, 2) and demos.hidden_assignments.shape == (12, 30, 3)
+    assert demos.step_goals().shape == (12, 30, 6, 2) and demos.hidden_assignments.shape == (12, 30, 3)
+    # the goal set at the final observation: nothing advances after the last step
+    np.testing.assert_array_equal(demos.goals[:, 30], demos.goals[:, 29])
     assert demos.metadata["env"]["scenario"] == "relay"
     moving = generate_demonstrations(4, seed=0, env_config=EnvConfig(scenario="moving"))
-    assert not (moving.goals[:, 1:] == moving.goals[:, :-1]).all(-1).any()  # every landmark moves
+    goals = moving.step_goals()
+    assert not (goals[:, 1:] == goals[:, :-1]).all(-1).any()  # every landmark moves
 
 
 # ---------------------------------------------------------------------------------- swap

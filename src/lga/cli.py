@@ -193,6 +193,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     check_target(out, "--out")
     demos = Demonstrations.load(args.data)
     check_trainable(demos)
+    if demos.note():
+        print(demos.note(), file=sys.stderr)
     # Decide before taking the lock, so a refusal leaves the folder as it was; decide again
     # holding it, as another process may have started meanwhile.
     resume = plan_run(out, args.resume, args.force)

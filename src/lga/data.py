@@ -1,8 +1,11 @@
 """Demonstration datasets: validation, the on-disk format (docs/dataset-format.md), loading.
 
-A dataset holds M episodes of horizon H with N agents and K goals. The sub-goal assignment
-that generated it, if known, is kept in `hidden_assignments`: it is for evaluation only, and
-every learner receives `unlabeled()` data, a copy without it.
+A dataset holds M episodes of horizon H with N agents and K goals. Format 2 takes any
+observation shape, continuous or discrete actions, goals of any dimension, optional agent
+positions, terminations / truncations and episodes of different lengths; format-1 files (lga's
+own observation layout, no final observation) still load and train exactly as before. The
+sub-goal assignment that generated a dataset, if known, is kept in `hidden_assignments`: it is
+for evaluation only, and every learner receives `unlabeled()` data, a copy without it.
 """
 
 from __future__ import annotations
@@ -24,16 +27,17 @@ from lga.errors import InputError
 from lga.io import atomic_write
 from lga.schema import of_dataclass, parse_json, validate
 
-FORMAT_VERSION = 1
-ARRAY_DTYPES = {
-    "observations": np.float32,
-    "actions": np.float32,
-    "goals": np.float32,
-    "rewards": np.float32,
-    "assignments": np.int64,
-}
+FORMAT_VERSION = 2  # what `save` writes for new data; a format-1 dataset is saved as format 1
+READABLE_VERSIONS = (1, 2)
+# The arrays a file may hold, by entry name. Float arrays are cast to float32 and then checked
+# finite; observations may instead be uint8 (images) and actions int64 (discrete indices).
+ARRAY_NAMES = ("observations", "actions", "goals", "positions", "features", "rewards", "assignments",
+               "terminations", "truncations", "lengths")
+V1_ARRAYS = ("observations", "actions", "goals", "rewards", "assignments")
 REQUIRED = ("observations", "actions", "goals")
+EVALUATION_ONLY = ("assignments",)
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same data gives the same bytes
+LAYOUT = "see docs/dataset-format.md for the layout"
 
 # Limits of what `load` reads (docs/dataset-format.md), all checked from the zip directory and
 # the .npy headers before any array is allocated.
@@ -45,14 +49,18 @@ MAX_METADATA_BYTES = 1024**2
 MAX_ENTRIES = 64
 MAX_DIRECTORY_BYTES = 1024**2  # the zip's central directory
 READ_CHUNK = 16 * 1024**2  # arrays are read into place in chunks of this many bytes
+MAX_ACTIONS = 1_000_000  # discrete actions: the size of the action space, at most
 FIX_FILE = "regenerate it with `lga generate`, or save your arrays with Demonstrations.save"
 
 METADATA_SCHEMA: dict[str, Any] = {
     "format_version": int, "sha256": str, "episodes": int, "seed": int, "noise": float,
-    "arrays": {"*": {"shape": [int], "dtype": str}}, "evaluation_only": [str],
+    "n_actions": int, "arrays": {"*": {"shape": [int], "dtype": str}}, "evaluation_only": [str],
     "env": of_dataclass(EnvConfig), "expert": {**of_dataclass(ExpertConfig), "name": str},
     "versions": {"*": str},
 }
+# What a format-1 dataset lacks, for the note `lga inspect`, `train` and `export` print.
+V1_LACKS = ("the final observation", "terminations and truncations", "agent positions (read from "
+            "observations[..., 2:4], lga's layout)", "episode lengths")
 
 
 def check_metadata(meta: Any, where: str = "metadata") -> dict[str, Any]:
@@ -76,24 +84,68 @@ def check_env(meta: dict[str, Any]) -> None:
                              "or regenerate the dataset") from None
 
 
-def _checked(name: str, value: Any, ndim: int) -> np.ndarray:
+# ------------------------------------------------------------------------- array validation
+
+
+def _array(name: str, value: Any, ndim: int | None = None) -> np.ndarray:
     arr = np.asarray(value)
-    if arr.ndim != ndim:
-        raise InputError(f"{name}: expected {ndim} dimensions, got shape {arr.shape}; "
-                         "see docs/dataset-format.md for the layout")
-    want = ARRAY_DTYPES[name]
-    if want is np.int64:
-        if not np.issubdtype(arr.dtype, np.integer):
-            raise InputError(f"{name}: expected integer goal indices, got dtype {arr.dtype}")
-        return np.ascontiguousarray(arr.astype(want, copy=False))
+    if ndim is not None and arr.ndim != ndim:
+        raise InputError(f"{name}: expected {ndim} dimensions, got shape {arr.shape}; {LAYOUT}")
+    return arr
+
+
+def _floats(name: str, arr: np.ndarray) -> np.ndarray:
+    """float32, C-ordered, every value finite after the cast."""
     if not np.issubdtype(arr.dtype, np.floating):
         raise InputError(f"{name}: expected floating-point values, got dtype {arr.dtype}")
     with np.errstate(over="ignore", invalid="ignore"):
-        out = np.ascontiguousarray(arr.astype(want, copy=False))
+        out = np.ascontiguousarray(arr.astype(np.float32, copy=False))
     if not np.all(np.isfinite(out)):  # after the cast: 1e300 in float64 is inf in float32
         raise InputError(f"{name}: contains NaN or infinite values (or values beyond float32's "
                          f"range, {np.finfo(np.float32).max:.2e}); drop or repair those steps")
     return out
+
+
+def _indices(name: str, arr: np.ndarray, what: str = "integer goal indices") -> np.ndarray:
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise InputError(f"{name}: expected {what}, got dtype {arr.dtype}")
+    return np.ascontiguousarray(arr.astype(np.int64, copy=False))
+
+
+def _flags(name: str, arr: np.ndarray) -> np.ndarray:
+    if arr.dtype != np.bool_:
+        raise InputError(f"{name}: expected booleans (one flag per step and agent), got dtype {arr.dtype}")
+    return np.ascontiguousarray(arr)
+
+
+def _observations(value: Any) -> np.ndarray:
+    """Per-agent observations: floats (as float32) or uint8 images, kept as uint8."""
+    arr = _array("observations", value)
+    if arr.ndim < 4:
+        raise InputError(f"observations: expected [M, H+1, N, *obs_shape] (4 or more dimensions), "
+                         f"got shape {arr.shape}; {LAYOUT}")
+    if arr.dtype == np.uint8:
+        return np.ascontiguousarray(arr)
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise InputError(f"observations: expected floating-point values or uint8 images, got dtype "
+                         f"{arr.dtype}")
+    return _floats("observations", arr)
+
+
+def _actions(value: Any) -> np.ndarray:
+    """Continuous actions [M, H, N, A] as float32, or discrete action indices [M, H, N] as int64."""
+    arr = _array("actions", value)
+    if arr.ndim == 3 and np.issubdtype(arr.dtype, np.integer):
+        return _indices("actions", arr, "integer action indices")
+    if arr.ndim == 4:
+        return _floats("actions", arr)
+    raise InputError(f"actions: expected continuous [M, H, N, A] floats or discrete [M, H, N] integer "
+                     f"indices, got shape {arr.shape} of dtype {arr.dtype}; {LAYOUT}")
+
+
+def _shaped(name: str, arr: np.ndarray | None, want: tuple[int, ...], meaning: str) -> None:
+    if arr is not None and arr.shape != want:
+        raise InputError(f"{name}: shape {arr.shape}, expected {want} ({meaning})")
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
@@ -106,54 +158,194 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def default_ends(m: int, h: int, n: int, lengths: np.ndarray | None,
+                 terminations: np.ndarray | None) -> np.ndarray:
+    """Truncations where none are given: every agent not terminated is truncated at its
+    episode's last step  [M, H, N] bool."""
+    last = np.full(m, h - 1) if lengths is None else lengths - 1
+    trunc = np.zeros((m, h, n), dtype=bool)
+    trunc[np.arange(m), last] = True
+    if terminations is not None:
+        trunc &= ~terminations
+    return trunc
+
+
+def _check_ends(term: np.ndarray, trunc: np.ndarray, lengths: np.ndarray | None) -> None:
+    """Every agent lives for its whole episode: none ends before the last step, all end there."""
+    m, h, n = term.shape
+    length = np.full(m, h) if lengths is None else lengths
+    step = np.arange(h)[None, :, None]  # [1, H, 1]
+    ended = term | trunc  # [M, H, N]
+    early = ended & (step < length[:, None, None] - 1)
+    if early.any():
+        e, t, i = (int(x[0]) for x in np.nonzero(early))
+        raise InputError(f"terminations/truncations: agent {i} of episode {e} ends at step {t}, before "
+                         f"the episode's last step {length[e] - 1}; lga needs every agent live for its "
+                         "whole episode: end the episode there (lengths) or drop the agent")
+    late = ended & (step >= length[:, None, None])
+    if late.any():
+        e, t, _ = (int(x[0]) for x in np.nonzero(late))
+        raise InputError(f"terminations/truncations: set at step {t} of episode {e}, past its length "
+                         f"{length[e]} (padding steps carry no flags)")
+    at_end = ended[np.arange(m), length - 1]  # [M, N]
+    if not at_end.all():
+        e, i = (int(x[0]) for x in np.nonzero(~at_end))
+        raise InputError(f"terminations/truncations: agent {i} of episode {e} neither terminates nor is "
+                         f"truncated at the episode's last step {length[e] - 1}; mark how it ended")
+
+
 @dataclass(frozen=True)
 class Demonstrations:
-    """Expert demonstrations; shapes with M episodes, H steps, N agents, K goals, D obs dims."""
+    """Expert demonstrations; shapes with M episodes, H steps, N agents, K goals, G goal dimensions.
 
-    observations: np.ndarray  # [M, H, N, D] float32
-    actions: np.ndarray  # [M, H, N, 2] float32
-    goals: np.ndarray  # [M, H, K, 2] float32, G^t per step
+    Format 2 (`version == 2`) holds the final observation: `observations` has H + 1 steps.
+    A format-1 dataset (`version == 1`) has H observation steps of lga's own layout and none of
+    the format-2 arrays; `lacks()` says what that means.
+    """
+
+    observations: np.ndarray  # [M, H+1, N, *obs_shape] float32 or uint8 (format 1: [M, H, N, D])
+    actions: np.ndarray  # [M, H, N, A] float32, or discrete [M, H, N] int64 in [0, n_actions)
+    goals: np.ndarray  # [M, H or H+1, K, G] float32, G^t per step
     rewards: np.ndarray | None = None  # [M, H, N] float32
     hidden_assignments: np.ndarray | None = field(default=None, repr=False)  # [M, H, N] z^t, eval only
     metadata: dict[str, Any] = field(default_factory=dict)
+    positions: np.ndarray | None = None  # [M, H+1, N, G] float32: the relative-goal input's origin
+    features: np.ndarray | None = None  # [M, H+1, N, F] float32 beside the observation (e.g. velocity)
+    terminations: np.ndarray | None = None  # [M, H, N] bool (format 2)
+    truncations: np.ndarray | None = None  # [M, H, N] bool (format 2)
+    lengths: np.ndarray | None = None  # [M] int64: steps of each episode; the rest is padding
+    n_actions: int | None = None  # discrete actions: the size of the action space
+    version: int = FORMAT_VERSION
 
     @classmethod
     def from_arrays(cls, observations: Any, actions: Any, goals: Any,
                     assignments: Any = None, rewards: Any = None,
-                    metadata: dict[str, Any] | None = None) -> Demonstrations:
-        """Validate plain arrays (see docs/dataset-format.md) and wrap them."""
-        obs = _checked("observations", observations, 4)
-        act = _checked("actions", actions, 4)
-        gl = _checked("goals", goals, 4)
-        m, h, n, d = obs.shape
-        k = gl.shape[2]
+                    metadata: dict[str, Any] | None = None, *, positions: Any = None,
+                    features: Any = None, terminations: Any = None, truncations: Any = None,
+                    lengths: Any = None, n_actions: int | None = None) -> Demonstrations:
+        """Validate plain arrays (docs/dataset-format.md) and wrap them.
+
+        Args:
+            observations: [M, H+1, N, *obs_shape] floats or uint8 images, the final observation
+                included (H steps of lga's own layout is a format-1 dataset).
+            actions: continuous [M, H, N, A] floats, or discrete [M, H, N] integers.
+            goals: the goal set G^t, [M, H, K, G] or [M, H+1, K, G].
+            assignments: optional z^t [M, H, N] goal indices; evaluation only.
+            rewards: optional [M, H, N].
+            metadata: optional JSON-able dict (env, source, ...).
+            positions: optional [M, H+1, N, G]; when given the decoder sees the goal relative
+                to them, otherwise the absolute goal.
+            features: optional [M, H+1, N, F] vector beside the observation (e.g. velocity).
+            terminations, truncations: optional [M, H, N] bools; by default every agent is
+                truncated at its episode's last step.
+            lengths: optional [M] steps of each episode, for episodes of different lengths
+                (steps from `lengths[m]` on are padding, masked out of training).
+            n_actions: the number of discrete actions (required with discrete actions).
+
+        Returns:
+            The validated dataset; a bad array is an InputError naming it.
+        """
+        act = _actions(actions)
+        m, h, n = act.shape[:3]
         if m < 1 or h < 1:
-            raise InputError(f"observations: need at least one episode and one step, got shape {obs.shape}")
+            raise InputError(f"actions: need at least one episode and one step, got shape {act.shape}")
         if n < 2:
             raise InputError(f"observations: N={n} agents; a multi-agent dataset needs N >= 2")
+        obs = _observations(observations)
+        gl = _floats("goals", _array("goals", goals, 4))
+        k = gl.shape[2]
         if k < 1:
             raise InputError(f"goals: K={k}; need at least one goal per step")
         if k < n:
             raise InputError(f"goals: K={k} goals for N={n} agents; each agent needs its own goal "
                              "(one-goal-per-agent assignment), so give K >= N goals per step")
-        if d != 4 + 2 * (n - 1):
-            raise InputError(f"observations: last dimension is {d}, expected 4 + 2 (N - 1) = "
-                             f"{4 + 2 * (n - 1)} (own velocity, own position, others' relative positions)")
+        extras = {"positions": positions, "features": features, "terminations": terminations,
+                  "truncations": truncations, "lengths": lengths, "n_actions": n_actions}
+        if obs.shape[:3] == (m, h, n):  # H observations: the format-1 layout
+            given = [name for name, v in extras.items() if v is not None]
+            if given:
+                raise InputError(f"observations: {h} steps like the actions, the format-1 layout; "
+                                 f"{', '.join(given)} need format 2: give H+1 = {h + 1} observation "
+                                 "steps (the final observation included)")
+            return cls._format1(obs, act, gl, assignments, rewards, metadata)
+        if obs.shape[:3] != (m, h + 1, n):
+            raise InputError(f"observations: shape {obs.shape}, expected [M, H+1, N, ...] = "
+                             f"[{m}, {h + 1}, {n}, ...] to match actions {act.shape} (the final "
+                             "observation included)")
+        g = gl.shape[3]
+        if gl.shape[:2] not in ((m, h), (m, h + 1)) or g < 1:
+            raise InputError(f"goals: shape {gl.shape}, expected [{m}, {h} or {h + 1}, K, G] with G >= 1")
+        pos = None if positions is None else _floats("positions", _array("positions", positions, 4))
+        _shaped("positions", pos, (m, h + 1, n, g), "[M, H+1, N, G], in the goals' coordinates")
+        feat = None if features is None else _floats("features", _array("features", features, 4))
+        if feat is not None and feat.shape[:3] != (m, h + 1, n):
+            raise InputError(f"features: shape {feat.shape}, expected [{m}, {h + 1}, {n}, F]")
+        length = None if lengths is None else _indices("lengths", _array("lengths", lengths, 1),
+                                                       "integer step counts")
+        _shaped("lengths", length, (m,), "one length per episode")
+        if length is not None and (length.min() < 1 or length.max() > h):
+            raise InputError(f"lengths: each episode's length must lie in [1, H={h}], found "
+                             f"[{length.min()}, {length.max()}]")
+        term = None if terminations is None else _flags("terminations", _array("terminations", terminations))
+        _shaped("terminations", term, (m, h, n), "[M, H, N]")
+        trunc = None if truncations is None else _flags("truncations", _array("truncations", truncations))
+        _shaped("truncations", trunc, (m, h, n), "[M, H, N]")
+        term = np.zeros((m, h, n), dtype=bool) if term is None else term
+        trunc = default_ends(m, h, n, length, term) if trunc is None else trunc
+        _check_ends(term, trunc, length)
+        if act.ndim == 3:
+            if isinstance(n_actions, bool) or not isinstance(n_actions, int | np.integer):
+                raise InputError("n_actions: discrete actions need the size of the action space "
+                                 "(n_actions=, e.g. 5 for mpe2's discrete actions)")
+            if not 1 <= n_actions <= MAX_ACTIONS:
+                raise InputError(f"n_actions={n_actions}: must lie in [1, {MAX_ACTIONS}]")
+            if act.min() < 0 or act.max() >= n_actions:
+                raise InputError(f"actions: discrete action indices must lie in [0, {n_actions}), "
+                                 f"found [{act.min()}, {act.max()}]")
+            n_actions = int(n_actions)
+        elif n_actions is not None:
+            raise InputError("n_actions: given for continuous actions; it is for discrete [M, H, N] "
+                             "action indices only")
+        rew, z, meta = cls._common(m, h, n, k, assignments, rewards, metadata)
+        return cls(observations=obs, actions=act, goals=gl, rewards=rew, hidden_assignments=z,
+                   metadata=meta, positions=pos, features=feat, terminations=term,
+                   truncations=trunc, lengths=length, n_actions=n_actions, version=2)
+
+    @classmethod
+    def _format1(cls, obs: np.ndarray, act: np.ndarray, gl: np.ndarray, assignments: Any,
+                 rewards: Any, metadata: dict[str, Any] | None) -> Demonstrations:
+        """A format-1 dataset: lga's observation layout, 2-D forces and 2-D goals, H steps."""
+        m, h, n = act.shape[:3]
+        k = gl.shape[2]
+        if obs.ndim != 4 or obs.dtype != np.float32 or obs.shape[3] != 4 + 2 * (n - 1):
+            raise InputError(f"observations: shape {obs.shape}: H={h} steps (no final observation) is "
+                             f"format 1, lga's own layout of last dimension 4 + 2 (N - 1) = "
+                             f"{4 + 2 * (n - 1)} (own velocity, own position, others' relative "
+                             f"positions); for any other observation give H+1 = {h + 1} steps")
         if act.shape != (m, h, n, 2):
-            raise InputError(f"actions: shape {act.shape}, expected {(m, h, n, 2)} to match observations")
+            raise InputError(f"actions: shape {act.shape}, expected {(m, h, n, 2)} (format 1: 2-D forces)")
         if gl.shape != (m, h, k, 2):
-            raise InputError(f"goals: shape {gl.shape}, expected {(m, h, k, 2)} (2-D goals per step)")
-        rew = None if rewards is None else _checked("rewards", rewards, 3)
-        if rew is not None and rew.shape != (m, h, n):
-            raise InputError(f"rewards: shape {rew.shape}, expected {(m, h, n)}")
-        z = None if assignments is None else _checked("assignments", assignments, 3)
+            raise InputError(f"goals: shape {gl.shape}, expected {(m, h, k, 2)} (format 1: 2-D goals "
+                             "per step)")
+        rew, z, meta = cls._common(m, h, n, k, assignments, rewards, metadata)
+        return cls(observations=obs, actions=act, goals=gl, rewards=rew, hidden_assignments=z,
+                   metadata=meta, version=1)
+
+    @staticmethod
+    def _common(m: int, h: int, n: int, k: int, assignments: Any, rewards: Any,
+                metadata: dict[str, Any] | None) -> tuple[np.ndarray | None, np.ndarray | None,
+                                                          dict[str, Any]]:
+        """Rewards, hidden assignments and metadata, checked against (M, H, N, K)."""
+        rew = None if rewards is None else _floats("rewards", _array("rewards", rewards, 3))
+        _shaped("rewards", rew, (m, h, n), "[M, H, N]")
+        z = None if assignments is None else _indices("assignments", _array("assignments", assignments, 3))
         if z is not None:
-            if z.shape != (m, h, n):
-                raise InputError(f"assignments: shape {z.shape}, expected {(m, h, n)}")
+            _shaped("assignments", z, (m, h, n), "[M, H, N]")
             if z.min() < 0 or z.max() >= k:
                 raise InputError(f"assignments: goal indices must lie in [0, {k}), "
                                  f"found [{z.min()}, {z.max()}]")
         meta = check_metadata(dict(metadata or {}))
+        meta.pop("n_actions", None)  # a field of the dataset, not of its metadata
         env = meta.get("env", {})
         for key, actual in (("n_agents", n), ("n_goals", k), ("horizon", h)):
             if key in env and env[key] != actual:
@@ -163,28 +355,83 @@ class Demonstrations:
             raise InputError(f"metadata: episodes={meta['episodes']} contradicts the arrays ({m})")
         check_env(meta)
         meta["episodes"] = m
-        return cls(observations=obs, actions=act, goals=gl, rewards=rew,
-                   hidden_assignments=z, metadata=meta)
+        return rew, z, meta
+
+    # ------------------------------------------------------------------------------ shape
 
     @property
     def n_episodes(self) -> int:
-        return int(self.observations.shape[0])
+        return int(self.actions.shape[0])
 
     @property
     def horizon(self) -> int:
-        return int(self.observations.shape[1])
+        """H: the most steps of an episode (`lengths` gives each one's own)."""
+        return int(self.actions.shape[1])
 
     @property
     def n_agents(self) -> int:
-        return int(self.observations.shape[2])
+        return int(self.actions.shape[2])
 
     @property
     def n_goals(self) -> int:
         return int(self.goals.shape[2])
 
+    @property
+    def goal_dim(self) -> int:
+        return int(self.goals.shape[3])
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return tuple(int(d) for d in self.observations.shape[3:])
+
+    @property
+    def discrete(self) -> bool:
+        """Whether actions are indices into n_actions discrete actions."""
+        return self.actions.ndim == 3
+
+    # ------------------------------------------------------------------ what a learner reads
+
+    def step_observations(self) -> np.ndarray:
+        """The observation each action was taken on  [M, H, N, *obs_shape]."""
+        return self.observations[:, :self.horizon]
+
+    def step_goals(self) -> np.ndarray:
+        """G^t at each step an action was taken  [M, H, K, G]."""
+        return self.goals[:, :self.horizon]
+
+    def step_features(self) -> np.ndarray | None:
+        """The vector beside the observation at each step  [M, H, N, F], if any."""
+        return None if self.features is None else self.features[:, :self.horizon]
+
+    def step_positions(self) -> np.ndarray | None:
+        """Each agent's position at each step  [M, H, N, G], the origin of its relative goal:
+        the `positions` array, lga's own layout's observations[..., 2:4] in format 1, or None
+        (the decoder then sees the absolute goal)."""
+        if self.version == 1:
+            return self.observations[..., 2:4]
+        return None if self.positions is None else self.positions[:, :self.horizon]
+
+    def step_mask(self) -> np.ndarray | None:
+        """Which steps are real (not padding)  [M, H] bool, or None when every episode has H."""
+        if self.lengths is None:
+            return None
+        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
+
     def unlabeled(self) -> Demonstrations:
         """The same data without the hidden assignment: what every non-oracle learner gets."""
         return replace(self, hidden_assignments=None)
+
+    def lacks(self) -> list[str]:
+        """What this dataset's format cannot hold (empty for format 2)."""
+        return list(V1_LACKS) if self.version == 1 else []
+
+    def note(self) -> str:
+        """One line on what a format-1 dataset lacks, or '' for format 2."""
+        if self.version != 1:
+            return ""
+        return (f"note: format-1 dataset: no {'; no '.join(self.lacks())}. It trains as before; "
+                "Minari export and episodes of different lengths need format 2 (regenerate it, or "
+                "save your arrays with H+1 observations)")
 
     def subset(self, episodes: int, start: int = 0) -> Demonstrations:
         """`episodes` consecutive episodes from episode `start` (by default the first ones)."""
@@ -192,30 +439,64 @@ class Demonstrations:
             raise InputError(f"episodes {start}..{start + episodes - 1}: the dataset has "
                              f"{self.n_episodes} (0..{self.n_episodes - 1})")
         cut = slice(start, start + episodes)
-        return replace(
-            self, observations=self.observations[cut], actions=self.actions[cut],
-            goals=self.goals[cut],
-            rewards=None if self.rewards is None else self.rewards[cut],
-            hidden_assignments=None if self.hidden_assignments is None else self.hidden_assignments[cut],
-            metadata={**self.metadata, "episodes": episodes})
+        per_episode = {f.name: getattr(self, f.name)[cut] for f in fields(self)
+                       if isinstance(getattr(self, f.name), np.ndarray)}
+        return replace(self, **per_episode, metadata={**self.metadata, "episodes": episodes})
+
+    def as_v1(self) -> Demonstrations:
+        """The format-1 view of data in lga's own layout (the H observations actions were taken
+        on, 2-D forces and goals, positions equal to observations[..., 2:4], full episodes):
+        exactly the arrays, and so the checksum, format 1 gave the same data."""
+        if self.version == 1:
+            return self
+        n = self.n_agents
+        obs = self.step_observations()
+        pos = self.step_positions()
+        fits = (not self.discrete and self.actions.shape[3] == 2 and self.goal_dim == 2
+                and self.observations.dtype == np.float32 and self.obs_shape == (4 + 2 * (n - 1),)
+                and self.lengths is None and self.features is None
+                and pos is not None and np.array_equal(pos, obs[..., 2:4]))
+        if not fits:
+            raise InputError("this dataset is not in lga's own layout (2-D forces and goals, "
+                             "observations of 4 + 2 (N - 1) with the position at [2:4], full episodes), "
+                             "so format 1 cannot hold it")
+        return Demonstrations(observations=np.ascontiguousarray(obs), actions=self.actions,
+                              goals=np.ascontiguousarray(self.step_goals()), rewards=self.rewards,
+                              hidden_assignments=self.hidden_assignments, metadata=dict(self.metadata),
+                              version=1)
+
+    # ----------------------------------------------------------------------------- files
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """Every array the dataset holds, by its file entry name (hidden labels as `assignments`)."""
         out = {"observations": self.observations, "actions": self.actions, "goals": self.goals}
-        if self.rewards is not None:
-            out["rewards"] = self.rewards
-        if self.hidden_assignments is not None:
-            out["assignments"] = self.hidden_assignments
+        for name, value in (("positions", self.positions), ("features", self.features),
+                            ("rewards", self.rewards), ("assignments", self.hidden_assignments),
+                            ("terminations", self.terminations), ("truncations", self.truncations),
+                            ("lengths", self.lengths)):
+            if value is not None:
+                out[name] = value
         return out
 
     def save(self, path: str | Path, force: bool = True) -> Path:
-        """Write the dataset atomically; refuses to replace an existing file unless `force`."""
+        """Write the dataset atomically; refuses to replace an existing file unless `force`.
+
+        Args:
+            path: the file to write (.npz by convention).
+            force: replace an existing file.
+
+        Returns:
+            The path written.
+        """
         path = Path(path)
         if path.exists() and not force:
             raise InputError(f"--out {path}: file exists; pass --force to overwrite it")
         arrays = self.arrays()
-        meta = {**self.metadata, "format_version": FORMAT_VERSION, "sha256": checksum(arrays),
+        meta = {**self.metadata, "format_version": self.version, "sha256": checksum(arrays),
                 "arrays": {k: {"shape": list(v.shape), "dtype": v.dtype.str} for k, v in arrays.items()},
-                "evaluation_only": ["assignments"]}
+                "evaluation_only": list(EVALUATION_ONLY)}
+        if self.n_actions is not None:
+            meta["n_actions"] = self.n_actions
         with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as zf:
             for name, arr in arrays.items():
                 buf = io.BytesIO()
@@ -231,8 +512,14 @@ class Demonstrations:
         """Read and verify a dataset file (limits, checksum, shapes, dtypes, metadata).
 
         Sizes are checked from the zip directory and the .npy headers, against the file's size
-        and the limits above, before anything is allocated. `field` names the option the path
-        came from, for the error message.
+        and the limits above, before anything is allocated.
+
+        Args:
+            path: the dataset file.
+            field: the option the path came from, for the error message.
+
+        Returns:
+            The dataset (format 1 or 2, as written).
         """
         path = Path(path)
         if not path.exists():
@@ -244,38 +531,66 @@ class Demonstrations:
         where = f"{field} {path}"
         with open(path, "rb") as fp:
             meta, arrays = _read_archive(fp, where)
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise InputError(f"{where}: format_version {meta.get('format_version')!r}, this lga reads "
-                             f"{FORMAT_VERSION}; regenerate the file with this lga")
+        version = meta.get("format_version")
+        if version not in READABLE_VERSIONS or isinstance(version, bool):
+            raise InputError(f"{where}: format_version {version!r}, this lga reads "
+                             f"{' and '.join(map(str, READABLE_VERSIONS))}; regenerate the file with "
+                             "this lga")
+        if version == 1:  # entries format 1 did not know are never read, as before
+            arrays = {k: v for k, v in arrays.items() if k in V1_ARRAYS}
         for name in REQUIRED:
             if name not in arrays:
                 raise InputError(f"{where}: array {name!r} missing; see docs/dataset-format.md")
         if checksum(arrays) != meta.get("sha256"):
             raise InputError(f"{where}: checksum mismatch, the arrays were altered or corrupted; "
                              "regenerate the file")
+        n_actions = meta.get("n_actions") if version == 2 else None
         meta = {k: v for k, v in meta.items() if k not in ("sha256", "arrays", "format_version",
-                                                           "evaluation_only")}
+                                                           "evaluation_only", "n_actions")}
+        extra: dict[str, Any] = {} if version == 1 else {
+            "positions": arrays.get("positions"), "features": arrays.get("features"),
+            "terminations": arrays.get("terminations"), "truncations": arrays.get("truncations"),
+            "lengths": arrays.get("lengths"), "n_actions": n_actions}
         try:
-            return cls.from_arrays(arrays["observations"], arrays["actions"], arrays["goals"],
-                                   assignments=arrays.get("assignments"), rewards=arrays.get("rewards"),
-                                   metadata=meta)
+            demos = cls.from_arrays(arrays["observations"], arrays["actions"], arrays["goals"],
+                                    assignments=arrays.get("assignments"), rewards=arrays.get("rewards"),
+                                    metadata=meta, **extra)
+            if demos.version != version:
+                raise InputError(f"observations: shape {arrays['observations'].shape} is the format-"
+                                 f"{demos.version} layout but the file says format {version}")
         except InputError as e:
             raise InputError(f"{where}: {e}") from None
+        return demos
 
     def summary(self) -> str:
         """A short human-readable description."""
+        kind = (f"discrete actions ({self.n_actions})" if self.discrete
+                else f"continuous actions A={self.actions.shape[3]}")
         lines = [f"episodes M={self.n_episodes}  horizon H={self.horizon}  agents N={self.n_agents}  "
-                 f"goals K={self.n_goals}  obs dim D={self.observations.shape[-1]}"]
+                 f"goals K={self.n_goals}  goal dim G={self.goal_dim}",
+                 f"format {self.version}  observations {list(self.obs_shape)} {self.observations.dtype}"
+                 + (f"  features F={self.features.shape[3]}" if self.features is not None else "")
+                 + f"  {kind}  positions " + ("present" if self.step_positions() is not None else
+                                              "absent (absolute goal input)")]
+        if self.lengths is not None:
+            lines.append(f"episode lengths: {self.lengths.min()}..{self.lengths.max()} "
+                         f"(mean {self.lengths.mean():.1f})")
         if self.rewards is not None:
             team = self.rewards.sum(axis=(1, 2))
             lines.append(f"team episodic reward: mean {team.mean():.3f}  std {team.std():.3f}")
         lines.append("assignments: " + ("present (evaluation only)" if self.hidden_assignments
                                         is not None else "absent"))
-        act = np.abs(self.actions)
-        lines.append(f"action |u|: mean {act.mean():.3f}  max {act.max():.3f}")
-        for key in ("seed", "noise", "expert"):
+        if self.discrete:
+            counts = np.bincount(self.actions.ravel(), minlength=self.n_actions or 1)
+            lines.append("action counts: " + " ".join(str(int(c)) for c in counts[:16]))
+        else:
+            act = np.abs(self.actions)
+            lines.append(f"action |u|: mean {act.mean():.3f}  max {act.max():.3f}")
+        for key in ("seed", "noise", "expert", "source"):
             if key in self.metadata:
                 lines.append(f"{key}: {self.metadata[key]}")
+        if self.note():
+            lines.append(self.note())
         return "\n".join(lines)
 
 
@@ -318,7 +633,7 @@ def check_zip_directory(fp: IO[bytes], size: int, where: str, fix: str = FIX_FIL
 def _entries(zf: zipfile.ZipFile, size: int, where: str) -> dict[str, zipfile.ZipInfo]:
     """The entries lga reads, each checked: plain deflate or stored, not encrypted, within the
     limits, and all together not out of proportion to the file's size (a zip bomb)."""
-    wanted = {"metadata.json", *(f"{n}.npy" for n in ARRAY_DTYPES)}
+    wanted = {"metadata.json", *(f"{n}.npy" for n in ARRAY_NAMES)}
     found: dict[str, zipfile.ZipInfo] = {}
     for info in zf.infolist():
         if info.filename not in wanted:
@@ -400,7 +715,7 @@ def _read_archive(fp: IO[bytes], where: str) -> tuple[dict[str, Any], dict[str, 
                                  f"{FIX_FILE}")
             check_metadata(meta, f"{where}: metadata")
             arrays = {}
-            for name in ARRAY_DTYPES:
+            for name in ARRAY_NAMES:
                 if f"{name}.npy" in entries:
                     with zf.open(entries[f"{name}.npy"]) as f:
                         arrays[name] = _read_npy(f, entries[f"{name}.npy"], where)

@@ -217,7 +217,8 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
     """The first `episodes` episodes of the (scenario, seed) dataset, generating or extending it.
 
     Generation is prefix-stable, so extending the file keeps every episode a finished cell
-    trained on; a file that is not the prefix of what this lga generates is refused.
+    trained on; a file that is not the prefix of what this lga generates is refused. A format-1
+    file (written before format 2) is extended in format 1, so the records naming it still hold.
     """
     path = dataset_path(results, seed, grid, scenario)
     if path.is_file():
@@ -228,6 +229,8 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
         have = None
     demos = generate_demonstrations(episodes, seed=DATA_SEED_OFFSET + seed,
                                     env_config=grid.env_config(scenario))
+    if have is not None and have.version == 1:
+        demos = demos.as_v1()  # a format-1 folder stays format 1: its cells' checksums hold
     if have is not None and checksum(demos.subset(have.n_episodes).arrays()) != checksum(have.arrays()):
         raise InputError(f"{path}: not the data this lga version generates for seed {seed} (made by "
                          "another version?); use a new --out folder")

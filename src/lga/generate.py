@@ -11,7 +11,7 @@ from tqdm import tqdm
 from lga import __version__
 from lga.config import EnvConfig, ExpertConfig
 from lga.data import Demonstrations
-from lga.env import NavEnv
+from lga.env import NavEnv, observe
 from lga.expert import PDExpert
 from lga.rollout import rollout
 
@@ -29,7 +29,22 @@ def chunk_seeds(seed: int, n_chunks: int) -> list[int]:
 def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | None = None,
                             expert_config: ExpertConfig | None = None, noise: float | None = None,
                             progress: bool = False) -> Demonstrations:
-    """M expert episodes, deterministic in `seed`; `noise` overrides the expert's action noise."""
+    """M expert episodes, deterministic in `seed`; `noise` overrides the expert's action noise.
+
+    The dataset is format 2: H + 1 observations and goal sets (the state after the last step
+    included) and the agents' positions; `as_v1()` of it is exactly what format 1 held.
+
+    Args:
+        episodes: M, at least 1.
+        seed: the dataset seed (the same seed gives the same bytes; prefix-stable).
+        env_config: the environment (default: the paper's task).
+        expert_config: the expert's gains and action noise.
+        noise: overrides `expert_config.noise`.
+        progress: show a progress bar.
+
+    Returns:
+        The demonstrations, with the hidden assignment for evaluation.
+    """
     env_config = env_config or EnvConfig()
     expert_config = expert_config or ExpertConfig()
     if noise is not None:
@@ -38,15 +53,18 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
         raise ValueError(f"episodes={episodes}: must be at least 1")
     expert = PDExpert(expert_config)
     n_chunks = -(-episodes // CHUNK)
-    parts: dict[str, list[np.ndarray]] = {"obs": [], "act": [], "goals": [], "rew": [], "z": []}
+    parts: dict[str, list[np.ndarray]] = {"obs": [], "act": [], "goals": [], "pos": [], "rew": [], "z": []}
     with tqdm(total=episodes, desc="generating", unit="ep", disable=not progress) as bar:
         for c, s in enumerate(chunk_seeds(seed, n_chunks)):
             b = min(CHUNK, episodes - c * CHUNK)
             env = NavEnv(env_config, batch_size=CHUNK, dtype=torch.float32)
             tr = rollout(env, expert, seed=s, noise=expert_config.noise)
-            parts["obs"].append(tr.observations[:b].numpy())
+            # The final observation and goal set (format 2): the state after the last step.
+            final = observe(env.state.pos, env.state.vel)  # [B, N, D]
+            parts["obs"].append(torch.cat([tr.observations, final[:, None]], 1)[:b].numpy())
             parts["act"].append(tr.actions[:b].numpy())
-            parts["goals"].append(tr.goals[:b].numpy())
+            parts["goals"].append(torch.cat([tr.goals, env.state.goals[:, None]], 1)[:b].numpy())
+            parts["pos"].append(tr.positions[:b].numpy())
             parts["rew"].append(tr.rewards[:b].numpy())
             parts["z"].append(tr.assignments[:b].numpy())
             bar.update(b)
@@ -58,4 +76,5 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
     return Demonstrations.from_arrays(
         observations=np.concatenate(parts["obs"]), actions=np.concatenate(parts["act"]),
         goals=np.concatenate(parts["goals"]), rewards=np.concatenate(parts["rew"]),
-        assignments=np.concatenate(parts["z"]), metadata=metadata)
+        assignments=np.concatenate(parts["z"]), metadata=metadata,
+        positions=np.concatenate(parts["pos"]))

@@ -155,10 +155,16 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
 
 
 def check_trainable(demos: Demonstrations) -> None:
-    """Refuse data no method can train on yet: fewer goals than agents."""
+    """Refuse data no method can train on yet: fewer goals than agents, or a layout the
+    decoder does not read yet (anything but lga's own observation, 2-D forces and goals)."""
     if demos.n_goals < demos.n_agents:
         raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents; each agent "
                          "needs its own goal (one-goal-per-agent assignment), so give K >= N")
+    try:
+        demos.as_v1()
+    except InputError:
+        raise InputError("--data: the decoder reads lga's own layout only (2-D forces and goals, "
+                         "observations of 4 + 2 (N - 1), full episodes)") from None
 
 
 def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch.optim.Optimizer,

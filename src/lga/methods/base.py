@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
+import numpy as np
 import torch
 
 from lga.data import Demonstrations
@@ -42,8 +43,8 @@ class TrainingData:
     def from_demonstrations(cls, demos: Demonstrations, device: str | torch.device = "cpu") -> TrainingData:
         """Build from the unlabelled view: the hidden assignment cannot reach a learner from here."""
         d = demos.unlabeled()
-        return cls(obs=torch.from_numpy(d.observations).flatten(0, 1).to(device),
-                   goals=torch.from_numpy(d.goals).flatten(0, 1).to(device),
+        return cls(obs=torch.from_numpy(np.ascontiguousarray(d.step_observations())).flatten(0, 1).to(device),
+                   goals=torch.from_numpy(np.ascontiguousarray(d.step_goals())).flatten(0, 1).to(device),
                    actions=torch.from_numpy(d.actions).flatten(0, 1).to(device),
                    n_episodes=d.n_episodes, horizon=d.horizon)
 
