@@ -221,3 +221,17 @@ def test_a_format1_grid_dataset_is_extended_in_format1(tmp_path: Path):
     assert grown.version == 1 and Demonstrations.load(path).version == 1
     assert checksum(grown.subset(5).arrays()) == checksum(old.arrays())
     assert seed_dataset(tmp_path / "new", grid, "static", 0, 3).version == 2
+
+
+def test_padding_is_zeroed_so_equal_data_has_equal_checksums():
+    a = arrays2()
+    lengths = np.array([4, 2, 3])
+    clean = Demonstrations.from_arrays(**a, lengths=lengths)
+    noisy = {k: v.copy() for k, v in a.items()}
+    noisy["observations"][1, 3:] = 7.0  # beyond the final observation of episode 1 (step 2)
+    noisy["actions"][2, 3] = 5.0
+    noisy["goals"][1, 4] = -1.0
+    other = Demonstrations.from_arrays(**noisy, lengths=lengths)
+    assert checksum(other.arrays()) == checksum(clean.arrays())
+    np.testing.assert_array_equal(other.observations[1, 2], a["observations"][1, 2])  # kept
+    assert noisy["observations"][1, 3, 0, 0] == 7.0  # the caller's arrays are not changed

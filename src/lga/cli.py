@@ -138,6 +138,57 @@ def cmd_generate(args: argparse.Namespace) -> None:
     print(demos.summary())
 
 
+RECORD_ENVS = ("lga", "simple_spread_v3")
+
+
+def cmd_record(args: argparse.Namespace) -> None:
+    """Record demonstrations from a PettingZoo env through `lga.record`: lga's own env with the
+    PD expert, or mpe2's simple_spread_v3 (discrete actions) with lga.spread's controller."""
+    from lga import __version__
+    from lga.record import record
+
+    _threads(args)
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    if args.env == "lga":
+        from lga.expert import PDExpert
+        from lga.pettingzoo_env import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
+
+        changes = given(args, EnvConfig)
+        env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
+                                                             changes.get("n_agents", EnvConfig.n_agents)),
+                                         **changes})
+        expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
+        check_dataset_size(args.episodes, env_config, "--episodes")
+        env = NavParallelEnv(env_config)
+        policy: Any = ExpertPolicy(env, PDExpert(expert_config), noise=expert_config.noise)
+        readers: dict[str, Any] = dict(positions_fn=nav_positions, assignments_fn=nav_assignment)
+        goals: Any = nav_goals
+        meta = {"env": env_config.to_dict(), "expert": {"name": "PDExpert", **expert_config.to_dict()},
+                "noise": expert_config.noise}
+    else:
+        from lga.spread import SpreadController, agent_positions, landmarks, make_env
+
+        n = args.n_agents if args.n_agents is not None else 3
+        horizon = args.horizon if args.horizon is not None else 25
+        noise = args.noise if args.noise is not None else 0.1
+        if not 0 <= noise <= 1:
+            raise InputError(f"--noise {noise}: simple_spread_v3's controller takes a uniform action "
+                             "with this probability; use a value in [0, 1]")
+        env = make_env(n_agents=n, horizon=horizon)
+        policy = SpreadController(env, noise=noise)
+        readers = dict(positions_fn=agent_positions, assignments_fn=policy.assignments)
+        goals = landmarks
+        meta = {"controller": {"name": "SpreadController", "noise": noise, "coast": policy.coast,
+                               "deadband": policy.deadband}}
+    meta["versions"] = {"lga": __version__, "numpy": __import__("numpy").__version__}
+    demos = record(env, policy, goals, args.episodes, seed=args.seed, metadata=meta,
+                   progress=not args.quiet, **readers)
+    demos.save(out, force=True)
+    print(f"wrote {out}")
+    print(demos.summary())
+
+
 def cmd_inspect(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
 
@@ -434,6 +485,23 @@ def build_parser() -> argparse.ArgumentParser:
     add_fields(g.add_argument_group("expert"), ExpertConfig)
     g.set_defaults(func=cmd_generate)
 
+    rc = sub.add_parser("record", help="record demonstrations from a PettingZoo env (lga.record)")
+    rc.add_argument("--env", required=True, choices=RECORD_ENVS,
+                    help="lga: lga's env (PettingZoo adapter) with the PD expert; simple_spread_v3: mpe2's, "
+                         "discrete actions, lga.spread's scripted controller (needs mpe2)")
+    rc.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
+                    help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
+    rc.add_argument("--seed", type=_seed(), default=0, help="recording seed (default: 0)")
+    rc.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    rc.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    rc.add_argument("--quiet", action="store_true", help="no progress bar")
+    _threads_option(rc)
+    add_fields(rc.add_argument_group("environment (lga; simple_spread_v3 reads --agents, --horizon)"),
+               EnvConfig)
+    add_fields(rc.add_argument_group("expert (lga; simple_spread_v3 reads --noise: the chance of a "
+                                     "uniform action, default 0.1)"), ExpertConfig)
+    rc.set_defaults(func=cmd_record)
+
     i = sub.add_parser("inspect", help="print a summary of a dataset file")
     i.add_argument("file")
     i.set_defaults(func=cmd_inspect)
@@ -545,6 +613,7 @@ _INTERRUPTED = {
     "reproduce": "finished cells are kept; run the same command again to continue",
     "demo": "finished cells are kept; run the same command again to continue",
     "generate": "nothing was written; run it again",
+    "record": "nothing was written; run it again",
     "infer": "nothing was written; run it again",
     "render": "nothing was written; run it again",
     "plot": "figures already written are complete; run it again for the rest",

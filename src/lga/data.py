@@ -170,6 +170,17 @@ def default_ends(m: int, h: int, n: int, lengths: np.ndarray | None,
     return trunc
 
 
+def zero_padding(arr: np.ndarray, lengths: np.ndarray, extra: int) -> np.ndarray:
+    """`arr` [M, T, ...] with the steps from `lengths + extra` on set to zero (a copy, if any
+    of them was not zero already); extra is 1 for arrays holding the final step."""
+    pad = np.arange(arr.shape[1])[None, :] >= (lengths + extra)[:, None]  # [M, T]
+    if not arr[pad].any():
+        return arr
+    out = arr.copy()
+    out[pad] = 0
+    return out
+
+
 def _check_ends(term: np.ndarray, trunc: np.ndarray, lengths: np.ndarray | None) -> None:
     """Every agent lives for its whole episode: none ends before the last step, all end there."""
     m, h, n = term.shape
@@ -307,6 +318,10 @@ class Demonstrations:
             raise InputError("n_actions: given for continuous actions; it is for discrete [M, H, N] "
                              "action indices only")
         rew, z, meta = cls._common(m, h, n, k, assignments, rewards, metadata)
+        if length is not None:  # padding holds zeros, so equal data has equal checksums
+            obs, gl, act = (zero_padding(a, length, a.shape[1] - h) for a in (obs, gl, act))
+            pos, feat, rew, z = (None if a is None else zero_padding(a, length, a.shape[1] - h)
+                                 for a in (pos, feat, rew, z))
         return cls(observations=obs, actions=act, goals=gl, rewards=rew, hidden_assignments=z,
                    metadata=meta, positions=pos, features=feat, terminations=term,
                    truncations=trunc, lengths=length, n_actions=n_actions, version=2)

@@ -23,6 +23,7 @@ truncation after ``config.horizon`` steps (all agents at once); there is no term
 from __future__ import annotations
 
 import colorsys
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium
@@ -211,3 +212,45 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
 
     def close(self) -> None:
         """Nothing to release: rendering is offscreen."""
+
+
+# ------------------------------------------------------------------ recording (lga.record)
+
+
+def nav_goals(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
+    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.record`)."""
+    return env._numpy(env.core.state.goals[0])
+
+
+def nav_positions(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
+    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.record`)."""
+    return env._numpy(env.core.state.pos[0])
+
+
+def nav_assignment(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
+    """z^t, read from the simulator by the recorder that runs it (the hidden label)."""
+    return env.core.state.assignment[0].cpu().numpy().copy()
+
+
+class ExpertPolicy:
+    """The PD expert in PettingZoo's parallel signature: each agent heads for its own landmark,
+    `infos[agent]["goal"]`, with Gaussian action noise drawn from the episode's seed."""
+
+    def __init__(self, env: NavParallelEnv, expert: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+                 noise: float = 0.0) -> None:
+        self.env, self.expert, self.noise = env, expert, noise
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, observations: dict[str, Any], infos: dict[str, Any]) -> dict[str, np.ndarray]:
+        agents = self.env.possible_agents
+        dtype = self.env.core.dtype
+        obs = torch.as_tensor(np.stack([observations[a] for a in agents])[None], dtype=dtype)
+        goal = torch.as_tensor(np.stack([infos[a]["goal"] for a in agents])[None], dtype=dtype)
+        u = self.expert(obs, goal)[0].double().numpy()
+        if self.noise > 0:
+            u = u + self.noise * self.rng.standard_normal(u.shape)
+        u = np.clip(u, -1.0, 1.0).astype(self.env.np_dtype)
+        return {a: u[i] for i, a in enumerate(agents)}
