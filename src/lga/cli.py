@@ -189,6 +189,39 @@ def cmd_record(args: argparse.Namespace) -> None:
     print(demos.summary())
 
 
+def cmd_export(args: argparse.Namespace) -> None:
+    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.exchange)."""
+    from lga.data import Demonstrations
+    from lga.exchange import save_flat, to_minari
+
+    demos = Demonstrations.load(args.data, field="DATA")
+    if args.to == "minari":
+        if not args.dataset_id:
+            raise InputError("--dataset-id: --to minari needs the Minari id, e.g. lga/nav/expert-v0")
+        to_minari(demos, args.dataset_id, root=args.minari_root, force=args.force)
+        print(f"wrote Minari dataset {args.dataset_id} ({demos.n_episodes} episodes); load it with "
+              f"minari.load_dataset({args.dataset_id!r})")
+        return
+    if not args.out:
+        raise InputError("--out: --to flat needs the file to write (.npz)")
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    save_flat(demos, out)
+    print(f"wrote {out}: {demos.n_episodes * demos.n_agents} per-agent trajectories")
+
+
+def cmd_import(args: argparse.Namespace) -> None:
+    """A Minari dataset laid out as `lga export --to minari` writes it, as an lga dataset file."""
+    from lga.exchange import from_minari
+
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    demos = from_minari(args.dataset, root=args.minari_root)
+    demos.save(out, force=True)
+    print(f"wrote {out}")
+    print(demos.summary())
+
+
 def cmd_inspect(args: argparse.Namespace) -> None:
     from lga.data import Demonstrations
 
@@ -502,6 +535,27 @@ def build_parser() -> argparse.ArgumentParser:
                                      "uniform action, default 0.1)"), ExpertConfig)
     rc.set_defaults(func=cmd_record)
 
+    ex = sub.add_parser("export", help="write a dataset as a Minari dataset or flat per-agent trajectories")
+    ex.add_argument("data", metavar="DATA", help="dataset file (format 2)")
+    ex.add_argument("--to", required=True, choices=("minari", "flat"),
+                    help="minari: a Minari dataset (the joint Dict of the agents; needs lga[minari]); "
+                         "flat: one trajectory per (episode, agent) in a .npz (imitation's fields)")
+    ex.add_argument("--dataset-id", default=None, help="minari: the dataset id, e.g. lga/nav/expert-v0")
+    ex.add_argument("--minari-root", default=None,
+                    help="minari: the datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    ex.add_argument("--out", default=None, help="flat: the .npz to write")
+    ex.add_argument("--force", action="store_true", help="replace an existing dataset or file")
+    ex.set_defaults(func=cmd_export)
+
+    im = sub.add_parser("import", help="read a Minari dataset (as lga export writes it) into a dataset file")
+    im.add_argument("dataset", metavar="DATASET", help="the Minari dataset id")
+    im.add_argument("--from", dest="source", required=True, choices=("minari",), help="where from")
+    im.add_argument("--minari-root", default=None,
+                    help="the datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    im.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    im.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    im.set_defaults(func=cmd_import)
+
     i = sub.add_parser("inspect", help="print a summary of a dataset file")
     i.add_argument("file")
     i.set_defaults(func=cmd_inspect)
@@ -614,6 +668,7 @@ _INTERRUPTED = {
     "demo": "finished cells are kept; run the same command again to continue",
     "generate": "nothing was written; run it again",
     "record": "nothing was written; run it again",
+    "import": "nothing was written; run it again",
     "infer": "nothing was written; run it again",
     "render": "nothing was written; run it again",
     "plot": "figures already written are complete; run it again for the rest",

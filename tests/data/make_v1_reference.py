@@ -1,7 +1,8 @@
 """How tests/data/v1_seed7.npz and v1_seed7_reference.json were made: with the format-1 code of
 commit a58024e (branch faults) on the path, `PYTHONPATH=<that checkout>/src python
 tests/data/make_v1_reference.py tests/data/v1_seed7.npz tests/data/v1_seed7_reference.json`.
-tests/test_data_v2.py checks that this lga loads the file and trains on it exactly as that code did.
+tests/test_data_v2.py checks that this lga loads the file and trains on it exactly as that code did
+(its `reference_config` spells out the defaults of that day's preset).
 """
 
 import json

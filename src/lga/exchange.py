@@ -1,0 +1,299 @@
+"""Export and import: Minari datasets (the optional `minari` extra) and flat per-agent trajectories.
+
+Minari has no multi-agent type, so an exported dataset's observation and action spaces are the
+joint `Dict` of the N agents (`agent_0`, ..., each agent's own space; with `features`, each
+agent's observation is a `Dict` of `observation` and `features`), rewards and terminations are
+the team's (the sum of the agents' rewards; an episode terminates if any agent did), and what
+lga needs beyond that travels per step in the episode's `infos` (H + 1 rows, one per
+observation): `goals` [K, G], `positions` [N, G], and the per-agent `agent_rewards`,
+`agent_terminations`, `agent_truncations` (row t + 1 holds step t's) and `assignments` z^t
+(row t; evaluation only, as everywhere in lga). The dataset's metadata carries lga's own
+(`lga_metadata`, JSON) so an import gives back the identical Demonstrations (same checksum).
+
+The flat export writes one trajectory per (episode, agent), the fields of `imitation`'s
+`Trajectory` (`obs` with the final observation, `acts`, `terminal`), for single-agent tools.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from lga.data import Demonstrations
+from lga.errors import InputError
+from lga.io import atomic_write
+
+MINARI_FIX = "install the extra: pip install 'lga[minari]'"
+LGA_KEY = "lga_metadata"  # the Minari dataset metadata entry holding lga's (JSON)
+
+
+def _minari() -> Any:
+    try:
+        import minari
+    except ImportError:
+        raise InputError(f"Minari is not installed; {MINARI_FIX}") from None
+    return minari
+
+
+@contextlib.contextmanager
+def minari_root(root: str | Path | None) -> Iterator[None]:
+    """Minari reads its datasets folder from MINARI_DATASETS_PATH: set it for the block."""
+    if root is None:
+        yield
+        return
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(Path(root).absolute())
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def agent_names(n: int) -> list[str]:
+    return [f"agent_{i}" for i in range(n)]
+
+
+def _box(shape: tuple[int, ...], dtype: Any) -> spaces.Box:
+    if np.dtype(dtype) == np.uint8:
+        return spaces.Box(0, 255, shape, np.uint8)
+    return spaces.Box(-np.inf, np.inf, shape, np.float32)
+
+
+def joint_spaces(demos: Demonstrations) -> tuple[spaces.Dict, spaces.Dict]:
+    """The joint observation and action spaces: a Dict of the N agents' own."""
+    names = agent_names(demos.n_agents)
+    own: spaces.Space = _box(demos.obs_shape, demos.observations.dtype)
+    if demos.features is not None:
+        own = spaces.Dict({"observation": own, "features": _box((demos.features.shape[3],), np.float32)})
+    act: spaces.Space = (spaces.Discrete(demos.n_actions) if demos.discrete and demos.n_actions
+                         else _box((demos.actions.shape[3],), np.float32))
+    return spaces.Dict({a: own for a in names}), spaces.Dict({a: act for a in names})
+
+
+def _episode_buffers(demos: Demonstrations) -> list[Any]:
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    names = agent_names(demos.n_agents)
+    h, n = demos.horizon, demos.n_agents
+    lengths = demos.lengths if demos.lengths is not None else np.full(demos.n_episodes, h)
+    assert demos.terminations is not None and demos.truncations is not None
+    buffers = []
+    for m, length in enumerate(int(x) for x in lengths):
+        steps, rows = slice(0, length), slice(0, length + 1)
+
+        def after_reset(per_step: np.ndarray, fill: Any = 0) -> np.ndarray:
+            """[L, ...] per step -> [L + 1, ...] per info row: row t + 1 is step t's."""
+            first = np.full_like(per_step[:1], fill)
+            return np.concatenate([first, per_step])
+
+        obs: dict[str, Any] = {a: demos.observations[m, rows, i] for i, a in enumerate(names)}
+        if demos.features is not None:
+            obs = {a: {"observation": obs[a], "features": demos.features[m, rows, i]}
+                   for i, a in enumerate(names)}
+        goals = demos.goals[m, rows] if demos.goals.shape[1] == h + 1 else \
+            np.concatenate([demos.goals[m, steps], demos.goals[m, length - 1:length]])
+        infos: dict[str, np.ndarray] = {
+            "goals": goals,
+            "agent_terminations": after_reset(demos.terminations[m, steps], False),
+            "agent_truncations": after_reset(demos.truncations[m, steps], False)}
+        if demos.positions is not None:
+            infos["positions"] = demos.positions[m, rows]
+        rewards = np.zeros((length, n), np.float32) if demos.rewards is None else demos.rewards[m, steps]
+        if demos.rewards is not None:
+            infos["agent_rewards"] = after_reset(rewards)
+        if demos.hidden_assignments is not None:
+            z = demos.hidden_assignments[m, steps]
+            infos["assignments"] = np.concatenate([z, z[-1:]])  # row t: z^t; the last row repeats
+        buffers.append(EpisodeBuffer(
+            id=m, observations=obs, actions={a: demos.actions[m, steps, i] for i, a in enumerate(names)},
+            rewards=rewards.sum(-1).astype(np.float64), terminations=demos.terminations[m, steps].any(-1),
+            truncations=demos.truncations[m, steps].any(-1) & ~demos.terminations[m, steps].any(-1),
+            infos=infos))
+    return buffers
+
+
+def lga_metadata(demos: Demonstrations) -> dict[str, Any]:
+    """What an import needs beyond the episodes to rebuild the identical Demonstrations."""
+    return {"metadata": demos.metadata, "horizon": demos.horizon, "final_goals":
+            demos.goals.shape[1] == demos.horizon + 1, "lengths": demos.lengths is not None,
+            "rewards": demos.rewards is not None, "n_actions": demos.n_actions}
+
+
+def to_minari(demos: Demonstrations, dataset_id: str, root: str | Path | None = None,
+              force: bool = False, description: str | None = None) -> Any:
+    """Write `demos` as a Minari dataset (loadable with `minari.load_dataset(dataset_id)`).
+
+    Args:
+        demos: a format-2 dataset (format 1 has no final observation, which Minari needs).
+        dataset_id: Minari's id, `[namespace/]name-vN`, e.g. "lga/nav/expert-v0".
+        root: Minari's datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets).
+        force: replace a dataset of that id.
+        description: the dataset's description (default: a line on the layout).
+
+    Returns:
+        The `minari.MinariDataset` written.
+    """
+    minari = _minari()
+    if demos.version == 1:
+        raise InputError("DATA: a format-1 dataset has no final observation or terminations, which a "
+                         "Minari dataset holds; regenerate it (format 2) or save it with H+1 observations")
+    obs_space, act_space = joint_spaces(demos)
+    with minari_root(root), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari asks for an author, a code link, an env spec ...
+        if dataset_id in minari.list_local_datasets():
+            if not force:
+                raise InputError(f"--dataset-id {dataset_id}: a Minari dataset of that id exists; pass "
+                                 "--force to replace it")
+            minari.delete_dataset(dataset_id)
+        try:
+            dataset = minari.create_dataset_from_buffers(
+                dataset_id, _episode_buffers(demos), observation_space=obs_space, action_space=act_space,
+                algorithm_name=str(demos.metadata.get("expert", {}).get("name", "lga")), author="lga",
+                description=description or "lga demonstrations: Dict spaces of the agents, goals / "
+                "positions / per-agent rewards in infos (lga.exchange)", jpeg_encoding=False)
+        except ValueError as e:
+            raise InputError(f"--dataset-id {dataset_id}: Minari refused it ({e})") from None
+        dataset.storage.update_metadata({LGA_KEY: json.dumps(lga_metadata(demos), sort_keys=True)})
+    return dataset
+
+
+def _unpad(rows: np.ndarray, steps: int) -> np.ndarray:
+    """Zero-pad [L, ...] to [steps, ...]."""
+    out = np.zeros((steps, *rows.shape[1:]), dtype=rows.dtype)
+    out[:len(rows)] = rows
+    return out
+
+
+def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstrations:
+    """Read a Minari dataset laid out as `to_minari` writes it back into Demonstrations.
+
+    A dataset lga exported comes back identical (arrays, checksum and metadata). Another one
+    needs a joint Dict observation and action space of its agents and `infos["goals"]` per step
+    (`positions`, `assignments`, `agent_rewards`, `agent_terminations`, `agent_truncations`
+    where it has them).
+
+    Args:
+        dataset_id: the Minari dataset's id.
+        root: Minari's datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets).
+
+    Returns:
+        The format-2 Demonstrations.
+    """
+    minari = _minari()
+    with minari_root(root), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            dataset = minari.load_dataset(dataset_id)
+        except (FileNotFoundError, ValueError) as e:
+            raise InputError(f"DATASET {dataset_id}: no such Minari dataset ({e}); list them with "
+                             "`minari list local`") from None
+        extra = json.loads(dataset.storage.metadata.get(LGA_KEY, "{}"))
+        episodes = list(dataset.iterate_episodes())
+    obs_space, act_space = dataset.observation_space, dataset.action_space
+    if not isinstance(obs_space, spaces.Dict) or not isinstance(act_space, spaces.Dict):
+        raise InputError(f"DATASET {dataset_id}: observation and action spaces must be the joint Dict "
+                         "of the agents (as `lga export --to minari` writes)")
+    names = list(obs_space.spaces)
+    if not episodes or any("goals" not in ep.infos for ep in episodes):
+        raise InputError(f"DATASET {dataset_id}: each episode needs infos['goals'] (the goal set per step)")
+    lengths = np.array([len(ep.rewards) for ep in episodes])
+    h = int(extra.get("horizon", lengths.max()))
+
+    def per_agent(values: Any, key: str | None = None) -> np.ndarray:
+        """[L(+1), N, ...] from a dict of agents (or of agents' dicts)."""
+        return np.stack([values[a] if key is None else values[a][key] for a in names], axis=1)
+
+    features = isinstance(obs_space[names[0]], spaces.Dict)
+    obs_key = "observation" if features else None
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "feat", "act", "goals", "pos", "rew", "z",
+                                                         "term", "trunc")}
+    for ep in episodes:
+        info = ep.infos
+        cols["obs"].append(_unpad(per_agent(ep.observations, obs_key), h + 1))
+        if features:
+            cols["feat"].append(_unpad(per_agent(ep.observations, "features"), h + 1))
+        cols["act"].append(_unpad(per_agent(ep.actions), h))
+        goals = info["goals"] if extra.get("final_goals", True) else info["goals"][:-1]
+        cols["goals"].append(_unpad(goals, h + 1 if extra.get("final_goals", True) else h))
+        for key, col, cut in (("positions", "pos", slice(None)), ("agent_rewards", "rew", slice(1, None)),
+                              ("assignments", "z", slice(0, -1)),
+                              ("agent_terminations", "term", slice(1, None)),
+                              ("agent_truncations", "trunc", slice(1, None))):
+            if key in info:
+                cols[col].append(_unpad(np.asarray(info[key])[cut], h + 1 if col == "pos" else h))
+    stacked = {k: np.stack(v) for k, v in cols.items() if v and len(v) == len(episodes)}
+    n_actions = extra.get("n_actions")
+    first_action = act_space[names[0]]
+    if n_actions is None and isinstance(first_action, spaces.Discrete):
+        n_actions = int(first_action.n)
+    lengths_given = extra.get("lengths", bool((lengths != h).any()))
+    try:
+        return Demonstrations.from_arrays(
+            stacked["obs"], stacked["act"], stacked["goals"], assignments=stacked.get("z"),
+            rewards=stacked.get("rew") if extra.get("rewards", True) else None,
+            metadata=extra.get("metadata", {"source": {"imported_from": f"minari:{dataset_id}"}}),
+            positions=stacked.get("pos"), features=stacked.get("feat"), terminations=stacked.get("term"),
+            truncations=stacked.get("trunc"), lengths=lengths if lengths_given else None, n_actions=n_actions)
+    except InputError as e:
+        raise InputError(f"DATASET {dataset_id}: {e}") from None
+
+
+# ------------------------------------------------------------------------------- flat export
+
+
+def per_agent_trajectories(demos: Demonstrations) -> list[dict[str, Any]]:
+    """One trajectory per (episode, agent), in imitation's `Trajectory` fields: `obs` [L + 1, ...]
+    (the final observation included), `acts` [L, ...], `infos` None, `terminal` (whether it
+    ended in a terminal state rather than a cut); `goals` [L + 1, K, G] beside them. The hidden
+    assignment is never included.
+
+    Args:
+        demos: a format-2 dataset.
+
+    Returns:
+        M N dicts, episode-major (episode m, agent i at index m N + i).
+    """
+    if demos.version == 1:
+        raise InputError("DATA: a format-1 dataset has no final observation, which a trajectory holds; "
+                         "regenerate it (format 2)")
+    assert demos.terminations is not None
+    lengths = demos.lengths if demos.lengths is not None else np.full(demos.n_episodes, demos.horizon)
+    out = []
+    for m, length in enumerate(int(x) for x in lengths):
+        final = demos.goals.shape[1] > demos.horizon
+        goals = demos.goals[m, :length + 1] if final else demos.goals[m, :length]
+        for i in range(demos.n_agents):
+            out.append({"obs": demos.observations[m, :length + 1, i], "acts": demos.actions[m, :length, i],
+                        "infos": None, "terminal": bool(demos.terminations[m, length - 1, i]),
+                        "goals": goals})
+    return out
+
+
+def save_flat(demos: Demonstrations, path: str | Path) -> Path:
+    """`per_agent_trajectories` as one .npz: `obs` [M N, H + 1, ...], `acts` [M N, H, ...],
+    `lengths` [M N], `terminal` [M N], `goals` [M N, H(+1), K, G], zero-padded; trajectory j
+    is `Trajectory(obs=obs[j, :L + 1], acts=acts[j, :L], infos=None, terminal=terminal[j])`
+    with L = lengths[j]."""
+    trajectories = per_agent_trajectories(demos)
+    h = demos.horizon
+    arrays: dict[str, Any] = {
+        "obs": np.stack([_unpad(t["obs"], h + 1) for t in trajectories]),
+        "acts": np.stack([_unpad(t["acts"], h) for t in trajectories]),
+        "lengths": np.array([len(t["acts"]) for t in trajectories], dtype=np.int64),
+        "terminal": np.array([t["terminal"] for t in trajectories]),
+        "goals": np.stack([_unpad(t["goals"], demos.goals.shape[1]) for t in trajectories])}
+    path = Path(path)
+    with atomic_write(path) as f:
+        np.savez_compressed(f, **arrays)
+    return path
