@@ -36,6 +36,7 @@ from lga.config import (
     scenario_defaults,
 )
 from lga.errors import InputError
+from lga.images import ImageView
 from lga.options import SEED_MAX, add_fields, apply, given, in_range
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
@@ -45,6 +46,7 @@ SCHEDULE_HELP = ("re-task mid-episode: STEP:GOALS;STEP:GOALS, e.g. 0:2,0,1;12:0,
 
 
 MAX_GENERATE = 1_000_000  # episodes one `lga generate` writes (and the size cap of lga.data)
+MAX_IMAGE_EPISODES = 20_000  # with --obs image: 6 KiB per step of 3 agents, ~3 GiB in all
 MAX_EVALUATE = 100_000  # episodes one evaluation rolls out at once
 MAX_WORKERS = 256
 
@@ -131,8 +133,11 @@ def cmd_generate(args: argparse.Namespace) -> None:
     if expert_config.noise < 0:
         raise InputError(f"--noise {expert_config.noise}: must be >= 0 (std of the action noise)")
     check_dataset_size(args.episodes, env_config, "--episodes")
+    if args.obs == "image" and args.episodes > MAX_IMAGE_EPISODES:
+        raise InputError(f"--episodes {args.episodes}: image datasets hold {ImageView.size ** 2 * 2} bytes "
+                         f"per agent and step; give at most {MAX_IMAGE_EPISODES}")
     demos = generate_demonstrations(args.episodes, seed=args.seed, env_config=env_config,
-                                    expert_config=expert_config, progress=not args.quiet)
+                                    expert_config=expert_config, progress=not args.quiet, obs=args.obs)
     demos.save(out, force=True)
     print(f"wrote {out}")
     print(demos.summary())
@@ -513,6 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="dataset file to write (.npz)")
     g.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.add_argument("--obs", choices=("vector", "image"), default="vector",
+                   help="vector: lga's observation (default); image: each agent's egocentric "
+                        f"{ImageView.size}x{ImageView.size} view of the other agents and the arena "
+                        "edge (never the landmarks) with its velocity beside it; at most "
+                        f"{MAX_IMAGE_EPISODES} episodes")
     _threads_option(g)
     add_fields(g.add_argument_group("environment"), EnvConfig)
     add_fields(g.add_argument_group("expert"), ExpertConfig)

@@ -18,7 +18,7 @@ from lga.data import Demonstrations
 from lga.env import NavEnv
 from lga.expert import PDExpert
 from lga.methods.base import Monitor
-from lga.models import GaussianPolicy
+from lga.models import DecoderSpec, GaussianPolicy
 from lga.rollout import Policy, Trajectories, rollout
 
 N_RANDOM_NETS = 5
@@ -51,11 +51,12 @@ def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int
     return PolicyScore(**{k: float(v.mean()) for k, v in scores.items()})
 
 
-def random_network(in_dim: int, config: ModelConfig, seed: int) -> GaussianPolicy:
-    """An untrained decoder, initialised from `seed` without touching the global RNG."""
+def random_network(spec: int | DecoderSpec, config: ModelConfig, seed: int) -> GaussianPolicy:
+    """An untrained decoder (of an input width, or a spec), initialised from `seed` without
+    touching the global RNG."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        return GaussianPolicy(in_dim, config)
+        return GaussianPolicy(spec, config)
 
 
 def normalised(value: float, zero: float, one: float) -> float:
@@ -74,7 +75,7 @@ def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, 
     tasks = {"assignment": assignment, "schedule": schedule}
     ours = score_policy(model.act, env_config, episodes, seed, **tasks)
     expert = score_policy(PDExpert(expert_config), env_config, episodes, seed, **tasks)
-    randoms = [score_policy(random_network(model.in_dim, model.config, 10_000 + j).act,
+    randoms = [score_policy(random_network(model.spec, model.config, 10_000 + j).act,
                             env_config, episodes, seed, **tasks) for j in range(N_RANDOM_NETS)]
     random_reward = float(np.mean([r.team_reward for r in randoms]))
     zero = score_policy(lambda obs, goal: torch.zeros_like(goal), env_config, episodes, seed, **tasks)

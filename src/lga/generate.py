@@ -13,6 +13,8 @@ from lga.config import EnvConfig, ExpertConfig
 from lga.data import Demonstrations
 from lga.env import NavEnv, observe
 from lga.expert import PDExpert
+from lga.images import ImageView, render_dataset
+from lga.models import EGOCENTRIC
 from lga.rollout import rollout
 
 # Episodes per batched rollout. Every chunk is simulated whole, and the last one cut to size,
@@ -28,7 +30,7 @@ def chunk_seeds(seed: int, n_chunks: int) -> list[int]:
 
 def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | None = None,
                             expert_config: ExpertConfig | None = None, noise: float | None = None,
-                            progress: bool = False) -> Demonstrations:
+                            progress: bool = False, obs: str = "vector") -> Demonstrations:
     """M expert episodes, deterministic in `seed`; `noise` overrides the expert's action noise.
 
     The dataset is format 2: H + 1 observations and goal sets (the state after the last step
@@ -41,6 +43,8 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
         expert_config: the expert's gains and action noise.
         noise: overrides `expert_config.noise`.
         progress: show a progress bar.
+        obs: "vector" (lga's observation) or "image": each agent's egocentric view (lga.images;
+            other agents and the arena edge, never the landmarks) with its velocity as features.
 
     Returns:
         The demonstrations, with the hidden assignment for evaluation.
@@ -73,8 +77,15 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
         "noise": expert_config.noise, "seed": seed, "episodes": episodes,
         "versions": {"lga": __version__, "torch": torch.__version__, "numpy": np.__version__},
     }
+    observations, features = np.concatenate(parts["obs"]), None
+    if obs == "image":
+        view = ImageView.of(env_config)
+        metadata["observation"] = {"kind": EGOCENTRIC, **view.to_dict()}
+        observations, features = render_dataset(observations, view), observations[..., 0:2].copy()
+    elif obs != "vector":
+        raise ValueError(f"obs={obs!r}: use 'vector' or 'image'")
     return Demonstrations.from_arrays(
-        observations=np.concatenate(parts["obs"]), actions=np.concatenate(parts["act"]),
+        observations=observations, actions=np.concatenate(parts["act"]), features=features,
         goals=np.concatenate(parts["goals"]), rewards=np.concatenate(parts["rew"]),
         assignments=np.concatenate(parts["z"]), metadata=metadata,
         positions=np.concatenate(parts["pos"]))

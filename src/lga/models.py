@@ -1,63 +1,216 @@
-"""The goal-conditioned Gaussian policy pi(a | o, g) = N(mu_phi(o, g), Sigma_phi(o, g))."""
+"""The goal-conditioned decoder pi(a | o, g), chosen from the dataset (`DecoderSpec`).
+
+An encoder reads the observation (vectors as they are; images [C, H, W] through a small
+convolutional net), the features beside it and the goal input (the goal relative to the
+agent's position where positions are known, else the absolute goal) are appended, and an MLP
+head gives either a Gaussian N(mu, Sigma) over continuous actions or a categorical
+distribution over discrete ones. Every method sees only log pi(a | o, g) per candidate goal.
+"""
 
 from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 from torch.distributions import MultivariateNormal
 
 from lga.config import ModelConfig
+from lga.data import Demonstrations
 from lga.env import policy_input
 
 ACT_DIM = 2
+IMAGE_FEATURES = 64  # width of the convolutional encoder's output
+EGOCENTRIC = "egocentric-image"  # metadata["observation"]["kind"] of `lga generate --obs image`
+
+
+class Inputs(NamedTuple):
+    """What the decoder reads for R rows: obs [R, *obs_shape], features [R, F] or None, and the
+    goal input [R, G] (relative to the agent where positions are known)."""
+
+    obs: torch.Tensor
+    features: torch.Tensor | None
+    goal: torch.Tensor
+
+
+@dataclass(frozen=True)
+class DecoderSpec:
+    """The kind of data a decoder reads and writes, taken from a dataset."""
+
+    obs_shape: tuple[int, ...]
+    goal_dim: int = 2
+    feature_dim: int = 0
+    action_dim: int = ACT_DIM  # continuous actions (ignored when n_actions is set)
+    n_actions: int | None = None  # discrete actions: a categorical head over this many
+    # lga's egocentric images (lga.images.ImageView's fields), rendered from the vector env's
+    # observation when the decoder is rolled out there; None for any other data
+    render: dict[str, Any] | None = None
+
+    @classmethod
+    def from_demonstrations(cls, demos: Demonstrations) -> DecoderSpec:
+        """The decoder a dataset needs: image encoder for [C, H, W] observations, a categorical
+        head for discrete actions, and the dataset's goal and feature widths."""
+        feats = demos.features
+        seen = demos.metadata.get("observation", {})
+        render = {k: v for k, v in seen.items() if k != "kind"} if seen.get("kind") == EGOCENTRIC else None
+        return cls(obs_shape=demos.obs_shape, goal_dim=demos.goal_dim,
+                   feature_dim=0 if feats is None else int(feats.shape[-1]),
+                   action_dim=0 if demos.discrete else int(demos.actions.shape[-1]),
+                   n_actions=demos.n_actions if demos.discrete else None, render=render)
+
+    @classmethod
+    def lga_layout(cls, in_dim: int) -> DecoderSpec:
+        """lga's own layout: vector observations of in_dim - 2, 2-D goals and forces."""
+        return cls(obs_shape=(in_dim - 2,))
+
+    @property
+    def image(self) -> bool:
+        return len(self.obs_shape) == 3
+
+    @property
+    def discrete(self) -> bool:
+        return self.n_actions is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "obs_shape": list(self.obs_shape)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DecoderSpec:
+        return cls(**{**d, "obs_shape": tuple(int(x) for x in d["obs_shape"])})
+
+
+class ConvEncoder(nn.Module):
+    """A small conv net for image observations: [..., C, H, W] (uint8 0..255 or float) ->
+    [..., IMAGE_FEATURES]; two stride-2 convolutions, then a linear layer."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        super().__init__()
+        c, h, w = shape
+        self.shape = shape
+        self.conv = nn.Sequential(nn.Conv2d(c, 16, 4, stride=2, padding=1), nn.ReLU(),
+                                  nn.Conv2d(16, 32, 4, stride=2, padding=1), nn.ReLU(), nn.Flatten())
+        self.out = nn.Sequential(nn.Linear(32 * (h // 4) * (w // 4), IMAGE_FEATURES), nn.ReLU())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *self.shape)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        return self.out(self.conv(x)).reshape(*lead, IMAGE_FEATURES)
 
 
 class GaussianPolicy(nn.Module):
-    """MLP decoder f_phi: policy input [..., D+2] -> mean [..., 2] and Cholesky factor [..., 2, 2].
+    """Decoder f_phi: (observation, features, goal input) -> Gaussian over continuous actions
+    (mean and Cholesky factor) or logits over discrete ones.
 
-    The standard deviations are softplus(raw) + min_std, a floor that keeps the likelihood
-    bounded: without it one (o, g) could claim a near-zero variance and dominate eq. (7).
+    Built from an input width (lga's own layout, the paper's MLP) or a `DecoderSpec`. The
+    Gaussian's standard deviations are softplus(raw) + min_std, a floor that keeps the
+    likelihood bounded: without it one (o, g) could claim a near-zero variance and dominate
+    eq. (7).
     """
 
-    def __init__(self, in_dim: int, config: ModelConfig | None = None) -> None:
+    def __init__(self, spec: int | DecoderSpec, config: ModelConfig | None = None) -> None:
         super().__init__()
+        self.spec = spec if isinstance(spec, DecoderSpec) else DecoderSpec.lga_layout(spec)
         self.config = config or ModelConfig()
-        self.in_dim = in_dim
-        c = self.config
-        n_out = ACT_DIM + ACT_DIM + (1 if c.covariance == "full" else 0)
+        s, c = self.spec, self.config
+        self.encoder: ConvEncoder | None = ConvEncoder(s.obs_shape) if s.image else None
+        obs_width = IMAGE_FEATURES if s.image else int(torch.Size(s.obs_shape).numel())
+        self.in_dim = obs_width + s.feature_dim + s.goal_dim
+        self.act_dim = s.action_dim
+        if s.n_actions is not None:
+            n_out = s.n_actions
+        else:
+            off_diagonal = s.action_dim * (s.action_dim - 1) // 2 if c.covariance == "full" else 0
+            n_out = 2 * s.action_dim + off_diagonal
         layers: list[nn.Module] = []
-        width = in_dim
+        width = self.in_dim
         for _ in range(c.layers):
             layers += [nn.Linear(width, c.hidden), nn.ReLU()]
             width = c.hidden
         layers.append(nn.Linear(width, n_out))
         self.net = nn.Sequential(*layers)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [..., D+2] -> (mu [..., 2], scale_tril [..., 2, 2])."""
-        out = self.net(x)
-        mu = out[..., :ACT_DIM]
-        std = nn.functional.softplus(out[..., ACT_DIM:2 * ACT_DIM]) + self.config.min_std
+    # ------------------------------------------------------------------ inputs
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [..., *obs_shape] -> [..., E]: the conv encoder's output, or the flat vector."""
+        if self.encoder is not None:
+            return self.encoder(obs)
+        return obs.reshape(*obs.shape[:obs.ndim - len(self.spec.obs_shape)], -1).float()
+
+    def join(self, x: torch.Tensor | Inputs) -> torch.Tensor:
+        """The MLP's input [..., in_dim]: a ready vector, or Inputs encoded and concatenated."""
+        if isinstance(x, torch.Tensor):
+            return x
+        parts = [self.encode(x.obs)] + ([x.features] if x.features is not None else []) + [x.goal]
+        return torch.cat(parts, dim=-1)
+
+    # ------------------------------------------------------------------ distributions
+
+    def forward(self, x: torch.Tensor | Inputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """x -> (mu [..., A], scale_tril [..., A, A]) (continuous actions only)."""
+        out = self.net(self.join(x))
+        a = self.act_dim
+        mu = out[..., :a]
+        std = nn.functional.softplus(out[..., a:2 * a]) + self.config.min_std
         tril = torch.diag_embed(std)
         if self.config.covariance == "full":
             tril = tril.clone()
-            tril[..., 1, 0] = out[..., 2 * ACT_DIM]
+            rows, cols = torch.tril_indices(a, a, offset=-1)
+            tril[..., rows, cols] = out[..., 2 * a:]
         return mu, tril
 
-    def log_prob(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log N(a; mu(x), Sigma(x)): x [..., D+2], action [..., 2] -> [...]."""
+    def logits(self, x: torch.Tensor | Inputs) -> torch.Tensor:
+        """x -> log pi over the discrete actions [..., n_actions] (normalised)."""
+        return torch.log_softmax(self.net(self.join(x)), dim=-1)
+
+    def log_prob_joined(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | x) for MLP inputs x [..., in_dim]: actions [..., A] or indices [...] -> [...]."""
+        if self.spec.discrete:
+            return self.logits(x).gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
         mu, tril = self(x)
         if self.config.covariance == "diag":
             std = torch.diagonal(tril, dim1=-2, dim2=-1)
             return torch.distributions.Normal(mu, std).log_prob(action).sum(-1)
         return MultivariateNormal(mu, scale_tril=tril).log_prob(action)
 
-    def mean_action(self, x: torch.Tensor) -> torch.Tensor:
+    def log_prob(self, x: torch.Tensor | Inputs, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | o, g): the Gaussian density N(a; mu, Sigma), or the categorical's log
+        probability of the action index."""
+        return self.log_prob_joined(self.join(x), action)
+
+    def candidate_log_prob(self, obs: torch.Tensor, features: torch.Tensor | None, goal_in: torch.Tensor,
+                           action: torch.Tensor) -> torch.Tensor:
+        """log pi(a_i | o_i, g_k) for every agent and candidate goal, encoding each observation
+        once: obs [c, N, *S], features [c, N, F] or None, goal_in [c, N, K, G], actions [c, N, ...]
+        -> [c, N, K]."""
+        k = goal_in.shape[-2]
+        own = self.encode(obs)  # [c, N, E]
+        if features is not None:
+            own = torch.cat([own, features], dim=-1)
+        x = torch.cat([own.unsqueeze(-2).expand(*own.shape[:-1], k, own.shape[-1]), goal_in], dim=-1)
+        a = action.unsqueeze(2).expand(*action.shape[:2], k, *action.shape[2:])
+        return self.log_prob_joined(x, a)
+
+    def mean_action(self, x: torch.Tensor | Inputs) -> torch.Tensor:
+        """The deterministic action: the Gaussian's mean, or the most likely discrete action."""
+        if self.spec.discrete:
+            return self.logits(x).argmax(-1)
         return self(x)[0]
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """The deterministic policy (mean action) in the rollout signature (obs, goal) -> action."""
+        """The deterministic policy (mean action) in the rollout signature (obs, goal) -> action,
+        on lga's vector observations (an egocentric-image decoder renders its images from them)."""
         p = next(self.parameters())
-        x = policy_input(obs.to(device=p.device, dtype=p.dtype), goal.to(device=p.device, dtype=p.dtype))
-        return self.mean_action(x)
+        obs, goal = obs.to(device=p.device, dtype=p.dtype), goal.to(device=p.device, dtype=p.dtype)
+        if self.spec.render is not None:
+            from lga.images import ImageView, render_observations
+
+            images = render_observations(obs, ImageView(**self.spec.render))
+            return self.mean_action(Inputs(images, obs[..., 0:2], goal - obs[..., 2:4]))
+        return self.mean_action(policy_input(obs, goal))
+
+
+Policy = GaussianPolicy  # the decoder for every kind of data; the name of its first, Gaussian form

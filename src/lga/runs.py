@@ -34,7 +34,7 @@ from lga.data import Demonstrations, check_zip_directory, checksum, gib
 from lga.errors import InputError
 from lga.io import atomic_write, temp_files
 from lga.lock import LOCK, InUse, hold, in_use_message, is_locked
-from lga.models import GaussianPolicy
+from lga.models import DecoderSpec, GaussianPolicy
 from lga.schema import of_dataclass, parse_json, require, validate
 
 CONFIG, METRICS, CHECKPOINT, MODEL = "config.json", "metrics.csv", "checkpoint.pt", "model.pt"
@@ -208,8 +208,11 @@ def load_model_state(path: Path) -> dict[str, Any]:
 def save_model(run: Path, model: GaussianPolicy, method_state: dict[str, Any] | None = None) -> None:
     """RUN/model.pt: the decoder, and the method's learned state (e.g. lga's switch rate), so
     inference on new data uses what training learned."""
-    save_checkpoint(run / MODEL, {"model": model.state_dict(), "in_dim": model.in_dim,
-                                  "method": method_state or {}})
+    state: dict[str, Any] = {"model": model.state_dict(), "in_dim": model.in_dim,
+                             "method": method_state or {}}
+    if model.spec != DecoderSpec.lga_layout(model.in_dim):  # lga's own layout needs only the width
+        state["decoder"] = model.spec.to_dict()
+    save_checkpoint(run / MODEL, state)
 
 
 def read_metrics(run: Path) -> list[dict[str, float]]:
@@ -302,11 +305,18 @@ def load_run(run_dir: str | Path) -> Run:
         state = load_model_state(run / MODEL)
     n = info["data"]["n_agents"]
     want = 4 + 2 * (n - 1) + 2  # observation (own velocity, position, others) and goal
+    spec = DecoderSpec.lga_layout(state["in_dim"])
+    if isinstance(state.get("decoder"), dict):  # a decoder for another kind of data
+        try:
+            spec = DecoderSpec.from_dict(state["decoder"])
+        except (TypeError, ValueError, KeyError):
+            raise InputError(f"RUN {run}: model.pt's decoder description is damaged; {RETRAIN}") from None
+        want = state["in_dim"]
     if state["in_dim"] != want:
         raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but config.json "
                          f"says N={n} agents (width {want}); {RETRAIN}")
     try:
-        model = GaussianPolicy(state["in_dim"], cfg.model)
+        model = GaussianPolicy(spec, cfg.model)
         model.load_state_dict(state["model"])
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "

@@ -25,7 +25,7 @@ from lga.io import sweep_temp
 from lga.lock import hold
 from lga.methods import make_method
 from lga.methods.base import CHUNK, Loss, Method, Monitor, TrainingData
-from lga.models import GaussianPolicy
+from lga.models import DecoderSpec, GaussianPolicy, Inputs
 from lga.runs import (
     CHECKPOINT,
     METRICS,
@@ -40,9 +40,10 @@ from lga.runs import (
 MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of an M-step
 
 
-def _loss(model: GaussianPolicy, kind: Loss, x: torch.Tensor, a: torch.Tensor,
-          w: torch.Tensor) -> torch.Tensor:
-    if kind == "nll":
+def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted mean loss of rows: -log pi(a | o, g) (eq. 8), or behaviour cloning's squared
+    error of the mean action (its cross-entropy, -log pi, for discrete actions)."""
+    if kind == "nll" or model.spec.discrete:
         per_row = -model.log_prob(x, a)
     else:
         per_row = ((model.mean_action(x) - a) ** 2).sum(-1)
@@ -67,6 +68,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
     any dataset size; with `cfg.tol` set (the paper), whole epochs repeat until the full
     objective improves by less than tol.
     """
+    if data.mask is not None:  # padded steps are no rows
+        weights = weights * data.mask[:, None, None]
     w = weights.flatten()  # [T N K]
     keep = torch.nonzero(w > MIN_WEIGHT).squeeze(1)  # [R] flat (step, agent, goal) rows
     w = w[keep]
@@ -155,16 +158,26 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
 
 
 def check_trainable(demos: Demonstrations) -> None:
-    """Refuse data no method can train on yet: fewer goals than agents, or a layout the
-    decoder does not read yet (anything but lga's own observation, 2-D forces and goals)."""
+    """Refuse data no method can train on: fewer goals than agents, positions whose dimension is
+    not the goals', or images the conv encoder cannot read."""
     if demos.n_goals < demos.n_agents:
         raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents; each agent "
                          "needs its own goal (one-goal-per-agent assignment), so give K >= N")
-    try:
-        demos.as_v1()
-    except InputError:
-        raise InputError("--data: the decoder reads lga's own layout only (2-D forces and goals, "
-                         "observations of 4 + 2 (N - 1), full episodes)") from None
+    if demos.positions is not None and demos.positions.shape[-1] != demos.goal_dim:
+        raise InputError(f"--data: positions of dimension {demos.positions.shape[-1]} for goals of "
+                         f"{demos.goal_dim}; the relative goal input needs the same")
+    shape = demos.obs_shape
+    if len(shape) == 3 and (shape[1] < 4 or shape[2] < 4):
+        raise InputError(f"--data: images {shape} ([C, H, W]) must be at least 4 x 4 for the conv encoder")
+    if len(shape) not in (1, 3):
+        raise InputError(f"--data: observations of shape {shape}: the decoder reads vectors [D] or "
+                         "images [C, H, W]")
+
+
+def make_decoder(demos: Demonstrations, cfg: TrainConfig) -> GaussianPolicy:
+    """The decoder the dataset needs (lga.models.DecoderSpec), built with cfg's seed."""
+    torch.manual_seed(cfg.seed)
+    return GaussianPolicy(DecoderSpec.from_demonstrations(demos), cfg.model)
 
 
 def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch.optim.Optimizer,
@@ -216,8 +229,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
            stop_after: int | None) -> TrainResult:
     data = TrainingData.from_demonstrations(demos, device)
-    torch.manual_seed(cfg.seed)
-    model = GaussianPolicy(data.in_dim, cfg.model).to(device)
+    model = make_decoder(demos, cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     metrics: list[dict[str, float]] = []

@@ -80,7 +80,7 @@ class HardEMViterbi:
         used = self.eps
         if self.cfg.learn_switch_rate:
             self.eps = switch_rate_m_step(switches, m, h, math.perm(k, n))
-        weights = torch.nn.functional.one_hot(paths.reshape(t, n), k).to(data.obs)
+        weights = torch.nn.functional.one_hot(paths.reshape(t, n), k).to(data.goals)
         return Assignment(weights.to(data.device), log_joint, {"switch_rate": used, "switches": switches})
 
     def state_dict(self) -> dict[str, Any]:

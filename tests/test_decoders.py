@@ -1,0 +1,147 @@
+"""Decoders chosen from the dataset: a categorical head for discrete actions, a conv encoder for
+images, any goal dimension, padded steps left out; every method sees log pi(a | o, g)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lga.config import ModelConfig, preset_config
+from lga.data import Demonstrations
+from lga.env import all_goal_inputs
+from lga.evaluate import assignment_accuracy
+from lga.generate import generate_demonstrations
+from lga.methods import inferred_assignment
+from lga.methods.base import TrainingData, log_likelihood
+from lga.models import DecoderSpec, GaussianPolicy, Inputs
+from lga.runs import load_run
+from lga.train import train
+
+
+def small(method: str = "lga", iterations: int = 8, seed: int = 0):
+    return replace(preset_config(method), iterations=iterations, max_iterations=iterations, seed=seed,
+                   steps_per_iteration=60, step_epochs=None, model=ModelConfig(hidden=64))
+
+
+def test_spec_from_each_kind_of_data():
+    assert DecoderSpec.from_demonstrations(generate_demonstrations(2, seed=0)) == DecoderSpec.lga_layout(10)
+    d = planted(4, image=True)
+    spec = DecoderSpec.from_demonstrations(d)
+    assert spec.image and spec.goal_dim == 3 and spec.action_dim == 3 and not spec.discrete
+    assert DecoderSpec.from_dict(spec.to_dict()) == spec
+
+
+def test_the_lga_layout_scores_exactly_as_the_paper_inputs():
+    """The vector decoder on lga's own data gives the same bits as the policy input of format 1."""
+    demos = generate_demonstrations(3, seed=1)
+    data = TrainingData.from_demonstrations(demos)
+    torch.manual_seed(0)
+    model = GaussianPolicy(data.in_dim, ModelConfig(hidden=16))
+    x = all_goal_inputs(data.obs, data.goals)  # [T, N, K, D+2], obs[..., 2:4] as the position
+    ref = model.log_prob(x, data.actions[:, :, None, :].expand(*x.shape[:-1], 2))
+    assert torch.equal(log_likelihood(model, data), ref)
+
+
+def test_categorical_head_is_a_normalised_distribution():
+    spec = DecoderSpec(obs_shape=(6,), goal_dim=2, action_dim=0, n_actions=5)
+    torch.manual_seed(0)
+    model = GaussianPolicy(spec, ModelConfig(hidden=16))
+    x = Inputs(torch.randn(7, 6), None, torch.randn(7, 2))
+    all_actions = torch.stack([model.log_prob(x, torch.full((7,), a)) for a in range(5)], -1)  # [7, 5]
+    torch.testing.assert_close(all_actions.exp().sum(-1), torch.ones(7))
+    assert torch.equal(model.mean_action(x), all_actions.argmax(-1))
+
+
+@pytest.mark.parametrize("spec", [DecoderSpec(obs_shape=(6,), goal_dim=3, feature_dim=2, n_actions=4),
+                                  DecoderSpec(obs_shape=(1, 8, 8), goal_dim=2, feature_dim=2)])
+def test_candidates_score_as_single_rows(spec: DecoderSpec):
+    """candidate_log_prob (each observation encoded once) equals log_prob row by row."""
+    torch.manual_seed(0)
+    model = GaussianPolicy(spec, ModelConfig(hidden=16))
+    c, n, k = 3, 2, 4
+    obs = torch.rand(c, n, *spec.obs_shape)
+    feats, goal_in = torch.randn(c, n, 2), torch.randn(c, n, k, spec.goal_dim)
+    act = torch.randint(0, 4, (c, n)) if spec.discrete else torch.randn(c, n, spec.action_dim)
+    got = model.candidate_log_prob(obs, feats, goal_in, act)  # [c, N, K]
+    for j in range(k):
+        torch.testing.assert_close(got[:, :, j], model.log_prob(Inputs(obs, feats, goal_in[:, :, j]), act))
+
+
+def planted(m: int, image: bool, seed: int = 0) -> Demonstrations:
+    """Agents at 3-D positions move toward their own goal (a hidden injective map, per episode);
+    the observation carries no position: images of noise, or a shuffled vector with the velocity."""
+    rng = np.random.default_rng(seed)
+    h, n, k, g = 10, 2, 3, 3
+    goals = rng.uniform(-1, 1, (m, 1, k, g)).repeat(h + 1, 1)
+    z = np.stack([rng.permutation(k)[:n] for _ in range(m)])  # [M, N]
+    pos = np.zeros((m, h + 1, n, g))
+    pos[:, 0] = rng.uniform(-1, 1, (m, n, g))
+    acts = np.zeros((m, h, n, g))
+    own = np.take_along_axis(goals[:, 0], z[..., None].repeat(g, -1), 1)  # [M, N, G]
+    for t in range(h):
+        acts[:, t] = 0.5 * (own - pos[:, t]) + rng.normal(0, 0.02, (m, n, g))
+        pos[:, t + 1] = pos[:, t] + 0.2 * acts[:, t]
+    if image:
+        obs = rng.integers(0, 256, (m, h + 1, n, 1, 8, 8), dtype=np.uint8)
+    else:
+        vel = np.concatenate([np.zeros((m, 1, n, g)), 0.2 * acts], 1)
+        obs = np.concatenate([rng.normal(size=(m, h + 1, n, 2)), vel], -1)[..., [3, 0, 4, 1, 2]]
+    return Demonstrations.from_arrays(obs, acts, goals, assignments=z[:, None].repeat(h, 1), positions=pos)
+
+
+@pytest.mark.parametrize("image", [False, True], ids=["shuffled-vector", "image"])
+def test_lga_recovers_the_assignment_of_unusual_data(image: bool):
+    demos = planted(40, image)
+    cfg = small()
+    model = train(demos, cfg).model
+    lam = inferred_assignment(model, cfg, demos.unlabeled())
+    assert assignment_accuracy(lam, demos.hidden_assignments)["acc_step"] >= 0.95
+
+
+def test_lga_recovers_the_assignment_of_mpe2_discrete_spread(tmp_path: Path):
+    from lga.record import record
+    from lga.spread import SpreadController, agent_positions, landmarks, make_env
+
+    env = make_env()
+    ctl = SpreadController(env)
+    demos = record(env, ctl, landmarks, 60, seed=0, positions_fn=agent_positions,
+                   assignments_fn=ctl.assignments)
+    cfg = small(iterations=6)
+    result = train(demos, cfg, run_dir=tmp_path / "run")
+    lam = inferred_assignment(result.model, cfg, demos.unlabeled())
+    assert assignment_accuracy(lam, demos.hidden_assignments)["acc_step"] >= 0.95
+    run = load_run(tmp_path / "run")  # model.pt describes its categorical decoder
+    assert run.model.spec.n_actions == 5
+    x = Inputs(torch.zeros(2, 18), None, torch.ones(2, 2))
+    assert torch.equal(run.model.logits(x), result.model.logits(x))
+
+
+def test_padded_steps_add_nothing():
+    """Episodes of different lengths: the padding scores zero and is no M-step row."""
+    full = planted(6, image=False)
+    lengths = np.array([10, 4, 7, 10, 2, 9])
+    cut = {k: v.copy() for k, v in full.arrays().items()}
+    for m, length in enumerate(lengths):
+        for key in ("observations", "positions", "goals"):
+            cut[key][m, length + 1:] = 0
+        for key in ("actions", "assignments"):
+            cut[key][m, length:] = 0
+    ragged = Demonstrations.from_arrays(cut["observations"], cut["actions"], cut["goals"],
+                                        assignments=cut["assignments"], positions=cut["positions"],
+                                        lengths=lengths)
+    data = TrainingData.from_demonstrations(ragged)
+    torch.manual_seed(0)
+    model = GaussianPolicy(DecoderSpec.from_demonstrations(ragged), ModelConfig(hidden=16))
+    log_lik = log_likelihood(model, data).view(6, 10, 2, 3)
+    real = torch.from_numpy(ragged.step_mask())
+    assert (log_lik[~real] == 0).all() and (log_lik[real] != 0).all()
+    a = train(ragged, small("hard-em", iterations=2)).model
+    padding = 5 * ~ragged.step_mask()[..., None, None]
+    bad = replace(ragged, actions=(ragged.actions + padding).astype(np.float32))
+    b = train(bad, small("hard-em", iterations=2)).model  # different padding, same real steps
+    pairs = zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    assert all(torch.equal(p, q) for p, q in pairs)
