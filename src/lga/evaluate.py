@@ -20,6 +20,7 @@ from lga.expert import PDExpert
 from lga.methods.base import Monitor
 from lga.models import DecoderSpec, GaussianPolicy
 from lga.rollout import Policy, Trajectories, rollout
+from lga.surface import callable_module
 
 N_RANDOM_NETS = 5
 
@@ -68,8 +69,19 @@ def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, 
              schedule: Any = None) -> dict[str, Any]:
     """Score the model, the expert, random networks and a zero-action policy on the same episodes.
 
-    `expert_config` is that of the expert that made the training data (its gains; evaluation
-    rolls every policy out without action noise).
+    Args:
+        model: a trained decoder for lga's env (vector observations, or its egocentric images).
+        env_config: the environment to roll out in.
+        episodes: rollouts per policy.
+        seed: the rollouts' seed.
+        assignment: [N] goal indices that re-task every episode (default: the env's own).
+        expert_config: that of the expert that made the training data (its gains; evaluation
+            rolls every policy out without action noise).
+        schedule: [(step, assignment), ...] re-tasking at given steps.
+
+    Returns:
+        Each policy's scores and the model's reward normalised between random-init decoders
+        (0) and the expert (1), `normalised_reward`.
     """
     model = model.cpu().eval()
     tasks = {"assignment": assignment, "schedule": schedule}
@@ -134,3 +146,6 @@ def label_monitor(demos: Demonstrations) -> Monitor | None:
         return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
 
     return monitor
+
+
+callable_module(__name__)  # `from lga import evaluate` calls evaluate() (lga.surface)

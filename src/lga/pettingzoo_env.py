@@ -15,6 +15,12 @@ What each agent receives:
   operator tells the agent where to go); it is NOT a training label, and the assignment index
   z_i itself is never exposed.
 - ``infos[agent]["collisions"]``: number of other agents in contact with the agent.
+- with ``goal_in_obs=True``, the observation also ends with the agent's own goal relative to
+  it, g_i - p_i (the space is 2 wider), so standard MARL trainers, which never look in infos,
+  can train goal-conditioned policies.
+
+`lga.nav_v0` gives it PettingZoo's module conventions (`env()`, `parallel_env()`, `raw_env`)
+and registers it as ``lga/Nav-v0``.
 
 Actions are the native force command u in [-1, 1]^2 (`Box(-1, 1, (2,))`). Episodes end by
 truncation after ``config.horizon`` steps (all agents at once); there is no termination.
@@ -75,13 +81,15 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
     }
 
     def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None,
-                 dtype: torch.dtype = torch.float32, render_size: int = 400) -> None:
+                 dtype: torch.dtype = torch.float32, render_size: int = 400,
+                 goal_in_obs: bool = False) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: supported modes are "
                              f"{self.metadata['render_modes']} or None")
         self.config = config or EnvConfig()
         self.render_mode = render_mode
         self.render_size = int(render_size)
+        self.goal_in_obs = bool(goal_in_obs)
         self.core = NavEnv(self.config, batch_size=1, device="cpu", dtype=dtype)
         self.np_dtype = torch.empty((), dtype=dtype).numpy().dtype
         cfg = self.config
@@ -89,7 +97,8 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
         self.agents: list[str] = []
         # Built once so that observation_space(a) is observation_space(a) (seeding works).
         self.observation_spaces = {
-            a: spaces.Box(-np.inf, np.inf, (cfg.obs_dim,), dtype=self.np_dtype)
+            a: spaces.Box(-np.inf, np.inf, (cfg.obs_dim + (2 if self.goal_in_obs else 0),),
+                          dtype=self.np_dtype)
             for a in self.possible_agents
         }
         self.action_spaces = {
@@ -123,7 +132,12 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
         return infos
 
     def _observations(self, obs: torch.Tensor) -> dict[str, np.ndarray]:
-        """Split the core's [1, N, D] observation into one array per agent."""
+        """Split the core's [1, N, D] observation into one array per agent (with goal_in_obs,
+        each agent's own goal relative to it appended: [D + 2])."""
+        if self.goal_in_obs:
+            s = self.core.state
+            own = assigned_goal(s.goals, s.assignment) - s.pos  # [1, N, 2]
+            obs = torch.cat([obs, own.to(obs.dtype)], dim=-1)
         arr = self._numpy(obs[0])
         return {a: arr[i].copy() for i, a in enumerate(self.possible_agents)}
 

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from lga.data import Demonstrations
 from lga.errors import InputError
+from lga.surface import callable_module
 
 Reader = Callable[[Any, dict[str, Any], dict[str, Any]], Any]  # (env, observations, infos) -> array
 ObservationFn = Callable[[Any], Any]  # one agent's observation -> an array
@@ -193,3 +194,6 @@ def _demonstrations(recorded: list[_Episode], n_actions: int | None, act_shape: 
         terminations=_pad([ep.term for ep in recorded], h),
         truncations=_pad([ep.trunc for ep in recorded], h),
         lengths=lengths if (lengths != h).any() else None, n_actions=n_actions, metadata=meta)
+
+
+callable_module(__name__)  # `from lga import record` calls record() (lga.surface)

@@ -36,6 +36,7 @@ from lga.runs import (
     start_run,
     write_metrics,
 )
+from lga.surface import callable_module
 
 MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of an M-step
 
@@ -208,12 +209,24 @@ def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch
 def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = None,
           resume: bool = False, monitor: Monitor | None = None, progress: bool = False,
           stop_after: int | None = None, method: Method | None = None) -> TrainResult:
-    """Train `cfg.method` (or the given `method` object) on demos.
+    """Train `cfg.method` (or the given `method` object) on demos, with the decoder the data
+    needs (lga.models.DecoderSpec: vectors or images, continuous or discrete actions).
 
-    With `run_dir`, hold the folder's lock, checkpoint every iteration and write metrics there
-    (lga.runs); `resume` continues from its checkpoint to exactly the result of an
-    uninterrupted run (a folder with no checkpoint yet starts afresh).
-    `stop_after` ends the loop after that many iterations, as an interruption would (for tests).
+    Args:
+        demos: the demonstrations; only their unlabelled view reaches a learner (the oracle
+            baseline excepted, which reads the hidden labels by name).
+        cfg: the training configuration (`lga.config.preset_config(method)` for the presets).
+        run_dir: a run folder: hold its lock, checkpoint every iteration and write metrics
+            there (lga.runs), and model.pt at the end.
+        resume: continue from run_dir's checkpoint to exactly the result of an uninterrupted
+            run (a folder with no checkpoint yet starts afresh).
+        monitor: called after each iteration with (iteration, weights); returns extra metrics.
+        progress: show a progress bar.
+        stop_after: end the loop after that many iterations, as an interruption would (tests).
+        method: a method object to use instead of cfg.method's.
+
+    Returns:
+        The trained decoder and one metrics row per iteration.
     """
     torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
@@ -297,3 +310,6 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     if run is not None and done:
         save_model(run, model, method.state_dict())
     return TrainResult(model=model, metrics=metrics)
+
+
+callable_module(__name__)  # `from lga import train` calls train() (lga.surface)
