@@ -145,3 +145,23 @@ def test_padded_steps_add_nothing():
     b = train(bad, small("hard-em", iterations=2)).model  # different padding, same real steps
     pairs = zip(a.state_dict().values(), b.state_dict().values(), strict=True)
     assert all(torch.equal(p, q) for p, q in pairs)
+
+
+def discrete_planted(m: int) -> Demonstrations:
+    """planted's agents with the action the direction to the own goal rounded to one of five."""
+    d = planted(m, image=False)
+    directions = np.array([[0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
+    acts = (d.actions[..., :2] @ directions[1:].T).argmax(-1) + 1  # [M, H, N]
+    return Demonstrations.from_arrays(d.observations, acts, d.goals, assignments=d.hidden_assignments,
+                                      positions=d.positions, n_actions=5)
+
+
+@pytest.mark.parametrize("method", ["bc", "oracle", "lga", "hard-em", "hard-em-viterbi"])
+@pytest.mark.parametrize("kind", ["discrete", "image"])
+def test_every_method_trains_on_every_decoder(method: str, kind: str):
+    demos = discrete_planted(6) if kind == "discrete" else planted(6, image=True)
+    cfg = replace(small(method, iterations=3), steps_per_iteration=5, model=ModelConfig(hidden=16))
+    result = train(demos, cfg)
+    assert len(result.metrics) == 3 and all(np.isfinite(r["objective"]) for r in result.metrics)
+    lam = inferred_assignment(result.model, cfg, demos if method == "oracle" else demos.unlabeled())
+    assert lam.shape == (6, 10, 2, 3) and np.allclose(lam.sum(-1), 1, atol=1e-5)

@@ -31,7 +31,8 @@ def ragged_discrete_images() -> Demonstrations:
     return Demonstrations.from_arrays(
         rng.integers(0, 256, size=(m, h + 1, n, 1, 6, 6), dtype=np.uint8), rng.integers(0, 4, size=(m, h, n)),
         rng.normal(size=(m, h, k, 3)), features=rng.normal(size=(m, h + 1, n, 2)), lengths=lengths,
-        terminations=term, n_actions=4, metadata={"source": {"lab": "x"}})
+        terminations=term, n_actions=4, metadata={"source": {"lab": "x"}},
+        assignments=np.stack([[rng.permutation(k)[:n] for _ in range(h)] for _ in range(m)]))  # z per step
 
 
 def test_minari_round_trip_of_generated_data(tmp_path: Path):
