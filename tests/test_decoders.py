@@ -35,15 +35,16 @@ def test_spec_from_each_kind_of_data():
     assert DecoderSpec.from_dict(spec.to_dict()) == spec
 
 
-def test_the_lga_layout_scores_exactly_as_the_paper_inputs():
-    """The vector decoder on lga's own data gives the same bits as the policy input of format 1."""
+def test_the_lga_layout_scores_as_the_paper_inputs():
+    """The vector decoder on lga's own data scores as the policy input of format 1 (the split
+    first layer changes only the float rounding: W (g - p) is computed as W g - W p)."""
     demos = generate_demonstrations(3, seed=1)
     data = TrainingData.from_demonstrations(demos)
     torch.manual_seed(0)
     model = GaussianPolicy(data.in_dim, ModelConfig(hidden=16))
     x = all_goal_inputs(data.obs, data.goals)  # [T, N, K, D+2], obs[..., 2:4] as the position
     ref = model.log_prob(x, data.actions[:, :, None, :].expand(*x.shape[:-1], 2))
-    assert torch.equal(log_likelihood(model, data), ref)
+    torch.testing.assert_close(log_likelihood(model, data), ref.detach(), rtol=0, atol=1e-5)
 
 
 def test_categorical_head_is_a_normalised_distribution():
@@ -59,16 +60,24 @@ def test_categorical_head_is_a_normalised_distribution():
 @pytest.mark.parametrize("spec", [DecoderSpec(obs_shape=(6,), goal_dim=3, feature_dim=2, n_actions=4),
                                   DecoderSpec(obs_shape=(1, 8, 8), goal_dim=2, feature_dim=2)])
 def test_candidates_score_as_single_rows(spec: DecoderSpec):
-    """candidate_log_prob (each observation encoded once) equals log_prob row by row."""
+    """score_goals (the first layer split, each observation encoded once) equals log_prob row by
+    row, with positions (relative goals) and without (absolute goals), for every goal or a pick."""
     torch.manual_seed(0)
     model = GaussianPolicy(spec, ModelConfig(hidden=16))
-    c, n, k = 3, 2, 4
+    c, n, k, g = 3, 2, 4, spec.goal_dim
     obs = torch.rand(c, n, *spec.obs_shape)
-    feats, goal_in = torch.randn(c, n, 2), torch.randn(c, n, k, spec.goal_dim)
+    feats, goals, pos = torch.randn(c, n, 2), torch.randn(c, k, g), torch.randn(c, n, g)
     act = torch.randint(0, 4, (c, n)) if spec.discrete else torch.randn(c, n, spec.action_dim)
-    got = model.candidate_log_prob(obs, feats, goal_in, act)  # [c, N, K]
-    for j in range(k):
-        torch.testing.assert_close(got[:, :, j], model.log_prob(Inputs(obs, feats, goal_in[:, :, j]), act))
+    picked = torch.stack([torch.randperm(k)[:3] for _ in range(c * n)]).view(c, n, 3)
+    for positions in (pos, None):
+        got = model.score_goals(obs, feats, goals, positions, act)  # [c, N, K]
+        some = model.score_goals(obs, feats, goals, positions, act, picked)  # [c, N, 3]
+        for j in range(k):
+            goal_in = goals[:, j, None].expand(c, n, g) - (0 if positions is None else positions)  # [c, N, G]
+            want = model.log_prob(Inputs(obs, feats, goal_in), act)
+            torch.testing.assert_close(got[:, :, j], want)
+            hit = picked == j
+            torch.testing.assert_close(some[hit], want.unsqueeze(-1).expand_as(picked)[hit])
 
 
 def planted(m: int, image: bool, seed: int = 0) -> Demonstrations:

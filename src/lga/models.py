@@ -5,10 +5,19 @@ convolutional net), the features beside it and the goal input (the goal relative
 agent's position where positions are known, else the absolute goal) are appended, and an MLP
 head gives either a Gaussian N(mu, Sigma) over continuous actions or a categorical
 distribution over discrete ones. Every method sees only log pi(a | o, g) per candidate goal.
+
+To score every candidate goal of an agent-step (`score_goals`), the first layer splits: with the
+MLP input x = [e; u] (e: the encoded observation and features, u: the goal input, g - p or g),
+
+    W x + b = (W_e e - W_u p + b) + W_u g,
+
+an observation part computed once per agent-step and a goal part once per (step, goal), so the
+E-step never builds [..., N, K, E + G] inputs; the state_dict is the `nn.Sequential` it always was.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
@@ -22,6 +31,7 @@ from lga.env import policy_input
 
 ACT_DIM = 2
 IMAGE_FEATURES = 64  # width of the convolutional encoder's output
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 EGOCENTRIC = "egocentric-image"  # metadata["observation"]["kind"] of `lga generate --obs image`
 
 
@@ -137,7 +147,8 @@ class GaussianPolicy(nn.Module):
         """obs [..., *obs_shape] -> [..., E]: the conv encoder's output, or the flat vector."""
         if self.encoder is not None:
             return self.encoder(obs)
-        return obs.reshape(*obs.shape[:obs.ndim - len(self.spec.obs_shape)], -1).float()
+        flat = obs.reshape(*obs.shape[:obs.ndim - len(self.spec.obs_shape)], -1)
+        return flat.to(self._linears()[0].weight.dtype)  # the model's float type (float32 unless .double())
 
     def join(self, x: torch.Tensor | Inputs) -> torch.Tensor:
         """The MLP's input [..., in_dim]: a ready vector, or Inputs encoded and concatenated."""
@@ -146,58 +157,114 @@ class GaussianPolicy(nn.Module):
         parts = [self.encode(x.obs)] + ([x.features] if x.features is not None else []) + [x.goal]
         return torch.cat(parts, dim=-1)
 
+    # ------------------------------------------------------------------ the MLP, bias and ReLU fused
+
+    def _linears(self) -> list[nn.Linear]:
+        return [m for m in self.net if isinstance(m, nn.Linear)]
+
+    def head(self, pre: torch.Tensor) -> torch.Tensor:
+        """The first layer's pre-activation [R, hidden] -> raw outputs [R, n_out]: ReLU, then the
+        other layers, each one addmm (bias fused) and an in-place ReLU. `pre` is overwritten."""
+        layers = self._linears()
+        h = torch.relu_(pre)
+        for layer in layers[1:-1]:
+            h = torch.relu_(torch.addmm(layer.bias, h, layer.weight.t()))
+        last = layers[-1]
+        return torch.addmm(last.bias, h, last.weight.t())
+
+    def raw(self, x: torch.Tensor) -> torch.Tensor:
+        """MLP inputs [..., in_dim] -> raw outputs [..., n_out]."""
+        first = self._linears()[0]
+        flat = x.reshape(-1, x.shape[-1])
+        out = self.head(torch.addmm(first.bias, flat, first.weight.t()))
+        return out.view(*x.shape[:-1], out.shape[-1])
+
+    def _std(self, out: torch.Tensor) -> torch.Tensor:
+        a = self.act_dim
+        return nn.functional.softplus(out[..., a:2 * a]) + self.config.min_std
+
     # ------------------------------------------------------------------ distributions
 
     def forward(self, x: torch.Tensor | Inputs) -> tuple[torch.Tensor, torch.Tensor]:
         """x -> (mu [..., A], scale_tril [..., A, A]) (continuous actions only)."""
-        out = self.net(self.join(x))
+        out = self.raw(self.join(x))
+        return out[..., :self.act_dim], self._tril(out)
+
+    def _tril(self, out: torch.Tensor) -> torch.Tensor:
         a = self.act_dim
-        mu = out[..., :a]
-        std = nn.functional.softplus(out[..., a:2 * a]) + self.config.min_std
-        tril = torch.diag_embed(std)
+        tril = torch.diag_embed(self._std(out))
         if self.config.covariance == "full":
             tril = tril.clone()
             rows, cols = torch.tril_indices(a, a, offset=-1)
             tril[..., rows, cols] = out[..., 2 * a:]
-        return mu, tril
+        return tril
 
     def logits(self, x: torch.Tensor | Inputs) -> torch.Tensor:
         """x -> log pi over the discrete actions [..., n_actions] (normalised)."""
-        return torch.log_softmax(self.net(self.join(x)), dim=-1)
+        return torch.log_softmax(self.raw(self.join(x)), dim=-1)
+
+    def log_prob_raw(self, out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | .) from raw outputs [..., n_out]: actions [..., A] or indices [...] -> [...].
+
+        The diagonal Gaussian is torch.distributions.Normal's expression, term for term (the
+        same bits and gradients), without building the distribution object."""
+        if self.spec.discrete:
+            logp = torch.log_softmax(out, dim=-1)
+            return logp.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
+        mu = out[..., :self.act_dim]
+        if self.config.covariance == "diag":
+            std = self._std(out)
+            var = std ** 2
+            return (-((action - mu) ** 2) / (2 * var) - std.log() - LOG_SQRT_2PI).sum(-1)
+        return MultivariateNormal(mu, scale_tril=self._tril(out)).log_prob(action)
 
     def log_prob_joined(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | x) for MLP inputs x [..., in_dim]: actions [..., A] or indices [...] -> [...]."""
-        if self.spec.discrete:
-            return self.logits(x).gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
-        mu, tril = self(x)
-        if self.config.covariance == "diag":
-            std = torch.diagonal(tril, dim1=-2, dim2=-1)
-            return torch.distributions.Normal(mu, std).log_prob(action).sum(-1)
-        return MultivariateNormal(mu, scale_tril=tril).log_prob(action)
+        return self.log_prob_raw(self.raw(x), action)
 
     def log_prob(self, x: torch.Tensor | Inputs, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | o, g): the Gaussian density N(a; mu, Sigma), or the categorical's log
         probability of the action index."""
         return self.log_prob_joined(self.join(x), action)
 
-    def candidate_log_prob(self, obs: torch.Tensor, features: torch.Tensor | None, goal_in: torch.Tensor,
-                           action: torch.Tensor) -> torch.Tensor:
-        """log pi(a_i | o_i, g_k) for every agent and candidate goal, encoding each observation
-        once: obs [c, N, *S], features [c, N, F] or None, goal_in [c, N, K, G], actions [c, N, ...]
-        -> [c, N, K]."""
-        k = goal_in.shape[-2]
-        own = self.encode(obs)  # [c, N, E]
+    @torch.no_grad()
+    def score_goals(self, obs: torch.Tensor, features: torch.Tensor | None, goals: torch.Tensor,
+                    positions: torch.Tensor | None, actions: torch.Tensor,
+                    candidates: torch.Tensor | None = None) -> torch.Tensor:
+        """log pi(a_i | o_i, g) of every agent's candidate goals at each step, the first layer
+        split (module docstring): obs [S, N, *obs_shape], features [S, N, F] or None, goals
+        [S, K, G], positions [S, N, G] or None (absolute goals), actions [S, N, ...];
+        candidates [S, N, C] goal indices (None: all K) -> [S, N, C] (or [S, N, K]). Equal to
+        log_prob on the concatenated inputs up to float rounding."""
+        s, n = obs.shape[:2]
+        own = self.encode(obs)  # [S, N, E]
         if features is not None:
             own = torch.cat([own, features], dim=-1)
-        x = torch.cat([own.unsqueeze(-2).expand(*own.shape[:-1], k, own.shape[-1]), goal_in], dim=-1)
-        a = action.unsqueeze(2).expand(*action.shape[:2], k, *action.shape[2:])
-        return self.log_prob_joined(x, a)
+        first = self._linears()[0]
+        e = own.shape[-1]
+        w_own, w_goal = first.weight[:, :e], first.weight[:, e:]  # [hidden, E], [hidden, G]
+        hidden = first.bias.shape[0]
+        obs_part = torch.addmm(first.bias, own.reshape(s * n, e), w_own.t())  # [S N, hidden]
+        if positions is not None:
+            obs_part = obs_part - positions.reshape(s * n, -1).to(obs_part.dtype) @ w_goal.t()
+        obs_part = obs_part.view(s, n, 1, hidden)
+        goal_part = (goals.reshape(-1, goals.shape[-1]) @ w_goal.t()).view(s, -1, hidden)  # [S, K, hidden]
+        if candidates is None:
+            pre = goal_part[:, None].expand(s, n, *goal_part.shape[1:]) + obs_part  # [S, N, K, hidden]
+        else:
+            steps = torch.arange(s, device=obs.device)[:, None, None]
+            pre = goal_part[steps, candidates] + obs_part  # [S, N, C, hidden]
+        c = pre.shape[2]
+        out = self.head(pre.reshape(-1, hidden)).view(s, n, c, -1)
+        act = actions[:, :, None].expand(s, n, c, *actions.shape[2:])
+        return self.log_prob_raw(out, act)
 
     def mean_action(self, x: torch.Tensor | Inputs) -> torch.Tensor:
         """The deterministic action: the Gaussian's mean, or the most likely discrete action."""
+        out = self.raw(self.join(x))
         if self.spec.discrete:
-            return self.logits(x).argmax(-1)
-        return self(x)[0]
+            return out.argmax(-1)
+        return out[..., :self.act_dim]
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

@@ -17,9 +17,11 @@ import numpy as np
 import torch
 
 from lga.data import Demonstrations
+from lga.methods.candidates import nearest_goals
 from lga.models import GaussianPolicy, Inputs
 
-CHUNK = 65536  # (step, agent, goal) rows per forward pass when scoring the whole dataset
+CHUNK = 65536  # (step, agent, goal) rows per forward pass in an M-step's full objective
+SCORE_ROWS = 8192  # (step, agent, candidate) rows per chunk of the E-step (benchmarks/train_speed.py)
 IMAGE_ROWS_PER_STEP = 64  # images are encoded once per (step, agent): ~1000 per pass
 
 Loss = Literal["nll", "mse"]  # Gaussian negative log-likelihood (eq. 8), or behaviour cloning
@@ -41,10 +43,15 @@ class TrainingData:
     positions: torch.Tensor | None = None  # [T, N, G]: the origin of the relative goal, if known
     features: torch.Tensor | None = None  # [T, N, F] beside the observation, if any
     mask: torch.Tensor | None = None  # [T] bool: real steps (None: every step is real)
+    candidates: torch.Tensor | None = None  # [M, N, C] goals scored per (episode, agent); None: all
 
     @classmethod
-    def from_demonstrations(cls, demos: Demonstrations, device: str | torch.device = "cpu") -> TrainingData:
-        """Build from the unlabelled view: the hidden assignment cannot reach a learner from here."""
+    def from_demonstrations(cls, demos: Demonstrations, device: str | torch.device = "cpu",
+                            candidates: int | None = None) -> TrainingData:
+        """Build from the unlabelled view: the hidden assignment cannot reach a learner from here.
+
+        `candidates` C < K keeps, per episode and agent, the C goals the agent comes nearest to
+        (lga.methods.candidates); None or C >= K scores every goal."""
         d = demos.unlabeled()
 
         def flat(arr: np.ndarray | None) -> torch.Tensor | None:
@@ -56,9 +63,13 @@ class TrainingData:
         assert obs is not None and goals is not None and actions is not None
         if d.discrete:
             actions = actions.long()
-        return cls(obs=obs, goals=goals, actions=actions, n_episodes=d.n_episodes, horizon=d.horizon,
+        data = cls(obs=obs, goals=goals, actions=actions, n_episodes=d.n_episodes, horizon=d.horizon,
                    positions=flat(d.step_positions()), features=flat(d.step_features()),
                    mask=flat(d.step_mask()))
+        # Pruning reads where each agent is; without positions every goal is scored.
+        if candidates is not None and candidates < d.n_goals and data.positions is not None:
+            data.candidates = nearest_goals(data.positions, data.goals, d.horizon, candidates)
+        return data
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -88,25 +99,42 @@ class TrainingData:
         return Inputs(self.obs[t, i], feats, self.goal_input(self.goals[t, g], pos)), self.actions[t, i]
 
 
+    def step_candidates(self, start: int, stop: int) -> torch.Tensor | None:
+        """The candidate goals of steps start..stop-1  [stop - start, N, C], or None (all)."""
+        if self.candidates is None:
+            return None
+        episode = torch.arange(start, stop, device=self.device) // self.horizon
+        return self.candidates[episode]
+
+
 @torch.no_grad()
 def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
-    """log pi(a_i^t | o_i^t, g_k^t) for every step, agent and candidate goal  [T, N, K]; zero at
-    padded steps, so they add nothing to an episode's evidence."""
+    """log pi(a_i^t | o_i^t, g_k^t) for every step, agent and goal  [T, N, K]; zero at padded
+    steps, so they add nothing to an episode's evidence.
+
+    Streams over chunks of steps with the decoder's split first layer (no [.., N, K, E+G]
+    input is built). With `data.candidates`, only those goals are scored; every other goal of
+    an agent-step gets the lowest candidate's value there (lga.methods.candidates says why).
+    """
     t, n, k = data.shape
-    per_step = n * k if model.encoder is None else n * IMAGE_ROWS_PER_STEP
-    steps = max(1, CHUNK // per_step)
-    parts = []
+    c = k if data.candidates is None else data.candidates.shape[-1]
+    steps = max(1, SCORE_ROWS // (n * (c if model.encoder is None else IMAGE_ROWS_PER_STEP)))
+    out = torch.empty(t, n, k, dtype=torch.float32 if data.obs.dtype == torch.uint8 else data.obs.dtype,
+                      device=data.device)
     for s in range(0, t, steps):
-        cut = slice(s, s + steps)
-        goals = data.goals[cut].unsqueeze(1)  # [c, 1, K, G]
-        pos = None if data.positions is None else data.positions[cut].unsqueeze(2)  # [c, N, 1, G]
-        goal_in = data.goal_input(goals, pos).expand(goals.shape[0], n, k, goals.shape[-1])  # [c, N, K, G]
-        feats = None if data.features is None else data.features[cut]
-        parts.append(model.candidate_log_prob(data.obs[cut], feats, goal_in, data.actions[cut]))
-    log_lik = torch.cat(parts)  # [T, N, K]
+        e = min(s + steps, t)
+        cand = data.step_candidates(s, e)  # [c, N, C] or None
+        feats = None if data.features is None else data.features[s:e]
+        pos = None if data.positions is None else data.positions[s:e]
+        scores = model.score_goals(data.obs[s:e], feats, data.goals[s:e], pos, data.actions[s:e], cand)
+        if cand is None:
+            out[s:e] = scores
+        else:
+            out[s:e] = scores.amin(-1, keepdim=True)  # the floor of the goals left out
+            out[s:e].scatter_(-1, cand, scores)
     if data.mask is not None:
-        log_lik = log_lik * data.mask[:, None, None]
-    return log_lik
+        out = out * data.mask[:, None, None]
+    return out
 
 
 def uniform_log_prior(k: int, device: str | torch.device = "cpu") -> torch.Tensor:
@@ -115,9 +143,15 @@ def uniform_log_prior(k: int, device: str | torch.device = "cpu") -> torch.Tenso
 
 
 def uniform_weights(data: TrainingData) -> torch.Tensor:
-    """Every candidate goal weighted equally  [T, N, K]."""
+    """Every candidate goal weighted equally  [T, N, K] (all K, or the C candidates of each
+    (episode, agent) with data.candidates)."""
     t, n, k = data.shape
-    return torch.full((t, n, k), 1.0 / k, device=data.device)
+    if data.candidates is None:
+        return torch.full((t, n, k), 1.0 / k, device=data.device)
+    c = data.candidates.shape[-1]
+    weights = torch.zeros(data.n_episodes, n, k, device=data.device)
+    weights.scatter_(-1, data.candidates, 1.0 / c)
+    return weights.repeat_interleave(data.horizon, dim=0)
 
 
 @dataclass
