@@ -47,10 +47,11 @@ def test_split_first_layer_scores_equal_the_concatenated_forward(covariance):
     actions = torch.randn(6, n, 2, dtype=torch.float64)
     x = all_goal_inputs(obs, goals)  # [S, N, K, D+2]
     reference = model.log_prob(x, actions[:, :, None].expand(6, n, k, 2))
-    assert torch.allclose(model.score_goals(obs, goals, actions), reference, rtol=0, atol=1e-10)
+    pos = obs[..., 2:4]
+    assert torch.allclose(model.score_goals(obs, None, goals, pos, actions), reference, rtol=0, atol=1e-10)
     picked = torch.stack([torch.randperm(k)[:3] for _ in range(6 * n)]).view(6, n, 3)
-    assert torch.allclose(model.score_goals(obs, goals, actions, picked), reference.gather(-1, picked),
-                          rtol=0, atol=1e-10)
+    assert torch.allclose(model.score_goals(obs, None, goals, pos, actions, picked),
+                          reference.gather(-1, picked), rtol=0, atol=1e-10)
 
 
 def test_decoder_is_a_plain_mlp_whose_old_state_dict_loads_and_gives_the_same_function():
@@ -71,7 +72,8 @@ def test_decoder_is_a_plain_mlp_whose_old_state_dict_loads_and_gives_the_same_fu
 
 def test_candidates_read_no_labels(many):
     shuffled = dataclasses.replace(many, hidden_assignments=np.roll(many.hidden_assignments, 1, axis=-1))
-    unlabelled = Demonstrations.from_arrays(many.observations, many.actions, many.goals)
+    unlabelled = Demonstrations.from_arrays(many.observations, many.actions, many.goals,
+                                            positions=many.positions)
     picked = [TrainingData.from_demonstrations(d, candidates=3).candidates
               for d in (many, shuffled, unlabelled)]
     assert picked[0].shape == (12, 6, 3)
@@ -90,7 +92,7 @@ def test_candidates_are_the_goals_each_agent_comes_nearest_to():
     obs[1, 0, 2:4] = torch.tensor([0.0, 0.1])
     obs[:, 1, 2:4] = torch.tensor([5.0, 5.0])
     goals = torch.tensor([[0.0, 0.0], [9.0, 9.0], [2.0, 2.1]]).expand(2, 3, 2)
-    assert nearest_goals(obs, goals, horizon=2, count=2).tolist() == [[[2, 0], [2, 1]]]
+    assert nearest_goals(obs[..., 2:4], goals, horizon=2, count=2).tolist() == [[[2, 0], [2, 1]]]
 
 
 def test_pruned_log_likelihood_scores_the_candidates_and_floors_the_rest(many):

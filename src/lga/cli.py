@@ -36,6 +36,7 @@ from lga.config import (
     scenario_defaults,
 )
 from lga.errors import InputError
+from lga.images import ImageView
 from lga.options import SEED_MAX, add_fields, apply, given, in_range
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
@@ -45,6 +46,7 @@ SCHEDULE_HELP = ("re-task mid-episode: STEP:GOALS;STEP:GOALS, e.g. 0:2,0,1;12:0,
 
 
 MAX_GENERATE = 1_000_000  # episodes one `lga generate` writes (and the size cap of lga.data)
+MAX_IMAGE_EPISODES = 20_000  # with --obs image: 6 KiB per step of 3 agents, ~3 GiB in all
 MAX_EVALUATE = 100_000  # episodes one evaluation rolls out at once
 MAX_WORKERS = 256
 
@@ -131,8 +133,95 @@ def cmd_generate(args: argparse.Namespace) -> None:
     if expert_config.noise < 0:
         raise InputError(f"--noise {expert_config.noise}: must be >= 0 (std of the action noise)")
     check_dataset_size(args.episodes, env_config, "--episodes")
+    if args.obs == "image" and args.episodes > MAX_IMAGE_EPISODES:
+        raise InputError(f"--episodes {args.episodes}: image datasets hold {ImageView.size ** 2 * 2} bytes "
+                         f"per agent and step; give at most {MAX_IMAGE_EPISODES}")
     demos = generate_demonstrations(args.episodes, seed=args.seed, env_config=env_config,
-                                    expert_config=expert_config, progress=not args.quiet)
+                                    expert_config=expert_config, progress=not args.quiet, obs=args.obs)
+    demos.save(out, force=True)
+    print(f"wrote {out}")
+    print(demos.summary())
+
+
+RECORD_ENVS = ("lga", "simple_spread_v3")
+
+
+def cmd_record(args: argparse.Namespace) -> None:
+    """Record demonstrations from a PettingZoo env through `lga.record`: lga's own env with the
+    PD expert, or mpe2's simple_spread_v3 (discrete actions) with lga.spread's controller."""
+    from lga import __version__
+    from lga.record import record
+
+    _threads(args)
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    if args.env == "lga":
+        from lga.expert import PDExpert
+        from lga.pettingzoo_env import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
+
+        changes = given(args, EnvConfig)
+        env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
+                                                             changes.get("n_agents", EnvConfig.n_agents)),
+                                         **changes})
+        expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
+        check_dataset_size(args.episodes, env_config, "--episodes")
+        env = NavParallelEnv(env_config)
+        policy: Any = ExpertPolicy(env, PDExpert(expert_config), noise=expert_config.noise)
+        readers: dict[str, Any] = dict(positions_fn=nav_positions, assignments_fn=nav_assignment)
+        goals: Any = nav_goals
+        meta = {"env": env_config.to_dict(), "expert": {"name": "PDExpert", **expert_config.to_dict()},
+                "noise": expert_config.noise}
+    else:
+        from lga.spread import SpreadController, agent_positions, landmarks, make_env
+
+        n = args.n_agents if args.n_agents is not None else 3
+        horizon = args.horizon if args.horizon is not None else 25
+        noise = args.noise if args.noise is not None else 0.1
+        if not 0 <= noise <= 1:
+            raise InputError(f"--noise {noise}: simple_spread_v3's controller takes a uniform action "
+                             "with this probability; use a value in [0, 1]")
+        env = make_env(n_agents=n, horizon=horizon)
+        policy = SpreadController(env, noise=noise)
+        readers = dict(positions_fn=agent_positions, assignments_fn=policy.assignments)
+        goals = landmarks
+        meta = {"controller": {"name": "SpreadController", "noise": noise, "coast": policy.coast,
+                               "deadband": policy.deadband}}
+    meta["versions"] = {"lga": __version__, "numpy": __import__("numpy").__version__}
+    demos = record(env, policy, goals, args.episodes, seed=args.seed, metadata=meta,
+                   progress=not args.quiet, **readers)
+    demos.save(out, force=True)
+    print(f"wrote {out}")
+    print(demos.summary())
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.exchange)."""
+    from lga.data import Demonstrations
+    from lga.exchange import save_flat, to_minari
+
+    demos = Demonstrations.load(args.data, field="DATA")
+    if args.to == "minari":
+        if not args.dataset_id:
+            raise InputError("--dataset-id: --to minari needs the Minari id, e.g. lga/nav/expert-v0")
+        to_minari(demos, args.dataset_id, root=args.minari_root, force=args.force)
+        print(f"wrote Minari dataset {args.dataset_id} ({demos.n_episodes} episodes); load it with "
+              f"minari.load_dataset({args.dataset_id!r})")
+        return
+    if not args.out:
+        raise InputError("--out: --to flat needs the file to write (.npz)")
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    save_flat(demos, out)
+    print(f"wrote {out}: {demos.n_episodes * demos.n_agents} per-agent trajectories")
+
+
+def cmd_import(args: argparse.Namespace) -> None:
+    """A Minari dataset laid out as `lga export --to minari` writes it, as an lga dataset file."""
+    from lga.exchange import from_minari
+
+    out = Path(args.out)
+    check_new_file(out, args.force)
+    demos = from_minari(args.dataset, root=args.minari_root)
     demos.save(out, force=True)
     print(f"wrote {out}")
     print(demos.summary())
@@ -204,6 +293,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     check_target(out, "--out")
     demos = Demonstrations.load(args.data)
     check_trainable(demos)
+    if demos.note():
+        print(demos.note(), file=sys.stderr)
     # Decide before taking the lock, so a refusal leaves the folder as it was; decide again
     # holding it, as another process may have started meanwhile.
     resume = plan_run(out, args.resume, args.force)
@@ -447,11 +538,54 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="dataset file to write (.npz)")
     g.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.add_argument("--obs", choices=("vector", "image"), default="vector",
+                   help="vector: lga's observation (default); image: each agent's egocentric "
+                        f"{ImageView.size}x{ImageView.size} view of the other agents and the arena "
+                        "edge (never the landmarks) with its velocity beside it; at most "
+                        f"{MAX_IMAGE_EPISODES} episodes")
     _threads_option(g)
     _scaled_arena_option(g)
     add_fields(g.add_argument_group("environment"), EnvConfig)
     add_fields(g.add_argument_group("expert"), ExpertConfig)
     g.set_defaults(func=cmd_generate)
+
+    rc = sub.add_parser("record", help="record demonstrations from a PettingZoo env (lga.record)")
+    rc.add_argument("--env", required=True, choices=RECORD_ENVS,
+                    help="lga: lga's env (PettingZoo adapter) with the PD expert; simple_spread_v3: mpe2's, "
+                         "discrete actions, lga.spread's scripted controller (needs mpe2)")
+    rc.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
+                    help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
+    rc.add_argument("--seed", type=_seed(), default=0, help="recording seed (default: 0)")
+    rc.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    rc.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    rc.add_argument("--quiet", action="store_true", help="no progress bar")
+    _threads_option(rc)
+    add_fields(rc.add_argument_group("environment (lga; simple_spread_v3 reads --agents, --horizon)"),
+               EnvConfig)
+    add_fields(rc.add_argument_group("expert (lga; simple_spread_v3 reads --noise: the chance of a "
+                                     "uniform action, default 0.1)"), ExpertConfig)
+    rc.set_defaults(func=cmd_record)
+
+    ex = sub.add_parser("export", help="write a dataset as a Minari dataset or flat per-agent trajectories")
+    ex.add_argument("data", metavar="DATA", help="dataset file (format 2)")
+    ex.add_argument("--to", required=True, choices=("minari", "flat"),
+                    help="minari: a Minari dataset (the joint Dict of the agents; needs lga[minari]); "
+                         "flat: one trajectory per (episode, agent) in a .npz (imitation's fields)")
+    ex.add_argument("--dataset-id", default=None, help="minari: the dataset id, e.g. lga/nav/expert-v0")
+    ex.add_argument("--minari-root", default=None,
+                    help="minari: the datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    ex.add_argument("--out", default=None, help="flat: the .npz to write")
+    ex.add_argument("--force", action="store_true", help="replace an existing dataset or file")
+    ex.set_defaults(func=cmd_export)
+
+    im = sub.add_parser("import", help="read a Minari dataset (as lga export writes it) into a dataset file")
+    im.add_argument("dataset", metavar="DATASET", help="the Minari dataset id")
+    im.add_argument("--from", dest="source", required=True, choices=("minari",), help="where from")
+    im.add_argument("--minari-root", default=None,
+                    help="the datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    im.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    im.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    im.set_defaults(func=cmd_import)
 
     i = sub.add_parser("inspect", help="print a summary of a dataset file")
     i.add_argument("file")
@@ -566,6 +700,8 @@ _INTERRUPTED = {
     "reproduce": "finished cells are kept; run the same command again to continue",
     "demo": "finished cells are kept; run the same command again to continue",
     "generate": "nothing was written; run it again",
+    "record": "nothing was written; run it again",
+    "import": "nothing was written; run it again",
     "infer": "nothing was written; run it again",
     "render": "nothing was written; run it again",
     "plot": "figures already written are complete; run it again for the rest",

@@ -18,8 +18,9 @@ from lga.data import Demonstrations
 from lga.env import NavEnv
 from lga.expert import PDExpert
 from lga.methods.base import Monitor
-from lga.models import GaussianPolicy
+from lga.models import DecoderSpec, GaussianPolicy
 from lga.rollout import Policy, Trajectories, rollout
+from lga.surface import callable_module
 
 N_RANDOM_NETS = 5
 
@@ -51,11 +52,12 @@ def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int
     return PolicyScore(**{k: float(v.mean()) for k, v in scores.items()})
 
 
-def random_network(in_dim: int, config: ModelConfig, seed: int) -> GaussianPolicy:
-    """An untrained decoder, initialised from `seed` without touching the global RNG."""
+def random_network(spec: int | DecoderSpec, config: ModelConfig, seed: int) -> GaussianPolicy:
+    """An untrained decoder (of an input width, or a spec), initialised from `seed` without
+    touching the global RNG."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        return GaussianPolicy(in_dim, config)
+        return GaussianPolicy(spec, config)
 
 
 def normalised(value: float, zero: float, one: float) -> float:
@@ -67,14 +69,25 @@ def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, 
              schedule: Any = None) -> dict[str, Any]:
     """Score the model, the expert, random networks and a zero-action policy on the same episodes.
 
-    `expert_config` is that of the expert that made the training data (its gains; evaluation
-    rolls every policy out without action noise).
+    Args:
+        model: a trained decoder for lga's env (vector observations, or its egocentric images).
+        env_config: the environment to roll out in.
+        episodes: rollouts per policy.
+        seed: the rollouts' seed.
+        assignment: [N] goal indices that re-task every episode (default: the env's own).
+        expert_config: that of the expert that made the training data (its gains; evaluation
+            rolls every policy out without action noise).
+        schedule: [(step, assignment), ...] re-tasking at given steps.
+
+    Returns:
+        Each policy's scores and the model's reward normalised between random-init decoders
+        (0) and the expert (1), `normalised_reward`.
     """
     model = model.cpu().eval()
     tasks = {"assignment": assignment, "schedule": schedule}
     ours = score_policy(model.act, env_config, episodes, seed, **tasks)
     expert = score_policy(PDExpert(expert_config), env_config, episodes, seed, **tasks)
-    randoms = [score_policy(random_network(model.in_dim, model.config, 10_000 + j).act,
+    randoms = [score_policy(random_network(model.spec, model.config, 10_000 + j).act,
                             env_config, episodes, seed, **tasks) for j in range(N_RANDOM_NETS)]
     random_reward = float(np.mean([r.team_reward for r in randoms]))
     zero = score_policy(lambda obs, goal: torch.zeros_like(goal), env_config, episodes, seed, **tasks)
@@ -133,3 +146,6 @@ def label_monitor(demos: Demonstrations) -> Monitor | None:
         return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
 
     return monitor
+
+
+callable_module(__name__)  # `from lga import evaluate` calls evaluate() (lga.surface)

@@ -1,54 +1,163 @@
-"""The goal-conditioned Gaussian policy pi(a | o, g) = N(mu_phi(o, g), Sigma_phi(o, g)).
+"""The goal-conditioned decoder pi(a | o, g), chosen from the dataset (`DecoderSpec`).
 
-The decoder is a plain MLP on the policy input x = [o; g - p] (p: the agent's position inside o);
-its state_dict is that of the `nn.Sequential` it has always been, so every model.pt loads. To
-score every candidate goal of an agent-step, its first layer splits:
+An encoder reads the observation (vectors as they are; images [C, H, W] through a small
+convolutional net), the features beside it and the goal input (the goal relative to the
+agent's position where positions are known, else the absolute goal) are appended, and an MLP
+head gives either a Gaussian N(mu, Sigma) over continuous actions or a categorical
+distribution over discrete ones. Every method sees only log pi(a | o, g) per candidate goal.
 
-    W x + b = (W_o o - W_g p + b) + W_g g = W_obs o + b + W_g g,
+To score every candidate goal of an agent-step (`score_goals`), the first layer splits: with the
+MLP input x = [e; u] (e: the encoded observation and features, u: the goal input, g - p or g),
+
+    W x + b = (W_e e - W_u p + b) + W_u g,
 
 an observation part computed once per agent-step and a goal part once per (step, goal), so the
-E-step never builds the [..., N, K, D + 2] inputs and its first layer costs one addition per
-candidate instead of D + 2 multiply-adds (`score_goals`).
+E-step never builds [..., N, K, E + G] inputs; the state_dict is the `nn.Sequential` it always was.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 from torch.distributions import MultivariateNormal
 
 from lga.config import ModelConfig
+from lga.data import Demonstrations
 from lga.env import policy_input
 
 ACT_DIM = 2
-POS = slice(2, 4)  # the agent's own position inside an observation (lga.env.obs_position)
+IMAGE_FEATURES = 64  # width of the convolutional encoder's output
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+EGOCENTRIC = "egocentric-image"  # metadata["observation"]["kind"] of `lga generate --obs image`
+
+
+class Inputs(NamedTuple):
+    """What the decoder reads for R rows: obs [R, *obs_shape], features [R, F] or None, and the
+    goal input [R, G] (relative to the agent where positions are known)."""
+
+    obs: torch.Tensor
+    features: torch.Tensor | None
+    goal: torch.Tensor
+
+
+@dataclass(frozen=True)
+class DecoderSpec:
+    """The kind of data a decoder reads and writes, taken from a dataset."""
+
+    obs_shape: tuple[int, ...]
+    goal_dim: int = 2
+    feature_dim: int = 0
+    action_dim: int = ACT_DIM  # continuous actions (ignored when n_actions is set)
+    n_actions: int | None = None  # discrete actions: a categorical head over this many
+    # lga's egocentric images (lga.images.ImageView's fields), rendered from the vector env's
+    # observation when the decoder is rolled out there; None for any other data
+    render: dict[str, Any] | None = None
+
+    @classmethod
+    def from_demonstrations(cls, demos: Demonstrations) -> DecoderSpec:
+        """The decoder a dataset needs: image encoder for [C, H, W] observations, a categorical
+        head for discrete actions, and the dataset's goal and feature widths."""
+        feats = demos.features
+        seen = demos.metadata.get("observation", {})
+        render = {k: v for k, v in seen.items() if k != "kind"} if seen.get("kind") == EGOCENTRIC else None
+        return cls(obs_shape=demos.obs_shape, goal_dim=demos.goal_dim,
+                   feature_dim=0 if feats is None else int(feats.shape[-1]),
+                   action_dim=0 if demos.discrete else int(demos.actions.shape[-1]),
+                   n_actions=demos.n_actions if demos.discrete else None, render=render)
+
+    @classmethod
+    def lga_layout(cls, in_dim: int) -> DecoderSpec:
+        """lga's own layout: vector observations of in_dim - 2, 2-D goals and forces."""
+        return cls(obs_shape=(in_dim - 2,))
+
+    @property
+    def image(self) -> bool:
+        return len(self.obs_shape) == 3
+
+    @property
+    def discrete(self) -> bool:
+        return self.n_actions is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "obs_shape": list(self.obs_shape)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DecoderSpec:
+        return cls(**{**d, "obs_shape": tuple(int(x) for x in d["obs_shape"])})
+
+
+class ConvEncoder(nn.Module):
+    """A small conv net for image observations: [..., C, H, W] (uint8 0..255 or float) ->
+    [..., IMAGE_FEATURES]; two stride-2 convolutions, then a linear layer."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        super().__init__()
+        c, h, w = shape
+        self.shape = shape
+        self.conv = nn.Sequential(nn.Conv2d(c, 16, 4, stride=2, padding=1), nn.ReLU(),
+                                  nn.Conv2d(16, 32, 4, stride=2, padding=1), nn.ReLU(), nn.Flatten())
+        self.out = nn.Sequential(nn.Linear(32 * (h // 4) * (w // 4), IMAGE_FEATURES), nn.ReLU())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *self.shape)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        return self.out(self.conv(x)).reshape(*lead, IMAGE_FEATURES)
 
 
 class GaussianPolicy(nn.Module):
-    """MLP decoder f_phi: policy input [..., D+2] -> mean [..., 2] and Cholesky factor [..., 2, 2].
+    """Decoder f_phi: (observation, features, goal input) -> Gaussian over continuous actions
+    (mean and Cholesky factor) or logits over discrete ones.
 
-    The standard deviations are softplus(raw) + min_std, a floor that keeps the likelihood
-    bounded: without it one (o, g) could claim a near-zero variance and dominate eq. (7).
+    Built from an input width (lga's own layout, the paper's MLP) or a `DecoderSpec`. The
+    Gaussian's standard deviations are softplus(raw) + min_std, a floor that keeps the
+    likelihood bounded: without it one (o, g) could claim a near-zero variance and dominate
+    eq. (7).
     """
 
-    def __init__(self, in_dim: int, config: ModelConfig | None = None) -> None:
+    def __init__(self, spec: int | DecoderSpec, config: ModelConfig | None = None) -> None:
         super().__init__()
+        self.spec = spec if isinstance(spec, DecoderSpec) else DecoderSpec.lga_layout(spec)
         self.config = config or ModelConfig()
-        self.in_dim = in_dim
-        c = self.config
-        n_out = ACT_DIM + ACT_DIM + (1 if c.covariance == "full" else 0)
+        s, c = self.spec, self.config
+        self.encoder: ConvEncoder | None = ConvEncoder(s.obs_shape) if s.image else None
+        obs_width = IMAGE_FEATURES if s.image else int(torch.Size(s.obs_shape).numel())
+        self.in_dim = obs_width + s.feature_dim + s.goal_dim
+        self.act_dim = s.action_dim
+        if s.n_actions is not None:
+            n_out = s.n_actions
+        else:
+            off_diagonal = s.action_dim * (s.action_dim - 1) // 2 if c.covariance == "full" else 0
+            n_out = 2 * s.action_dim + off_diagonal
         layers: list[nn.Module] = []
-        width = in_dim
+        width = self.in_dim
         for _ in range(c.layers):
             layers += [nn.Linear(width, c.hidden), nn.ReLU()]
             width = c.hidden
         layers.append(nn.Linear(width, n_out))
         self.net = nn.Sequential(*layers)
 
-    # --- the MLP, with bias and ReLU fused ------------------------------------------------------
+    # ------------------------------------------------------------------ inputs
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [..., *obs_shape] -> [..., E]: the conv encoder's output, or the flat vector."""
+        if self.encoder is not None:
+            return self.encoder(obs)
+        flat = obs.reshape(*obs.shape[:obs.ndim - len(self.spec.obs_shape)], -1)
+        return flat.to(self._linears()[0].weight.dtype)  # the model's float type (float32 unless .double())
+
+    def join(self, x: torch.Tensor | Inputs) -> torch.Tensor:
+        """The MLP's input [..., in_dim]: a ready vector, or Inputs encoded and concatenated."""
+        if isinstance(x, torch.Tensor):
+            return x
+        parts = [self.encode(x.obs)] + ([x.features] if x.features is not None else []) + [x.goal]
+        return torch.cat(parts, dim=-1)
+
+    # ------------------------------------------------------------------ the MLP, bias and ReLU fused
 
     def _linears(self) -> list[nn.Linear]:
         return [m for m in self.net if isinstance(m, nn.Linear)]
@@ -64,82 +173,111 @@ class GaussianPolicy(nn.Module):
         return torch.addmm(last.bias, h, last.weight.t())
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
-        """x [..., D+2] -> raw outputs [..., n_out]: mean, pre-softplus std, (off-diagonal)."""
+        """MLP inputs [..., in_dim] -> raw outputs [..., n_out]."""
         first = self._linears()[0]
         flat = x.reshape(-1, x.shape[-1])
         out = self.head(torch.addmm(first.bias, flat, first.weight.t()))
         return out.view(*x.shape[:-1], out.shape[-1])
 
     def _std(self, out: torch.Tensor) -> torch.Tensor:
-        return nn.functional.softplus(out[..., ACT_DIM:2 * ACT_DIM]) + self.config.min_std
+        a = self.act_dim
+        return nn.functional.softplus(out[..., a:2 * a]) + self.config.min_std
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [..., D+2] -> (mu [..., 2], scale_tril [..., 2, 2])."""
-        out = self.raw(x)
+    # ------------------------------------------------------------------ distributions
+
+    def forward(self, x: torch.Tensor | Inputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """x -> (mu [..., A], scale_tril [..., A, A]) (continuous actions only)."""
+        out = self.raw(self.join(x))
+        return out[..., :self.act_dim], self._tril(out)
+
+    def _tril(self, out: torch.Tensor) -> torch.Tensor:
+        a = self.act_dim
         tril = torch.diag_embed(self._std(out))
         if self.config.covariance == "full":
             tril = tril.clone()
-            tril[..., 1, 0] = out[..., 2 * ACT_DIM]
-        return out[..., :ACT_DIM], tril
+            rows, cols = torch.tril_indices(a, a, offset=-1)
+            tril[..., rows, cols] = out[..., 2 * a:]
+        return tril
+
+    def logits(self, x: torch.Tensor | Inputs) -> torch.Tensor:
+        """x -> log pi over the discrete actions [..., n_actions] (normalised)."""
+        return torch.log_softmax(self.raw(self.join(x)), dim=-1)
 
     def log_prob_raw(self, out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log N(a; mu, Sigma) from raw outputs [..., n_out] and actions [..., 2] -> [...].
+        """log pi(a | .) from raw outputs [..., n_out]: actions [..., A] or indices [...] -> [...].
 
-        The diagonal case is torch.distributions.Normal's expression, term for term (so values
-        and gradients are the same bits), without building the distribution object."""
-        mu, std = out[..., :ACT_DIM], self._std(out)
+        The diagonal Gaussian is torch.distributions.Normal's expression, term for term (the
+        same bits and gradients), without building the distribution object."""
+        if self.spec.discrete:
+            logp = torch.log_softmax(out, dim=-1)
+            return logp.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
+        mu = out[..., :self.act_dim]
         if self.config.covariance == "diag":
+            std = self._std(out)
             var = std ** 2
             return (-((action - mu) ** 2) / (2 * var) - std.log() - LOG_SQRT_2PI).sum(-1)
-        tril = torch.diag_embed(std).clone()
-        tril[..., 1, 0] = out[..., 2 * ACT_DIM]
-        return MultivariateNormal(mu, scale_tril=tril).log_prob(action)
+        return MultivariateNormal(mu, scale_tril=self._tril(out)).log_prob(action)
 
-    def log_prob(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log N(a; mu(x), Sigma(x)): x [..., D+2], action [..., 2] -> [...]."""
+    def log_prob_joined(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | x) for MLP inputs x [..., in_dim]: actions [..., A] or indices [...] -> [...]."""
         return self.log_prob_raw(self.raw(x), action)
 
-    def mean_action(self, x: torch.Tensor) -> torch.Tensor:
-        return self.raw(x)[..., :ACT_DIM]
+    def log_prob(self, x: torch.Tensor | Inputs, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | o, g): the Gaussian density N(a; mu, Sigma), or the categorical's log
+        probability of the action index."""
+        return self.log_prob_joined(self.join(x), action)
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """The deterministic policy (mean action) in the rollout signature (obs, goal) -> action."""
-        p = next(self.parameters())
-        x = policy_input(obs.to(device=p.device, dtype=p.dtype), goal.to(device=p.device, dtype=p.dtype))
-        return self.mean_action(x)
-
-    # --- the split first layer: every candidate goal of an agent-step -------------------------
-
-    def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(W_obs [hidden, D], W_goal [hidden, 2], b [hidden]) with W [o; g - p] + b =
-        W_obs o + W_goal g + b, where W_obs is W's observation block less W_goal on p's columns."""
-        first = self._linears()[0]
-        d = self.in_dim - ACT_DIM
-        w_goal = first.weight[:, d:]
-        w_obs = first.weight[:, :d].clone()
-        w_obs[:, POS] -= w_goal
-        return w_obs, w_goal, first.bias
-
-    @torch.no_grad()
-    def score_goals(self, obs: torch.Tensor, goals: torch.Tensor, actions: torch.Tensor,
+    def score_goals(self, obs: torch.Tensor, features: torch.Tensor | None, goals: torch.Tensor,
+                    positions: torch.Tensor | None, actions: torch.Tensor,
                     candidates: torch.Tensor | None = None) -> torch.Tensor:
-        """log N(a_i; mu(o_i, g), Sigma(o_i, g)) of every agent's candidate goals at each step.
-
-        obs [S, N, D], goals [S, K, 2], actions [S, N, 2]; candidates [S, N, C] goal indices
-        (None: all K) -> [S, N, C] (or [S, N, K]). Equal to log_prob on the concatenated inputs
-        up to float rounding; the first layer runs once per agent-step and once per goal.
-        """
-        s, n, d = obs.shape
-        w_obs, w_goal, bias = self.split_first_layer()
-        hidden = bias.shape[0]
-        obs_part = torch.addmm(bias, obs.reshape(s * n, d), w_obs.t()).view(s, n, 1, hidden)
-        goal_part = (goals.reshape(-1, ACT_DIM) @ w_goal.t()).view(s, -1, hidden)  # [S, K, hidden]
+        """log pi(a_i | o_i, g) of every agent's candidate goals at each step, the first layer
+        split (module docstring): obs [S, N, *obs_shape], features [S, N, F] or None, goals
+        [S, K, G], positions [S, N, G] or None (absolute goals), actions [S, N, ...];
+        candidates [S, N, C] goal indices (None: all K) -> [S, N, C] (or [S, N, K]). Equal to
+        log_prob on the concatenated inputs up to float rounding."""
+        s, n = obs.shape[:2]
+        own = self.encode(obs)  # [S, N, E]
+        if features is not None:
+            own = torch.cat([own, features], dim=-1)
+        first = self._linears()[0]
+        e = own.shape[-1]
+        w_own, w_goal = first.weight[:, :e], first.weight[:, e:]  # [hidden, E], [hidden, G]
+        hidden = first.bias.shape[0]
+        obs_part = torch.addmm(first.bias, own.reshape(s * n, e), w_own.t())  # [S N, hidden]
+        if positions is not None:
+            obs_part = obs_part - positions.reshape(s * n, -1).to(obs_part.dtype) @ w_goal.t()
+        obs_part = obs_part.view(s, n, 1, hidden)
+        goal_part = (goals.reshape(-1, goals.shape[-1]) @ w_goal.t()).view(s, -1, hidden)  # [S, K, hidden]
         if candidates is None:
             pre = goal_part[:, None].expand(s, n, *goal_part.shape[1:]) + obs_part  # [S, N, K, hidden]
         else:
             steps = torch.arange(s, device=obs.device)[:, None, None]
             pre = goal_part[steps, candidates] + obs_part  # [S, N, C, hidden]
         c = pre.shape[2]
-        out = self.head(pre.view(-1, hidden)).view(s, n, c, -1)
-        return self.log_prob_raw(out, actions[:, :, None, :].expand(s, n, c, ACT_DIM))
+        out = self.head(pre.reshape(-1, hidden)).view(s, n, c, -1)
+        act = actions[:, :, None].expand(s, n, c, *actions.shape[2:])
+        return self.log_prob_raw(out, act)
+
+    def mean_action(self, x: torch.Tensor | Inputs) -> torch.Tensor:
+        """The deterministic action: the Gaussian's mean, or the most likely discrete action."""
+        out = self.raw(self.join(x))
+        if self.spec.discrete:
+            return out.argmax(-1)
+        return out[..., :self.act_dim]
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The deterministic policy (mean action) in the rollout signature (obs, goal) -> action,
+        on lga's vector observations (an egocentric-image decoder renders its images from them)."""
+        p = next(self.parameters())
+        obs, goal = obs.to(device=p.device, dtype=p.dtype), goal.to(device=p.device, dtype=p.dtype)
+        if self.spec.render is not None:
+            from lga.images import ImageView, render_observations
+
+            images = render_observations(obs, ImageView(**self.spec.render))
+            return self.mean_action(Inputs(images, obs[..., 0:2], goal - obs[..., 2:4]))
+        return self.mean_action(policy_input(obs, goal))
+
+
+Policy = GaussianPolicy  # the decoder for every kind of data; the name of its first, Gaussian form

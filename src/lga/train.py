@@ -25,7 +25,7 @@ from lga.io import sweep_temp
 from lga.lock import hold
 from lga.methods import make_method
 from lga.methods.base import CHUNK, Loss, Method, Monitor, TrainingData
-from lga.models import GaussianPolicy
+from lga.models import DecoderSpec, GaussianPolicy, Inputs
 from lga.runs import (
     CHECKPOINT,
     METRICS,
@@ -36,13 +36,15 @@ from lga.runs import (
     start_run,
     write_metrics,
 )
+from lga.surface import callable_module
 
 MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of an M-step
 
 
-def _loss(model: GaussianPolicy, kind: Loss, x: torch.Tensor, a: torch.Tensor,
-          w: torch.Tensor) -> torch.Tensor:
-    if kind == "nll":
+def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted mean loss of rows: -log pi(a | o, g) (eq. 8), or behaviour cloning's squared
+    error of the mean action (its cross-entropy, -log pi, for discrete actions)."""
+    if kind == "nll" or model.spec.discrete:
         per_row = -model.log_prob(x, a)
     else:
         per_row = ((model.mean_action(x) - a) ** 2).sum(-1)
@@ -98,6 +100,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
     any dataset size; with `cfg.tol` set (the paper), whole epochs repeat until the full
     objective improves by less than tol.
     """
+    if data.mask is not None:  # padded steps are no rows
+        weights = weights * data.mask[:, None, None]
     w = weights.flatten()  # [T N K]
     keep = torch.nonzero(w > MIN_WEIGHT).squeeze(1)  # [R] flat (step, agent, goal) rows
     w = w[keep]
@@ -186,10 +190,26 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
 
 
 def check_trainable(demos: Demonstrations) -> None:
-    """Refuse data no method can train on yet: fewer goals than agents."""
+    """Refuse data no method can train on: fewer goals than agents, positions whose dimension is
+    not the goals', or images the conv encoder cannot read."""
     if demos.n_goals < demos.n_agents:
         raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents; each agent "
                          "needs its own goal (one-goal-per-agent assignment), so give K >= N")
+    if demos.positions is not None and demos.positions.shape[-1] != demos.goal_dim:
+        raise InputError(f"--data: positions of dimension {demos.positions.shape[-1]} for goals of "
+                         f"{demos.goal_dim}; the relative goal input needs the same")
+    shape = demos.obs_shape
+    if len(shape) == 3 and (shape[1] < 4 or shape[2] < 4):
+        raise InputError(f"--data: images {shape} ([C, H, W]) must be at least 4 x 4 for the conv encoder")
+    if len(shape) not in (1, 3):
+        raise InputError(f"--data: observations of shape {shape}: the decoder reads vectors [D] or "
+                         "images [C, H, W]")
+
+
+def make_decoder(demos: Demonstrations, cfg: TrainConfig) -> GaussianPolicy:
+    """The decoder the dataset needs (lga.models.DecoderSpec), built with cfg's seed."""
+    torch.manual_seed(cfg.seed)
+    return GaussianPolicy(DecoderSpec.from_demonstrations(demos), cfg.model)
 
 
 def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch.optim.Optimizer,
@@ -220,12 +240,24 @@ def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch
 def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = None,
           resume: bool = False, monitor: Monitor | None = None, progress: bool = False,
           stop_after: int | None = None, method: Method | None = None) -> TrainResult:
-    """Train `cfg.method` (or the given `method` object) on demos.
+    """Train `cfg.method` (or the given `method` object) on demos, with the decoder the data
+    needs (lga.models.DecoderSpec: vectors or images, continuous or discrete actions).
 
-    With `run_dir`, hold the folder's lock, checkpoint every iteration and write metrics there
-    (lga.runs); `resume` continues from its checkpoint to exactly the result of an
-    uninterrupted run (a folder with no checkpoint yet starts afresh).
-    `stop_after` ends the loop after that many iterations, as an interruption would (for tests).
+    Args:
+        demos: the demonstrations; only their unlabelled view reaches a learner (the oracle
+            baseline excepted, which reads the hidden labels by name).
+        cfg: the training configuration (`lga.config.preset_config(method)` for the presets).
+        run_dir: a run folder: hold its lock, checkpoint every iteration and write metrics
+            there (lga.runs), and model.pt at the end.
+        resume: continue from run_dir's checkpoint to exactly the result of an uninterrupted
+            run (a folder with no checkpoint yet starts afresh).
+        monitor: called after each iteration with (iteration, weights); returns extra metrics.
+        progress: show a progress bar.
+        stop_after: end the loop after that many iterations, as an interruption would (tests).
+        method: a method object to use instead of cfg.method's.
+
+    Returns:
+        The trained decoder and one metrics row per iteration.
     """
     torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
@@ -241,8 +273,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
            stop_after: int | None) -> TrainResult:
     data = TrainingData.from_demonstrations(demos, device, cfg.candidates)
-    torch.manual_seed(cfg.seed)
-    model = GaussianPolicy(data.in_dim, cfg.model).to(device)
+    model = make_decoder(demos, cfg).to(device)
     opt = flat_adam(model, cfg.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     metrics: list[dict[str, float]] = []
@@ -310,3 +341,6 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     if run is not None and done:
         save_model(run, model, method.state_dict())
     return TrainResult(model=model, metrics=metrics)
+
+
+callable_module(__name__)  # `from lga import train` calls train() (lga.surface)

@@ -13,15 +13,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
+import numpy as np
 import torch
 
 from lga.data import Demonstrations
-from lga.env import policy_input
 from lga.methods.candidates import nearest_goals
-from lga.models import GaussianPolicy
+from lga.models import GaussianPolicy, Inputs
 
 CHUNK = 65536  # (step, agent, goal) rows per forward pass in an M-step's full objective
 SCORE_ROWS = 8192  # (step, agent, candidate) rows per chunk of the E-step (benchmarks/train_speed.py)
+IMAGE_ROWS_PER_STEP = 64  # images are encoded once per (step, agent): ~1000 per pass
 
 Loss = Literal["nll", "mse"]  # Gaussian negative log-likelihood (eq. 8), or behaviour cloning
 
@@ -30,15 +31,18 @@ Loss = Literal["nll", "mse"]  # Gaussian negative log-likelihood (eq. 8), or beh
 class TrainingData:
     """Unlabelled demonstrations as flat tensors, T = M H steps.
 
-    The policy input of a (step, agent, candidate goal) row is built when it is needed
-    (`inputs`), so memory stays linear in the data instead of holding [T, N, K, D+2].
+    The decoder's input for a (step, agent, candidate goal) row is built when it is needed
+    (`rows`), so memory stays linear in the data instead of holding [T, N, K, D+G].
     """
 
-    obs: torch.Tensor  # [T, N, D]
-    goals: torch.Tensor  # [T, K, 2]
-    actions: torch.Tensor  # [T, N, 2]
+    obs: torch.Tensor  # [T, N, *obs_shape] float, or uint8 images
+    goals: torch.Tensor  # [T, K, G]
+    actions: torch.Tensor  # [T, N, A] float, or [T, N] long action indices
     n_episodes: int
     horizon: int
+    positions: torch.Tensor | None = None  # [T, N, G]: the origin of the relative goal, if known
+    features: torch.Tensor | None = None  # [T, N, F] beside the observation, if any
+    mask: torch.Tensor | None = None  # [T] bool: real steps (None: every step is real)
     candidates: torch.Tensor | None = None  # [M, N, C] goals scored per (episode, agent); None: all
 
     @classmethod
@@ -49,12 +53,22 @@ class TrainingData:
         `candidates` C < K keeps, per episode and agent, the C goals the agent comes nearest to
         (lga.methods.candidates); None or C >= K scores every goal."""
         d = demos.unlabeled()
-        data = cls(obs=torch.from_numpy(d.observations).flatten(0, 1).to(device),
-                   goals=torch.from_numpy(d.goals).flatten(0, 1).to(device),
-                   actions=torch.from_numpy(d.actions).flatten(0, 1).to(device),
-                   n_episodes=d.n_episodes, horizon=d.horizon)
-        if candidates is not None and candidates < d.n_goals:
-            data.candidates = nearest_goals(data.obs, data.goals, d.horizon, candidates)
+
+        def flat(arr: np.ndarray | None) -> torch.Tensor | None:
+            if arr is None:
+                return None
+            return torch.from_numpy(np.ascontiguousarray(arr)).flatten(0, 1).to(device)
+
+        obs, goals, actions = flat(d.step_observations()), flat(d.step_goals()), flat(d.actions)
+        assert obs is not None and goals is not None and actions is not None
+        if d.discrete:
+            actions = actions.long()
+        data = cls(obs=obs, goals=goals, actions=actions, n_episodes=d.n_episodes, horizon=d.horizon,
+                   positions=flat(d.step_positions()), features=flat(d.step_features()),
+                   mask=flat(d.step_mask()))
+        # Pruning reads where each agent is; without positions every goal is scored.
+        if candidates is not None and candidates < d.n_goals and data.positions is not None:
+            data.candidates = nearest_goals(data.positions, data.goals, d.horizon, candidates)
         return data
 
     @property
@@ -64,18 +78,25 @@ class TrainingData:
 
     @property
     def in_dim(self) -> int:
-        """Width of the decoder's input, D + 2."""
-        return self.obs.shape[-1] + self.goals.shape[-1]
+        """Width of the decoder's input for vector observations, D (+ F) + G."""
+        width = int(np.prod(self.obs.shape[2:])) + self.goals.shape[-1]
+        return width + (0 if self.features is None else self.features.shape[-1])
 
     @property
     def device(self) -> torch.device:
         return self.obs.device
 
-    def rows(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Policy inputs [R, D+2] and actions [R, 2] of flat (step, agent, goal) row indices [R]."""
+    def goal_input(self, goals: torch.Tensor, positions: torch.Tensor | None) -> torch.Tensor:
+        """The goal as the decoder sees it: relative to the agent where positions are known."""
+        return goals if positions is None else goals - positions
+
+    def rows(self, index: torch.Tensor) -> tuple[Inputs, torch.Tensor]:
+        """Decoder inputs and actions of flat (step, agent, goal) row indices [R]."""
         _, n, k = self.shape
         t, i, g = index // (n * k), index // k % n, index % k
-        return policy_input(self.obs[t, i], self.goals[t, g]), self.actions[t, i]
+        pos = None if self.positions is None else self.positions[t, i]
+        feats = None if self.features is None else self.features[t, i]
+        return Inputs(self.obs[t, i], feats, self.goal_input(self.goals[t, g], pos)), self.actions[t, i]
 
 
     def step_candidates(self, start: int, stop: int) -> torch.Tensor | None:
@@ -88,25 +109,31 @@ class TrainingData:
 
 @torch.no_grad()
 def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
-    """log N(a_i^t; mu_ik^t, Sigma_ik^t) for every step, agent and goal  [T, N, K].
+    """log pi(a_i^t | o_i^t, g_k^t) for every step, agent and goal  [T, N, K]; zero at padded
+    steps, so they add nothing to an episode's evidence.
 
-    Streams over chunks of steps with the decoder's split first layer (no [.., N, K, D+2]
+    Streams over chunks of steps with the decoder's split first layer (no [.., N, K, E+G]
     input is built). With `data.candidates`, only those goals are scored; every other goal of
     an agent-step gets the lowest candidate's value there (lga.methods.candidates says why).
     """
     t, n, k = data.shape
     c = k if data.candidates is None else data.candidates.shape[-1]
-    steps = max(1, SCORE_ROWS // (n * c))
-    out = torch.empty(t, n, k, dtype=data.obs.dtype, device=data.device)
+    steps = max(1, SCORE_ROWS // (n * (c if model.encoder is None else IMAGE_ROWS_PER_STEP)))
+    out = torch.empty(t, n, k, dtype=torch.float32 if data.obs.dtype == torch.uint8 else data.obs.dtype,
+                      device=data.device)
     for s in range(0, t, steps):
         e = min(s + steps, t)
         cand = data.step_candidates(s, e)  # [c, N, C] or None
-        scores = model.score_goals(data.obs[s:e], data.goals[s:e], data.actions[s:e], cand)
+        feats = None if data.features is None else data.features[s:e]
+        pos = None if data.positions is None else data.positions[s:e]
+        scores = model.score_goals(data.obs[s:e], feats, data.goals[s:e], pos, data.actions[s:e], cand)
         if cand is None:
             out[s:e] = scores
         else:
             out[s:e] = scores.amin(-1, keepdim=True)  # the floor of the goals left out
             out[s:e].scatter_(-1, cand, scores)
+    if data.mask is not None:
+        out = out * data.mask[:, None, None]
     return out
 
 

@@ -3,8 +3,9 @@
 With N agents and K goals, scoring every pair costs T N K decoder rows per E-step (at N = K = 50
 and 500 demonstrations of 103 steps, 129 M rows, ~4 TFLOP). A demonstrator heads for its goal,
 so its own goal is almost always among the few landmarks it comes nearest to during the
-episode, and that is read off the observations and G alone (its position in o^t, the goals
-G^t). So, per (episode, agent), only the C goals with the smallest distance to the agent over
+episode, and that is read off positions and G alone (the dataset's positions, or lga's
+observation layout; data without positions scores every goal). So, per (episode, agent),
+only the C goals with the smallest distance to the agent over
 the episode are scored (`nearest_goals`); C >= K scores all, exactly as without pruning.
 Measured (200 expert episodes, `benchmarks/train_speed.py --coverage`): with C = 4 the hidden
 goal is a candidate at 100 % of agent-steps at N = 10 and 99.95 % at N = 20 in the scaled
@@ -23,24 +24,22 @@ from __future__ import annotations
 
 import torch
 
-from lga.env import obs_position
-
 EPISODES_PER_CHUNK = 256
 
 
-def nearest_goals(obs: torch.Tensor, goals: torch.Tensor, horizon: int, count: int) -> torch.Tensor:
+def nearest_goals(positions: torch.Tensor, goals: torch.Tensor, horizon: int, count: int) -> torch.Tensor:
     """Per episode and agent, the `count` goals the agent comes nearest to  [M, N, C].
 
-    min over t of |p_i^t - G_k^t|, with p_i^t the position in obs [T, N, D] and goals
-    [T, K, 2], T = M H steps; ordered nearest first (ties by goal index).
+    min over t of |p_i^t - G_k^t|, with positions p [T, N, G] and goals [T, K, G], T = M H
+    steps; ordered nearest first (ties by goal index).
     """
-    t, n, _ = obs.shape
+    t, n, _ = positions.shape
     k = goals.shape[1]
     m = t // horizon
     parts = []
     for e in range(0, m, EPISODES_PER_CHUNK):
         steps = slice(e * horizon, min(e + EPISODES_PER_CHUNK, m) * horizon)
-        dist = torch.cdist(obs_position(obs[steps]).double(), goals[steps].double())  # [c H, N, K]
+        dist = torch.cdist(positions[steps].double(), goals[steps].double())  # [c H, N, K]
         closest = dist.view(-1, horizon, n, k).amin(1)  # [c, N, K]
         parts.append(torch.sort(closest, dim=-1, stable=True).indices[..., :min(count, k)])
     return torch.cat(parts)
