@@ -106,11 +106,14 @@ def series_label(method: str, preset: str) -> str:
     return method if preset == "default" else f"{method} ({preset} preset)"
 
 
+PRESET_MARKERS = {"default": "o", "episode": "s", "step": "^", "paper": "D"}
+
+
 def _series_style(method: str, preset: str) -> dict[str, Any]:
     color = PRESET_COLORS.get((method, preset), METHOD_COLORS.get(method, "tab:gray"))
     dashed = method == "oracle"
     return {"color": color, "linestyle": "--" if dashed else "-",
-            "marker": "s" if preset != "default" else "o"}
+            "marker": PRESET_MARKERS.get(preset, "s")}
 
 
 # ---------------------------------------------------------------------------------------- Fig. 2
@@ -170,7 +173,11 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
         ax_a.set_ylim(-0.02, 1.05)
         for ax in (ax_r, ax_a):
             ax.set_xlabel("number of expert demonstrations (episodes)")
-            ax.set_xticks(counts)
+            if counts[-1] > 10 * counts[0]:  # e.g. 20 ... 3 500: a linear axis piles the small counts up
+                ax.set_xscale("log")
+                ax.minorticks_off()
+                ax.tick_params(axis="x", labelrotation=45)
+            ax.set_xticks(counts, [str(c) for c in counts])
             ax.grid(True, alpha=0.3)
         handles, labels = ax_r.get_legend_handles_labels()
         if ax_r.collections:  # no band where every point has a single seed
