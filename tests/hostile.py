@@ -125,6 +125,8 @@ def npy_header(shape: tuple[int, ...], descr: str = "<f4", fortran: bool = False
 
 
 def npy(arr: np.ndarray) -> bytes:
+    """An .npy entry as an attacker would write it: object arrays become pickles, which the
+    loader must refuse unread (this test helper is the only writer of them)."""
     buf = io.BytesIO()
     np.lib.format.write_array(buf, arr, allow_pickle=True)
     return buf.getvalue()
