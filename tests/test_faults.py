@@ -1368,13 +1368,19 @@ def test_ctrl_c_exits_130_with_the_resume_hint_and_resumes_exactly(tmp_path: Pat
     _same_run(run, references["train"][0])
 
 
-def test_ctrl_c_of_reproduce_ends_its_workers(tmp_path: Path):
+def _grid_with_two_busy_workers(tmp_path: Path) -> tuple[Path, list[str], Any, list[int]]:
+    """A two-worker reproduce paused in its writes, once both workers hold a cell: (results
+    folder, argv, parent, worker PIDs)."""
     results = tmp_path / "R"
     grid = ["reproduce", "--out", str(results), "--methods", "bc,lga", "--demos", "12", "--seeds", "0",
             *TINY, "--eval-episodes", "3", "--no-plot", "--workers", "2"]
     parent = lga_child.start(grid, tmp_path, "parent", pause_at=(4, 60.0))
     _wait_for(lambda: len(_cell_owners(results) & set(_children(parent.pid))) == 2)
-    workers = _children(parent.pid)
+    return results, grid, parent, _children(parent.pid)
+
+
+def test_ctrl_c_of_reproduce_ends_its_workers(tmp_path: Path):
+    _, _, parent, workers = _grid_with_two_busy_workers(tmp_path)
     os.kill(parent.pid, signal.SIGINT)
     parent.join(30)
     err = parent.err.read_text()
@@ -1384,12 +1390,7 @@ def test_ctrl_c_of_reproduce_ends_its_workers(tmp_path: Path):
 
 
 def test_a_killed_worker_is_one_line_and_the_grid_resumes(tmp_path: Path):
-    results = tmp_path / "R"
-    grid = ["reproduce", "--out", str(results), "--methods", "bc,lga", "--demos", "12", "--seeds", "0",
-            *TINY, "--eval-episodes", "3", "--no-plot", "--workers", "2"]
-    parent = lga_child.start(grid, tmp_path, "parent", pause_at=(4, 60.0))
-    _wait_for(lambda: len(_cell_owners(results) & set(_children(parent.pid))) == 2)
-    workers = _children(parent.pid)
+    results, grid, parent, workers = _grid_with_two_busy_workers(tmp_path)
     os.kill(workers[0], signal.SIGKILL)  # as the OOM killer would
     parent.join(30)
     err = parent.err.read_text()
