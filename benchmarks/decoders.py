@@ -4,6 +4,7 @@ with discrete actions recorded through lga.record (categorical head), and lga's 
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/decoders.py spread --episodes 200 --seeds 0
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/decoders.py image --episodes 500 --seeds 0 1 2
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/decoders.py spread --episodes 500 --seeds 0 1 2 --restarts 3
 
 lga and the oracle (the hidden labels, the same decoder) on the same data; reward normalised
 against the expert that made the data (random-init decoders 0 for lga's env; uniform actions
@@ -83,8 +84,9 @@ def spread_scores(models: dict[str, Any], episodes: int, seed: int) -> dict[str,
     return out
 
 
-def measure(demos: Demonstrations, seed: int, iterations: int | None, method: str = "lga") -> dict[str, Any]:
-    cfg = replace(preset_config(method), seed=seed, threads=1)  # type: ignore[arg-type]
+def measure(demos: Demonstrations, seed: int, iterations: int | None, method: str = "lga",
+            restarts: int = 1) -> dict[str, Any]:
+    cfg = replace(preset_config(method), seed=seed, threads=1, restarts=restarts)  # type: ignore[arg-type]
     if iterations is not None:
         cfg = replace(cfg, iterations=iterations, max_iterations=iterations)
     t0 = time.perf_counter()
@@ -93,7 +95,8 @@ def measure(demos: Demonstrations, seed: int, iterations: int | None, method: st
     lam = inferred_assignment(result.model, cfg, demos.unlabeled() if method != "oracle" else demos)
     assert demos.hidden_assignments is not None
     acc = assignment_accuracy(lam, demos.hidden_assignments)
-    return {**acc, "seconds": seconds, "iterations": len(result.metrics), "model": result.model}
+    return {**acc, "seconds": seconds, "iterations": len(result.metrics), "model": result.model,
+            "restart": result.restart}
 
 
 def main() -> None:
@@ -104,6 +107,7 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--methods", nargs="+", default=["lga", "oracle"])
     p.add_argument("--eval-episodes", type=int, default=100, help="reward rollouts (0: none)")
+    p.add_argument("--restarts", type=int, default=1, help="EM restarts (TrainConfig.restarts)")
     args = p.parse_args()
     torch.set_num_threads(1)
     print(f"load average {os.getloadavg()[0]:.2f}")
@@ -116,11 +120,11 @@ def main() -> None:
                                             **({"obs": "image"} if args.data == "image" else {}))
         models = {}
         for method in args.methods:
-            r = measure(demos, seed, args.iterations, method)
+            r = measure(demos, seed, args.iterations, method, args.restarts)
             models[method] = r["model"].eval()
             line = (f"{args.data} M={args.episodes} seed={seed} {method}: acc_step {r['acc_step']:.4f} "
                     f"acc_episode {r['acc_episode']:.4f} iterations {r['iterations']} "
-                    f"train {r['seconds']:.1f} s")
+                    f"train {r['seconds']:.1f} s restart {r['restart']}")
             if args.data != "spread" and args.eval_episodes:
                 ev = evaluate(models[method], EnvConfig(), episodes=args.eval_episodes, seed=1000 + seed)
                 line += f" normalised_reward {ev['normalised_reward']:.4f}"

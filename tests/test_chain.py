@@ -160,10 +160,10 @@ def test_eps_at_the_cap_is_the_per_step_posterior():
 # --- eps's M-step -----------------------------------------------------------------------------------
 
 def test_switch_rate_m_step_is_the_switch_share_within_floor_and_cap():
-    assert switch_rate_m_step(19.0, 10, 20, 6) == pytest.approx(0.1)
-    assert switch_rate_m_step(0.0, 10, 20, 6) == EPS_FLOOR
-    assert switch_rate_m_step(190.0, 10, 20, 6) == pytest.approx(5 / 6)  # 1 - 1/P
-    assert switch_rate_m_step(0.0, 10, 1, 6) == EPS_FLOOR  # one step: no transition
+    assert switch_rate_m_step(19.0, 190, 6) == pytest.approx(0.1)
+    assert switch_rate_m_step(0.0, 190, 6) == EPS_FLOOR
+    assert switch_rate_m_step(190.0, 190, 6) == pytest.approx(5 / 6)  # 1 - 1/P
+    assert switch_rate_m_step(0.0, 0, 6) == EPS_FLOOR  # one step: no transition
 
 
 @pytest.mark.parametrize("start", [0.4, 1e-3])
@@ -181,9 +181,42 @@ def test_em_on_eps_recovers_a_planted_switch_rate(n, m, start):
     eps = start
     for _ in range(8):
         expected_switches = chain_posterior(log_lik, eps).expected_switches
-        eps = switch_rate_m_step(expected_switches, m, h, math.perm(k, n))
+        eps = switch_rate_m_step(expected_switches, m * (h - 1), math.perm(k, n))
     assert abs(eps - realised) < 3e-3
     assert abs(eps - eps_true) < 4 * math.sqrt(eps_true * (1 - eps_true) / (m * (h - 1)))
+
+
+@pytest.mark.parametrize("method", ["lga", "hard-em-viterbi"])
+def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatch):
+    # Episodes of lengths 3..10 padded to H = 10 (log-likelihood 0 on padding, as
+    # base.log_likelihood masks it): eps's M-step must equal the one over the episodes cut to
+    # their own lengths -- the padded tail, crossed on the prior, adds no switches.
+    import lga.methods.hard_em as hard_em_module
+    import lga.methods.lga as lga_module
+    from lga.config import preset_config
+    from lga.methods import make_method
+    from lga.methods.base import TrainingData
+
+    m, h, n, k, eps = 30, 10, 3, 3, 0.15
+    lengths = np.random.default_rng(3).integers(3, h + 1, size=m)
+    lengths[0] = h
+    log_lik = planted(simulate_paths(m, h, n, k, eps, seed=4), k, sep=1.5, noise=1.0, seed=5)
+    mask = torch.from_numpy(np.arange(h)[None, :] < lengths[:, None])  # [M, H]
+    log_lik = log_lik * mask[..., None, None]
+    data = TrainingData(obs=torch.zeros(m * h, n, 4), goals=torch.zeros(m * h, k, 2),
+                        actions=torch.zeros(m * h, n, 2), n_episodes=m, horizon=h, mask=mask.flatten())
+    assert data.transitions() == (int((lengths - 1).sum()), int((h - lengths).sum()))
+    module = lga_module if method == "lga" else hard_em_module
+    monkeypatch.setattr(module, "log_likelihood", lambda model, data: log_lik.flatten(0, 1).float())
+    learner = make_method(preset_config(method, switch_rate=eps), None)  # type: ignore[arg-type]
+    learner.assign(None, data, 1)
+    cut = [log_lik[j:j + 1, :lengths[j]] for j in range(m)]
+    if method == "lga":
+        switches = sum(chain_posterior(c, eps).expected_switches for c in cut)
+    else:
+        switches = sum(float((p[:, 1:] != p[:, :-1]).any(-1).sum()) for p in (chain.chain_viterbi(c, eps)
+                                                                           for c in cut))
+    assert learner.eps == pytest.approx(switches / (lengths - 1).sum(), rel=1e-5)
 
 
 def test_em_on_static_data_drives_eps_to_the_floor_and_the_tied_posterior():
@@ -192,7 +225,7 @@ def test_em_on_static_data_drives_eps_to_the_floor_and_the_tied_posterior():
     log_lik = planted(paths, k, sep=3.0, noise=1.0, seed=10)
     eps = 0.2
     for _ in range(6):
-        eps = switch_rate_m_step(chain_posterior(log_lik, eps).expected_switches, m, h, 6)
+        eps = switch_rate_m_step(chain_posterior(log_lik, eps).expected_switches, m * (h - 1), 6)
     assert eps == EPS_FLOOR
     tied, _ = assignment_posterior(log_lik.sum(1))
     assert (chain_posterior(log_lik, eps).lam - tied[:, None]).abs().max() < 1e-4

@@ -16,7 +16,7 @@ from lga.errors import InputError
 from lga.evaluate import assignment_accuracy, evaluate, score_policy
 from lga.generate import generate_demonstrations
 from lga.methods.lga import posterior_of
-from lga.train import train
+from lga.train import restart_seed, train
 
 M = 80
 TINY = dict(iterations=6, steps_per_iteration=80, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64),
@@ -85,8 +85,27 @@ def test_same_seed_same_weights_other_seed_differs(demos):
     assert weights_bytes(a.model) == weights_bytes(b.model) != weights_bytes(c.model)
 
 
+def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
+    cfg = tiny("lga", iterations=4, restarts=3, restart_iterations=2)
+    result = train(demos, cfg)
+    # each restart is the plain run from its own seed, scored by its next E-step's evidence
+    alone = [train(demos, dataclasses.replace(cfg, restarts=1, seed=restart_seed(cfg.seed, r),
+                                              iterations=3, max_iterations=None), stop_after=3)
+             for r in range(3)]
+    assert result.restart_evidence == [a.metrics[2]["log_evidence"] for a in alone]
+    assert len(set(result.restart_evidence)) == 3 and restart_seed(cfg.seed, 0) == cfg.seed
+    best = int(np.argmax(result.restart_evidence))
+    assert result.restart == best and [r["restart"] for r in result.metrics] == [best] * 4
+    plain = train(demos, dataclasses.replace(cfg, restarts=1, seed=restart_seed(cfg.seed, best)))
+    assert weights_bytes(plain.model) == weights_bytes(result.model)
+    assert [r["objective"] for r in plain.metrics] == [r["objective"] for r in result.metrics]
+    bc = train(demos, tiny("bc", iterations=2, restarts=3))  # no evidence to choose by
+    assert bc.restart == 0 and len(bc.restart_evidence) == 1
+
+
 @pytest.mark.parametrize("method, extra", [("lga", dict(update_prior=True, posterior="episode")), ("bc", {}),
-                                           ("lga", dict(posterior="chain")), ("hard-em-viterbi", {})])
+                                           ("lga", dict(posterior="chain")), ("hard-em-viterbi", {}),
+                                           ("lga", dict(restarts=2, restart_iterations=1))])
 def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, extra):
     cfg = tiny(method, iterations=4, **extra)
     full = train(demos, cfg, run_dir=tmp_path / "full")

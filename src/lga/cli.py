@@ -310,6 +310,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     last = result.metrics[-1]
     print(f"trained {cfg.method} ({cfg.preset}) for {len(result.metrics)} iterations into {out}: "
           + "  ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "iteration"))
+    if len(result.restart_evidence) > 1:
+        print(f"restarts: log evidence {', '.join(f'{e:.1f}' for e in result.restart_evidence)} "
+              f"after {cfg.restart_iterations} EM steps each; went on from restart {result.restart}")
 
 
 def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int] | None:

@@ -187,6 +187,9 @@ class TrainConfig:
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from")
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
                                         "(or Viterbi) switch count; else eps stays fixed")
+    restarts: int = opt(1, "EM: initialisations tried, each for restart_iterations EM steps; training "
+                           "goes on from the one of highest log evidence (labels are never read)")
+    restart_iterations: int = opt(5, "EM: steps each restart runs before the choice")
     seed: int = opt(0, "seed of initialisation and minibatch order")
     threads: int = opt(1, "torch CPU threads (results are bit-identical only at equal threads)")
     device: Device = opt("cpu", "where the decoder trains")
@@ -209,7 +212,7 @@ class TrainConfig:
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}: use cpu or cuda")
         for name in ("iterations", "steps_per_iteration", "batch_size", "max_epochs_per_iteration",
-                     "threads"):
+                     "threads", "restarts", "restart_iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
         if self.max_iterations is not None and self.max_iterations < self.iterations:

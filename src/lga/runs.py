@@ -242,7 +242,8 @@ class Run:
 # TrainConfig fields added after run folders were first written, each with the value that gives
 # an older run's behaviour: no EM past `iterations`, no M-step pass cap, every goal scored.
 LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "step_epochs": None,
-                                "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None}
+                                "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None,
+                                "restarts": 1, "restart_iterations": 5}
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:

@@ -8,13 +8,15 @@ the K candidate goals; `m_step` fits the shared Gaussian decoder on those weight
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -24,7 +26,7 @@ from lga.errors import InputError
 from lga.io import sweep_temp
 from lga.lock import hold
 from lga.methods import make_method
-from lga.methods.base import CHUNK, Loss, Method, Monitor, TrainingData
+from lga.methods.base import CHUNK, Assignment, Loss, Method, Monitor, TrainingData
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
 from lga.runs import (
     CHECKPOINT,
@@ -154,6 +156,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
 class TrainResult:
     model: GaussianPolicy
     metrics: list[dict[str, float]]
+    restart: int = 0  # which EM restart training went on from (TrainConfig.restarts)
+    restart_evidence: list[float] = field(default_factory=list)  # each restart's log evidence
 
 
 def resolve_device(device: Device) -> torch.device:
@@ -269,16 +273,89 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
         return _train(demos, cfg, device, method, run, resume, monitor, progress, stop_after)
 
 
+def restart_seed(seed: int, restart: int) -> int:
+    """The seed of restart `restart` of a run seeded `seed`: restart 0 is the run's own seed (so
+    restarts = 1 is the plain run), the others are drawn from SeedSequence([seed, restart]) so they
+    never coincide with another run's plain seed in a seed sweep."""
+    if restart == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, restart]).generate_state(1, np.uint32)[0])
+
+
+@dataclass
+class _Start:
+    """One initialisation's training state: what a checkpoint holds, and the last E-step's argmax."""
+
+    model: GaussianPolicy
+    opt: torch.optim.Optimizer
+    generator: torch.Generator
+    method: Method
+    metrics: list[dict[str, float]]
+    previous: torch.Tensor | None = None  # [T, N] argmax goals of the last E-step
+
+
+def _fresh_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method) -> _Start:
+    model = make_decoder(demos, cfg).to(device)
+    return _Start(model, flat_adam(model, cfg.lr), torch.Generator().manual_seed(cfg.seed), method, [])
+
+
+def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: TrainConfig, it: int,
+               restart: int, t0: float, monitor: Monitor | None) -> dict[str, float]:
+    """The M-step on an E-step's assignment, and the iteration's metrics row (appended to s)."""
+    objective, steps = m_step(s.model, s.opt, assignment.weights, data, s.method.loss, cfg, s.generator)
+    argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
+    changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
+    s.previous = argmax
+    row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
+           "m_steps": steps, **assignment.extras, "changed": changed,
+           **({"restart": restart} if cfg.restarts > 1 else {}),
+           "seconds": round(time.perf_counter() - t0, 3)}
+    if monitor is not None:
+        row.update(monitor(it, assignment.weights))
+    s.metrics.append(row)
+    return row
+
+
+def _choose_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
+                  data: TrainingData, t0: float, monitor: Monitor | None
+                  ) -> tuple[_Start, Assignment | None, int, list[float]]:
+    """EM restarts: each of cfg.restarts initialisations (seeds `restart_seed`) runs up to
+    restart_iterations EM steps, then one E-step scores it by its log evidence log p(a | o, G); the
+    best goes on (its scoring E-step is the next iteration's). Labels are never read. A method
+    whose E-step reports no evidence (a fixed assignment) keeps the first start.
+
+    Returns the chosen start, its pending assignment (None once settled), its index and every
+    restart's log evidence.
+    """
+    warmup = min(cfg.restart_iterations, cfg.max_iterations or cfg.iterations)
+    best: tuple[_Start, Assignment | None, int] | None = None
+    evidence: list[float] = []
+    for r in range(cfg.restarts):
+        s = _fresh_start(demos, replace(cfg, seed=restart_seed(cfg.seed, r)), device, copy.deepcopy(method))
+        for it in range(warmup):
+            row = _iteration(s, s.method.assign(s.model, data, it), data, cfg, it, r, t0, monitor)
+            if settled(cfg, it, row["changed"]):
+                break
+        pending = None if settled(cfg, len(s.metrics) - 1, s.metrics[-1]["changed"]) else \
+            s.method.assign(s.model, data, len(s.metrics))
+        score = pending.log_evidence if pending is not None else s.metrics[-1]["log_evidence"]
+        evidence.append(score)
+        if math.isnan(score):  # nothing to compare restarts by
+            return s, pending, r, evidence
+        if best is None or score > evidence[best[2]]:
+            best = (s, pending, r)
+    assert best is not None
+    return best[0], best[1], best[2], evidence
+
+
 def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
            stop_after: int | None) -> TrainResult:
     data = TrainingData.from_demonstrations(demos, device, cfg.candidates)
-    model = make_decoder(demos, cfg).to(device)
-    opt = flat_adam(model, cfg.lr)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    metrics: list[dict[str, float]] = []
+    s = _fresh_start(demos, cfg, device, method)
+    restart, evidence = 0, []
+    pending: Assignment | None = None  # the next iteration's E-step, when the restarts made it
     start, resumed_at = 0, -1
-    previous: torch.Tensor | None = None  # [T, N] argmax goals of the last E-step
     if run is not None:
         sweep_temp(run)  # what killed writers left here; we hold the folder's lock
         if resume and (run / CHECKPOINT).is_file():
@@ -290,57 +367,57 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
             if info["data"]["sha256"] != checksum(demos.unlabeled().arrays()):
                 raise InputError(f"--resume {run}: --data differs from the dataset the run started on")
             state = load_checkpoint(run / CHECKPOINT)
-            _restore(run, state, model, opt, generator, method, cfg)
+            _restore(run, state, s.model, s.opt, s.generator, s.method, cfg)
             argmax = state.get("argmax")
             if argmax is not None and tuple(argmax.shape) != data.shape[:2]:
                 raise InputError(f"--resume {run}: checkpoint.pt's argmax has shape {tuple(argmax.shape)}, "
                                  f"not the data's {data.shape[:2]}; start the run again with --force")
-            metrics = list(state["metrics"])
+            s.metrics = list(state["metrics"])
             start = resumed_at = int(state["iteration"])
-            previous = state.get("argmax")
+            s.previous = state.get("argmax")
+            restart, evidence = int(state.get("restart", 0)), list(state.get("restart_evidence", []))
         else:
             start_run(run, cfg, demos)
-    t0 = time.perf_counter() - (metrics[-1]["seconds"] if metrics else 0.0)
+    t0 = time.perf_counter() - (s.metrics[-1]["seconds"] if s.metrics else 0.0)
+    if cfg.restarts > 1 and start == 0:
+        # No checkpoint is written until the choice is made: a run killed before it starts over.
+        s, pending, restart, evidence = _choose_start(demos, cfg, device, method, data, t0, monitor)
+        start = len(s.metrics)
     cap = cfg.max_iterations or cfg.iterations
-    if metrics and settled(cfg, len(metrics) - 1, metrics[-1]["changed"]):
+    if s.metrics and settled(cfg, len(s.metrics) - 1, s.metrics[-1]["changed"]):
         start = cap  # killed after its last checkpoint, before model.pt: nothing left to train
     bar = tqdm(range(start, cap), desc=cfg.method, unit="it", disable=not progress, initial=start, total=cap)
     for it in bar:
         # E-step (or the fixed assignment of bc / oracle), then M-step.
-        if resumed_at == it:  # the first use of a checkpoint's method state tells if it fits
+        if pending is not None:
+            assignment, pending = pending, None
+        elif resumed_at == it:  # the first use of a checkpoint's method state tells if it fits
             try:
-                assignment = method.assign(model, data, it)
+                assignment = s.method.assign(s.model, data, it)
             except (RuntimeError, ValueError, IndexError) as e:
                 raise InputError(f"--resume {run}: checkpoint.pt's method state does not fit the run "
                                  f"({type(e).__name__}); start the run again with --force") from None
         else:
-            assignment = method.assign(model, data, it)
-        objective, steps = m_step(model, opt, assignment.weights, data, method.loss, cfg, generator)
-        argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
-        changed = math.nan if previous is None or it < 2 else float((argmax != previous).float().mean())
-        previous = argmax
-        row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
-               "m_steps": steps, **assignment.extras, "changed": changed,
-               "seconds": round(time.perf_counter() - t0, 3)}
-        if monitor is not None:
-            row.update(monitor(it, assignment.weights))
-        metrics.append(row)
+            assignment = s.method.assign(s.model, data, it)
+        row = _iteration(s, assignment, data, cfg, it, restart, t0, monitor)
         bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k in
                          ("log_evidence", "objective", "acc_step", "acc_episode")})
         if run is not None:
             save_checkpoint(run / CHECKPOINT, {
-                "iteration": it + 1, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                "generator": generator.get_state(), "method": method.state_dict(),
-                "metrics": metrics, "argmax": argmax})
-            write_metrics(run / METRICS, metrics)
-        if settled(cfg, it, changed) or (stop_after is not None and it + 1 >= stop_after):
+                "iteration": it + 1, "model": s.model.state_dict(), "optimizer": s.opt.state_dict(),
+                "generator": s.generator.get_state(), "method": s.method.state_dict(),
+                "metrics": s.metrics, "argmax": s.previous, "restart": restart,
+                "restart_evidence": evidence})
+            write_metrics(run / METRICS, s.metrics)
+        if settled(cfg, it, row["changed"]) or (stop_after is not None and it + 1 >= stop_after):
             break
+    metrics = s.metrics
     if run is not None and resumed_at == len(metrics):  # a resume that had nothing left to train:
         write_metrics(run / METRICS, metrics)  # a kill may have left it a row behind the checkpoint
     done = bool(metrics) and (len(metrics) >= cap or settled(cfg, len(metrics) - 1, metrics[-1]["changed"]))
     if run is not None and done:
-        save_model(run, model, method.state_dict())
-    return TrainResult(model=model, metrics=metrics)
+        save_model(run, s.model, s.method.state_dict())
+    return TrainResult(model=s.model, metrics=metrics, restart=restart, restart_evidence=evidence)
 
 
 callable_module(__name__)  # `from lga import train` calls train() (lga.surface)

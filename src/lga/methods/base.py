@@ -99,6 +99,16 @@ class TrainingData:
         return Inputs(self.obs[t, i], feats, self.goal_input(self.goals[t, g], pos)), self.actions[t, i]
 
 
+    def transitions(self) -> tuple[int, int]:
+        """(step transitions t-1 -> t between real steps, transitions into padding): what eps's
+        M-step divides by, and the padded tail that ragged episodes carry to H."""
+        total = self.n_episodes * (self.horizon - 1)
+        if self.mask is None:
+            return total, 0
+        lengths = self.mask.view(self.n_episodes, self.horizon).sum(1)  # [M]
+        real = int((lengths - 1).clamp_min(0).sum())
+        return real, total - real
+
     def step_candidates(self, start: int, stop: int) -> torch.Tensor | None:
         """The candidate goals of steps start..stop-1  [stop - start, N, C], or None (all)."""
         if self.candidates is None:

@@ -163,19 +163,19 @@ def exact_chain_posterior(log_lik: torch.Tensor, eps: float) -> tuple[torch.Tens
 
 # --- eps's M-step ---------------------------------------------------------------------------------
 
-def switch_rate_m_step(expected_switches: float, n_episodes: int, horizon: int,
-                       n_maps: int) -> float:
-    """eps = E[#switches] / (M (H - 1)), clamped to [EPS_FLOOR, 1 - 1/P].
+def switch_rate_m_step(expected_switches: float, transitions: int, n_maps: int) -> float:
+    """eps = E[#switches] / #transitions (M (H - 1) for M whole episodes of H steps), clamped to
+    [EPS_FLOOR, 1 - 1/P].
 
     The expected complete-data log prior is E[#stays] log(1 - eps) + E[#switches] log(eps/(P-1)),
     maximised at the switch share. The floor keeps EM from locking at eps = 0 (which yields no
     switches, hence eps = 0 again); the cap 1 - 1/P is the uniform transition, past which the
-    prior would prefer changing goals. H = 1 has no transitions: the floor.
+    prior would prefer changing goals. No transitions (H = 1): the floor.
     """
     cap = 1.0 - 1.0 / n_maps
-    if horizon < 2 or cap <= EPS_FLOOR:
+    if transitions < 1 or cap <= EPS_FLOOR:
         return min(EPS_FLOOR, cap)
-    return min(max(expected_switches / (n_episodes * (horizon - 1)), EPS_FLOOR), cap)
+    return min(max(expected_switches / transitions, EPS_FLOOR), cap)
 
 
 # --- exact Viterbi --------------------------------------------------------------------------------

@@ -76,10 +76,12 @@ class HardEMViterbi:
         log_lik = log_likelihood(model, data).double().cpu().view(m, h, n, k)  # [M, H, N, K]
         paths = chain_viterbi(log_lik, self.eps)  # [M, H, N]
         log_joint = float(chain_log_joint(log_lik, self.eps, paths).sum())
+        # A ragged episode's padding (log-likelihood 0) never switches on the best path: staying
+        # scores log(1 - eps) > log(eps / (P - 1)). So only its real transitions are counted.
         switches = float((paths[:, 1:] != paths[:, :-1]).any(-1).sum())
         used = self.eps
         if self.cfg.learn_switch_rate:
-            self.eps = switch_rate_m_step(switches, m, h, math.perm(k, n))
+            self.eps = switch_rate_m_step(switches, data.transitions()[0], math.perm(k, n))
         weights = torch.nn.functional.one_hot(paths.reshape(t, n), k).to(data.goals)
         return Assignment(weights.to(data.device), log_joint, {"switch_rate": used, "switches": switches})
 

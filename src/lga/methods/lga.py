@@ -100,10 +100,14 @@ class LatentGoalAllocation:
         if self.cfg.posterior == "chain":
             lam, log_evidence, switches = chain_e_step(log_likelihood(model, data), data.horizon, self.eps)
             used = self.eps
+            real, padded = data.transitions()
+            # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
+            # its prior alone: eps expected switches per padded transition, none of them data.
+            switches = max(switches - used * padded, 0.0)
             if self.cfg.learn_switch_rate:
                 # M-step for the switch rate: eps = expected switches / transitions.
                 _, n, k = data.shape
-                self.eps = switch_rate_m_step(switches, data.n_episodes, data.horizon, math.perm(k, n))
+                self.eps = switch_rate_m_step(switches, real, math.perm(k, n))
             return Assignment(lam, log_evidence, {"switch_rate": used, "switches": switches})
         lam, log_evidence = self.posterior(model, data)
         if self.cfg.update_prior:
