@@ -9,7 +9,8 @@ and batch size B, measured side by side:
    (reset + 25 steps per episode, random actions drawn before timing). At B = 1 also through
    the whole-episode entry point ``NavEnv.rollout_episode`` with a policy that replays the same
    pre-drawn actions ("rollout_episode").
-2. The previous NavEnv (``benchmarks/navenv_previous.py``, main at cf7270c), the same way.
+2. The previous NavEnv (``src/lga/env.py`` of main at cf7270c, before the fused kernels, read
+   from git with ``git show`` and imported beside today's), the same way.
 3. Farama ``mpe2.simple_spread_v3.parallel_env(N, continuous_actions=True, max_cycles=25)``,
    one PettingZoo parallel env (B = 1), with pre-drawn actions.
 4. JaxMARL's ``MPE_simple_spread_v3`` (continuous) under ``jax.jit(jax.vmap(env.step))``, only
@@ -37,11 +38,14 @@ round and at the end (all in ``--json``): a busy machine slows every row, uneven
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -51,17 +55,15 @@ from typing import Any
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from navenv_previous import NavEnv as PreviousNavEnv  # noqa: E402
-
-from lga.config import EnvConfig  # noqa: E402
-from lga.env import NavEnv  # noqa: E402
+from lga.config import EnvConfig
+from lga.env import NavEnv
 
 HORIZON = 25
 OURS = "lga NavEnv"
 OURS_EPISODE = "lga NavEnv.rollout_episode"
 OURS_STEPS = "lga NavEnv steps (no reset)"
-PREVIOUS = "previous NavEnv (cf7270c)"
+PREVIOUS_REF = "cf7270c"
+PREVIOUS = f"previous NavEnv ({PREVIOUS_REF})"
 MPE2 = "mpe2 simple_spread_v3"
 JAXMARL = "JaxMARL MPE_simple_spread_v3"
 FLOOR_COPY = "floor: copy of the bytes"
@@ -237,9 +239,31 @@ def jaxmarl_available() -> bool:
     return True
 
 
+def previous_navenv() -> type | None:
+    """The NavEnv of main at PREVIOUS_REF, read from this repository's git history and imported as
+    the module `navenv_previous` (it needs only lga.config.EnvConfig, whose fields it reads are
+    unchanged); None where git or the history is missing (an sdist, a shallow clone)."""
+    repo = Path(__file__).resolve().parent.parent
+    shown = subprocess.run(["git", "-C", str(repo), "show", f"{PREVIOUS_REF}:src/lga/env.py"],
+                           capture_output=True, text=True)
+    if shown.returncode != 0:
+        return None
+    path = Path(tempfile.mkdtemp(prefix="navenv-previous-")) / "navenv_previous.py"
+    path.write_text(shown.stdout)
+    spec = importlib.util.spec_from_file_location("navenv_previous", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["navenv_previous"] = module  # its dataclasses look their module up by name
+    spec.loader.exec_module(module)
+    return module.NavEnv
+
+
 def build_rows(agents: list[int], batches: dict[int, list[int]], seed: int,
                with_jax: bool, with_previous: bool) -> list[Row]:
     rows: list[Row] = []
+    previous = previous_navenv() if with_previous else None
+    if with_previous and previous is None:
+        print(f"note: no git history of {PREVIOUS_REF} here; the previous NavEnv is skipped")
     for n in agents:
         cfg = EnvConfig(n_agents=n, n_goals=n, horizon=HORIZON)
         rows.append(Row(MPE2, n, 1, HORIZON, mpe2_runner(n, seed)))
@@ -252,9 +276,8 @@ def build_rows(agents: list[int], batches: dict[int, list[int]], seed: int,
                                 rollout_episodes(NavEnv(cfg, batch_size=1), actions)))
             else:
                 rows.append(Row(OURS_STEPS, n, b, HORIZON * b, steps_only(ours, actions)))
-            if with_previous:
-                rows.append(Row(PREVIOUS, n, b, HORIZON * b,
-                                episodes(PreviousNavEnv(cfg, batch_size=b), actions)))
+            if previous is not None:
+                rows.append(Row(PREVIOUS, n, b, HORIZON * b, episodes(previous(cfg, batch_size=b), actions)))
             if with_jax:
                 rows.append(Row(JAXMARL, n, b, b, jaxmarl_runner(n, b, seed)))
             if b > 1:
