@@ -64,7 +64,18 @@ V1_LACKS = ("the final observation", "terminations and truncations", "agent posi
 
 
 def check_metadata(meta: Any, where: str = "metadata") -> dict[str, Any]:
-    """Metadata of known fields with the right types, and an env that is a valid environment."""
+    """Metadata of known fields with the right types (METADATA_SCHEMA) and at least one episode.
+
+    Args:
+        meta: the parsed metadata.json (or a user's metadata dict).
+        where: its name in the error message.
+
+    Returns:
+        `meta` itself, unchanged, once it fits.
+
+    Raises:
+        InputError: a field of the wrong type, or episodes < 1.
+    """
     fix = "fix the metadata (docs/dataset-format.md) or regenerate the dataset"
     validate(meta, METADATA_SCHEMA, where, fix)
     if "episodes" in meta and meta["episodes"] < 1:
@@ -73,7 +84,15 @@ def check_metadata(meta: Any, where: str = "metadata") -> dict[str, Any]:
 
 
 def check_env(meta: dict[str, Any]) -> None:
-    """The metadata's env, where given, must be an environment lga can build (for evaluation)."""
+    """The metadata's env, where given, must be an environment lga can build (for evaluation).
+
+    Args:
+        meta: dataset metadata; its "env" entry, if any, is read as EnvConfig fields (fields
+            EnvConfig does not know are ignored).
+
+    Raises:
+        InputError: EnvConfig refuses the values.
+    """
     env = meta.get("env")
     if env:
         names = {f.name for f in fields(EnvConfig)}
@@ -149,7 +168,14 @@ def _shaped(name: str, arr: np.ndarray | None, want: tuple[int, ...], meaning: s
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
-    """SHA-256 over every array's name, dtype, shape and bytes, in name order."""
+    """SHA-256 over every array's name, dtype, shape and bytes, in name order.
+
+    Args:
+        arrays: {entry name: array}, as `Demonstrations.arrays()` gives them.
+
+    Returns:
+        The hex digest (64 characters); the same arrays give the same digest on any machine.
+    """
     h = hashlib.sha256()
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
@@ -165,7 +191,19 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
 def default_ends(m: int, h: int, n: int, lengths: np.ndarray | None,
                  terminations: np.ndarray | None) -> np.ndarray:
     """Truncations where none are given: every agent not terminated is truncated at its
-    episode's last step  [M, H, N] bool."""
+    episode's last step  [M, H, N] bool.
+
+    Args:
+        m: episodes M.
+        h: the horizon H.
+        n: agents N.
+        lengths: [M] steps of each episode; None: every episode has H.
+        terminations: [M, H, N] bool; agents that terminate at their last step are not also
+            truncated. None: none terminates.
+
+    Returns:
+        [M, H, N] bool, True at step lengths[m] - 1 (H - 1) for every agent not terminated.
+    """
     last = np.full(m, h - 1) if lengths is None else lengths - 1
     trunc = np.zeros((m, h, n), dtype=bool)
     trunc[np.arange(m), last] = True
@@ -176,7 +214,17 @@ def default_ends(m: int, h: int, n: int, lengths: np.ndarray | None,
 
 def zero_padding(arr: np.ndarray, lengths: np.ndarray, extra: int) -> np.ndarray:
     """`arr` [M, T, ...] with the steps from `lengths + extra` on set to zero (a copy, if any
-    of them was not zero already); extra is 1 for arrays holding the final step."""
+    of them was not zero already); extra is 1 for arrays holding the final step.
+
+    Args:
+        arr: [M, T, ...] per-step array (T = H or H + 1).
+        lengths: [M] steps of each episode.
+        extra: steps kept past each length: 1 where arr holds the final observation (T = H + 1),
+            0 otherwise.
+
+    Returns:
+        `arr` itself when its padding is already zero, else a zeroed copy.
+    """
     pad = np.arange(arr.shape[1])[None, :] >= (lengths + extra)[:, None]  # [M, T]
     if not arr[pad].any():
         return arr
@@ -251,8 +299,10 @@ class Demonstrations:
             positions: optional [M, H+1, N, G]; when given the decoder sees the goal relative
                 to them, otherwise the absolute goal.
             features: optional [M, H+1, N, F] vector beside the observation (e.g. velocity).
-            terminations, truncations: optional [M, H, N] bools; by default every agent is
-                truncated at its episode's last step.
+            terminations: optional [M, H, N] bools: the agent's episode ended there (none
+                by default).
+            truncations: optional [M, H, N] bools: cut off there; by default every agent not
+                terminated is truncated at its episode's last step.
             lengths: optional [M] steps of each episode, for episodes of different lengths
                 (steps from `lengths[m]` on are padding, masked out of training).
             n_actions: the number of discrete actions (required with discrete actions).
@@ -380,6 +430,7 @@ class Demonstrations:
 
     @property
     def n_episodes(self) -> int:
+        """M: the number of episodes."""
         return int(self.actions.shape[0])
 
     @property
@@ -389,18 +440,22 @@ class Demonstrations:
 
     @property
     def n_agents(self) -> int:
+        """N: the number of agents."""
         return int(self.actions.shape[2])
 
     @property
     def n_goals(self) -> int:
+        """K: the number of candidate goals per step."""
         return int(self.goals.shape[2])
 
     @property
     def goal_dim(self) -> int:
+        """G: the dimension of a goal (2 for lga's landmarks)."""
         return int(self.goals.shape[3])
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
+        """One agent's observation shape: (D,) for vectors, (C, H, W) for images."""
         return tuple(int(d) for d in self.observations.shape[3:])
 
     @property
@@ -411,41 +466,73 @@ class Demonstrations:
     # ------------------------------------------------------------------ what a learner reads
 
     def step_observations(self) -> np.ndarray:
-        """The observation each action was taken on  [M, H, N, *obs_shape]."""
+        """The observation each action was taken on  [M, H, N, *obs_shape].
+
+        Returns:
+            A view without the final observation (format 2); format 1's observations as they are.
+        """
         return self.observations[:, :self.horizon]
 
     def step_goals(self) -> np.ndarray:
-        """G^t at each step an action was taken  [M, H, K, G]."""
+        """G^t at each step an action was taken  [M, H, K, G].
+
+        Returns:
+            A view of `goals` without a final step, if it has one.
+        """
         return self.goals[:, :self.horizon]
 
     def step_features(self) -> np.ndarray | None:
-        """The vector beside the observation at each step  [M, H, N, F], if any."""
+        """The vector beside the observation at each step  [M, H, N, F], if any.
+
+        Returns:
+            A view of `features` without the final step; None when the dataset has none.
+        """
         return None if self.features is None else self.features[:, :self.horizon]
 
     def step_positions(self) -> np.ndarray | None:
         """Each agent's position at each step  [M, H, N, G], the origin of its relative goal:
         the `positions` array, lga's own layout's observations[..., 2:4] in format 1, or None
-        (the decoder then sees the absolute goal)."""
+        (the decoder then sees the absolute goal).
+
+        Returns:
+            [M, H, N, G] view, or None for a format-2 dataset without positions.
+        """
         if self.version == 1:
             return self.observations[..., 2:4]
         return None if self.positions is None else self.positions[:, :self.horizon]
 
     def step_mask(self) -> np.ndarray | None:
-        """Which steps are real (not padding)  [M, H] bool, or None when every episode has H."""
+        """Which steps are real (not padding)  [M, H] bool, or None when every episode has H.
+
+        Returns:
+            [M, H] bool, True for t < lengths[m]; None without `lengths`.
+        """
         if self.lengths is None:
             return None
         return np.arange(self.horizon)[None, :] < self.lengths[:, None]
 
     def unlabeled(self) -> Demonstrations:
-        """The same data without the hidden assignment: what every non-oracle learner gets."""
+        """The same data without the hidden assignment: what every non-oracle learner gets.
+
+        Returns:
+            A copy with hidden_assignments None, sharing every other array.
+        """
         return replace(self, hidden_assignments=None)
 
     def lacks(self) -> list[str]:
-        """What this dataset's format cannot hold (empty for format 2)."""
+        """What this dataset's format cannot hold (empty for format 2).
+
+        Returns:
+            Phrases for messages (V1_LACKS) for format 1, [] for format 2.
+        """
         return list(V1_LACKS) if self.version == 1 else []
 
     def note(self) -> str:
-        """One line on what a format-1 dataset lacks, or '' for format 2."""
+        """One line on what a format-1 dataset lacks, or '' for format 2.
+
+        Returns:
+            The note `lga inspect`, `train` and `export` print, or "".
+        """
         if self.version != 1:
             return ""
         return (f"note: format-1 dataset: no {'; no '.join(self.lacks())}. It trains as before; "
@@ -453,7 +540,19 @@ class Demonstrations:
                 "save your arrays with H+1 observations)")
 
     def subset(self, episodes: int, start: int = 0) -> Demonstrations:
-        """`episodes` consecutive episodes from episode `start` (by default the first ones)."""
+        """`episodes` consecutive episodes from episode `start` (by default the first ones).
+
+        Args:
+            episodes: how many episodes, at least 1.
+            start: the index of the first.
+
+        Returns:
+            A dataset of those episodes (every per-episode array sliced, metadata["episodes"]
+            updated).
+
+        Raises:
+            InputError: the range does not lie within the dataset.
+        """
         if not (1 <= episodes and 0 <= start and start + episodes <= self.n_episodes):
             raise InputError(f"episodes {start}..{start + episodes - 1}: the dataset has "
                              f"{self.n_episodes} (0..{self.n_episodes - 1})")
@@ -465,7 +564,15 @@ class Demonstrations:
     def as_v1(self) -> Demonstrations:
         """The format-1 view of data in lga's own layout (the H observations actions were taken
         on, 2-D forces and goals, positions equal to observations[..., 2:4], full episodes):
-        exactly the arrays, and so the checksum, format 1 gave the same data."""
+        exactly the arrays, and so the checksum, format 1 gave the same data.
+
+        Returns:
+            `self` for a format-1 dataset, else a new format-1 dataset (no final observation,
+            positions, features or end flags).
+
+        Raises:
+            InputError: the data is not in that layout.
+        """
         if self.version == 1:
             return self
         n = self.n_agents
@@ -487,7 +594,12 @@ class Demonstrations:
     # ----------------------------------------------------------------------------- files
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Every array the dataset holds, by its file entry name (hidden labels as `assignments`)."""
+        """Every array the dataset holds, by its file entry name (hidden labels as `assignments`).
+
+        Returns:
+            {entry name: array}, the optional ones only where present; what `save` writes and
+            `checksum` hashes.
+        """
         out = {"observations": self.observations, "actions": self.actions, "goals": self.goals}
         for name, value in (("positions", self.positions), ("features", self.features),
                             ("rewards", self.rewards), ("assignments", self.hidden_assignments),
@@ -582,7 +694,12 @@ class Demonstrations:
         return demos
 
     def summary(self) -> str:
-        """A short human-readable description."""
+        """A short human-readable description (what `lga inspect DATA` prints).
+
+        Returns:
+            Several lines: sizes, format, observation and action kinds, lengths, rewards, whether
+            labels are present, action statistics, known metadata, and the format-1 note.
+        """
         kind = (f"discrete actions ({self.n_actions})" if self.discrete
                 else f"continuous actions A={self.actions.shape[3]}")
         lines = [f"episodes M={self.n_episodes}  horizon H={self.horizon}  agents N={self.n_agents}  "
@@ -617,7 +734,14 @@ class Demonstrations:
 
 
 def gib(n: int) -> str:
-    """A byte count for a message: MiB, GiB or TiB."""
+    """A byte count for a message: MiB, GiB or TiB.
+
+    Args:
+        n: bytes.
+
+    Returns:
+        Three significant digits and the largest unit of TiB / GiB it reaches, else MiB ("0.5 MiB").
+    """
     for unit, size in (("TiB", 1024**4), ("GiB", 1024**3)):
         if n >= size:
             return f"{n / size:.3g} {unit}"
@@ -626,7 +750,19 @@ def gib(n: int) -> str:
 
 def check_zip_directory(fp: IO[bytes], size: int, where: str, fix: str = FIX_FILE,
                         max_entries: int = MAX_ENTRIES) -> None:
-    """Read a zip's end record ourselves: refuse a directory too large to parse in memory."""
+    """Read a zip's end record ourselves: refuse a directory too large to parse in memory.
+
+    Args:
+        fp: the open archive (binary, seekable); left at offset 0.
+        size: the file's size in bytes.
+        where: the file's name in the message.
+        fix: what the user should do, appended to the message.
+        max_entries: the most entries the directory may list.
+
+    Raises:
+        InputError: no end record (not a zip, or truncated), a damaged zip64 record, more than
+            max_entries entries or a directory over MAX_DIRECTORY_BYTES.
+    """
     tail_len = min(size, 22 + 65535)
     fp.seek(size - tail_len)
     tail = fp.read(tail_len)

@@ -25,7 +25,14 @@ _SUFFIX_BYTES = len(".lga-4294967295-01234567.tmp") + 1  # the pattern's bytes b
 
 
 def name_max(folder: Path) -> int:
-    """The longest file name (in bytes) the file system under `folder` takes."""
+    """The longest file name (in bytes) the file system under `folder` takes.
+
+    Args:
+        folder: an existing folder on the file system in question.
+
+    Returns:
+        The limit in bytes; NAME_MAX (255) where the OS cannot say (no such folder, no pathconf).
+    """
     try:
         return int(os.pathconf(folder, "PC_NAME_MAX"))
     except (OSError, ValueError):
@@ -39,13 +46,31 @@ def _stem(name: str, limit: int) -> str:
 
 
 def temp_name(path: Path) -> str:
+    """A fresh temporary file name for `path`, `.<name>.lga-<pid>-<random>.tmp`, its stem cut
+    so the whole fits the file system of the folder (so sweep_temp can tell whose it is).
+
+    Args:
+        path: the final file; its folder's file system sets the length limit.
+
+    Returns:
+        The bare file name (no folder), unique per call through 8 random hex digits.
+    """
     return f".{_stem(path.name, name_max(path.parent))}.lga-{os.getpid()}-{secrets.token_hex(4)}.tmp"
 
 
 def check_target(path: str | Path, field: str = "--out") -> None:
     """Refuse, before any work, a path the file system cannot hold: a name over its length
     limit, or a part of the path that is a file. What the OS alone can tell (permissions, a
-    full disk) is its error at the write, after which nothing under a final name has changed."""
+    full disk) is its error at the write, after which nothing under a final name has changed.
+
+    Args:
+        path: the file or folder about to be written (it need not exist yet).
+        field: the option the error message names ("--out").
+
+    Raises:
+        InputError: a part of the path is longer than the file system takes, or the nearest
+            existing ancestor is a file.
+    """
     path = Path(path)
 
     def check_names(limit: int) -> None:
@@ -65,7 +90,14 @@ def check_target(path: str | Path, field: str = "--out") -> None:
 
 def pid_alive(pid: int) -> bool:
     """Whether a process with this id is running (one we may not signal counts as running; a
-    zombie, ended but not yet reaped by its parent, does not)."""
+    zombie, ended but not yet reaped by its parent, does not).
+
+    Args:
+        pid: a process id; 0 and negative ids are nobody's (os.kill would signal a group).
+
+    Returns:
+        True for a live process, False for none, a zombie or an id no process can have.
+    """
     if pid <= 0:
         return False
     try:
@@ -86,6 +118,13 @@ def sweep_temp(folder: str | Path, target: str | None = None) -> list[Path]:
 
     With `target`, only those of that final file name. Files of other patterns, and those
     of a live process (which may still rename them into place), are left alone.
+
+    Args:
+        folder: the folder to sweep (not recursive); a missing one, or a file, has nothing.
+        target: a final file name ("model.pt"): sweep only its temporary files; None: all.
+
+    Returns:
+        The paths removed.
     """
     folder = Path(folder)
     stem = None if target is None else _stem(target, name_max(folder))
@@ -106,7 +145,14 @@ def sweep_temp(folder: str | Path, target: str | None = None) -> list[Path]:
 
 
 def temp_files(root: str | Path) -> list[Path]:
-    """Every file of our temporary pattern under `root` (any process's), for checks and tests."""
+    """Every file of our temporary pattern under `root` (any process's), for checks and tests.
+
+    Args:
+        root: the folder searched, recursively.
+
+    Returns:
+        The matching paths, sorted.
+    """
     return sorted(p for p in Path(root).rglob(".*.tmp") if _TEMP.match(p.name))
 
 
@@ -117,6 +163,14 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
     An interrupted or failing write leaves any existing file at `path` untouched and no
     half-written file under the final name; leftovers of killed writers of the same file are
     swept first. The file gets the usual permissions (0666 less the umask).
+
+    Args:
+        path: the final file; its folder is created if missing.
+        mode: os.fdopen's mode, "wb" for bytes or "w" for text.
+
+    Yields:
+        The open temporary file; it is flushed, fsynced and renamed to `path` when the
+        with-block ends without an exception, and removed when it raises.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,15 @@ def _key(folder: Path) -> str:
 
 
 def owner(folder: str | Path) -> tuple[int | None, str]:
-    """(PID, what it does) recorded in FOLDER/.lock by its last exclusive owner, if any."""
+    """(PID, what it does) recorded in FOLDER/.lock by its last exclusive owner, if any.
+
+    Args:
+        folder: the locked folder.
+
+    Returns:
+        (pid, what): pid None when there is no readable lock file or it records no PID (a
+        clean end truncates it); what "" when nothing is recorded.
+    """
     try:
         text = (Path(folder) / LOCK).read_text(errors="replace")[:400]
     except OSError:
@@ -44,6 +52,15 @@ def owner(folder: str | Path) -> tuple[int | None, str]:
 
 
 def in_use_message(folder: Path) -> str:
+    """The message of an InUse error: the owner's PID and work where a live other process
+    recorded them, else that a reader holds the folder for a moment.
+
+    Args:
+        folder: the folder whose lock could not be taken.
+
+    Returns:
+        One line ending in what to do.
+    """
     pid, what = owner(folder)
     if pid is not None and pid != os.getpid() and pid_alive(pid):
         return f"{folder} is in use by PID {pid}" + (f" ({what})" if what else "") + \
@@ -52,7 +69,15 @@ def in_use_message(folder: Path) -> str:
 
 
 def is_locked(folder: str | Path) -> bool:
-    """Whether another process holds the folder's lock (exclusively); creates nothing."""
+    """Whether another process holds the folder's lock (exclusively); creates nothing.
+
+    Args:
+        folder: the folder to probe (a shared, non-blocking flock on its lock file).
+
+    Returns:
+        True when another process owns it exclusively; False when this process holds it, it
+        has no lock file or the file cannot be opened, or only readers hold it.
+    """
     folder = Path(folder)
     if folder.exists() and _key(folder) in _held:
         return False  # this process owns it
@@ -76,6 +101,18 @@ def hold(folder: str | Path, what: str, shared: bool = False, wait: bool = False
     Not `wait`: another owner is an `InUse` error naming its PID. `wait`: block until it is
     done (a process that dies releases the lock). An exclusive hold creates the folder and its
     lock file; a shared one on a folder without a lock file holds nothing (nobody writes it).
+
+    Args:
+        folder: the folder to own.
+        what: what the owner does ("lga train"), written with its PID into the lock file for
+            the message another process gets (exclusive holds only).
+        shared: take a reader's lock, which many processes may hold while no writer does.
+        wait: block until the lock is free instead of raising.
+
+    Raises:
+        InUse: another process owns the folder (not `wait`; a reader holding it shared is
+            waited for up to 2 s first).
+        RuntimeError: an exclusive hold inside this process's own shared hold (a bug).
     """
     folder = Path(folder)
     if folder.exists() and (key := _key(folder)) in _held:

@@ -50,7 +50,16 @@ RANGES: dict[str, tuple[float, float, bool]] = {
 
 
 def in_range(flag: str, value: float, bounds: tuple[float, float, bool] | None) -> None:
-    """Raise argparse's error for a value outside `bounds` (low, high, low excluded)."""
+    """Raise argparse's error for a value outside `bounds` (low, high, low excluded).
+
+    Args:
+        flag: the option named in the message ("--lr").
+        value: the parsed number.
+        bounds: (low, high, low excluded) from RANGES; None accepts any value.
+
+    Raises:
+        argparse.ArgumentTypeError: below low (or equal to it when excluded) or above high.
+    """
     if bounds is None:
         return
     low, high, open_low = bounds
@@ -60,6 +69,15 @@ def in_range(flag: str, value: float, bounds: tuple[float, float, bool] | None) 
 
 
 def flag_of(f: dataclasses.Field) -> str:
+    """The command-line flag of a config field: `--` and its metadata's `flag` or its name, with
+    dashes for underscores.
+
+    Args:
+        f: a field of a config dataclass (lga.config.opt sets its metadata).
+
+    Returns:
+        The flag, e.g. "--steps-per-iteration".
+    """
     return "--" + (f.metadata.get("flag") or f.name).replace("_", "-")
 
 
@@ -127,6 +145,16 @@ def add_fields(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: t
     `defaults` is the instance whose values the help shows (e.g. a preset's config), and
     `also` a (label, instance) whose differing values the help names too (another preset).
     Options not given on the command line are left unset (None) in the parsed namespace.
+
+    Args:
+        parser: the parser or argument group the options go to.
+        cls: the config dataclass.
+        defaults: an instance of `cls` whose values the help shows; None: `cls()`.
+        skip: field names (at any nesting level) to leave out.
+        prefix: prepended to each option's dest; nested fields get "<field>." (dest
+            "model.hidden"), which `given` reads back.
+        also: (label, instance of `cls`) whose values, where they differ from `defaults`, the
+            help names as "(label: value)".
     """
     defaults = defaults if defaults is not None else cls()
     hints = typing.get_type_hints(cls)
@@ -164,7 +192,18 @@ def add_fields(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: t
 
 def given(args: argparse.Namespace, cls: type, skip: tuple[str, ...] = (),
           prefix: str = "") -> dict[str, Any]:
-    """The fields of `cls` the user set on the command line, nested ones as dicts."""
+    """The fields of `cls` the user set on the command line, nested ones as dicts.
+
+    Args:
+        args: the namespace parsed from options made by `add_fields`.
+        cls: the same config dataclass.
+        skip: the same field names left out.
+        prefix: the same dest prefix.
+
+    Returns:
+        {field: value} of the options given (not None), a nested dataclass's as a dict of its
+        own given fields, absent when none was given; ready for `apply`.
+    """
     out: dict[str, Any] = {}
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -182,7 +221,18 @@ def given(args: argparse.Namespace, cls: type, skip: tuple[str, ...] = (),
 
 
 def apply(base: T, changes: dict[str, Any]) -> T:
-    """`base` with `changes` (from `given`) applied; an invalid value is an InputError."""
+    """`base` with `changes` (from `given`) applied; an invalid value is an InputError.
+
+    Args:
+        base: a config dataclass instance; it is not changed.
+        changes: {field: value}, a dict value for a nested dataclass field applied to it in turn.
+
+    Returns:
+        A new instance of base's class (its __post_init__ checks run again).
+
+    Raises:
+        InputError: an unknown field, or a value the dataclass refuses.
+    """
     values = {}
     for name, value in changes.items():
         if isinstance(value, dict) and dataclasses.is_dataclass(getattr(base, name)):

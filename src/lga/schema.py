@@ -25,7 +25,20 @@ NAN_OK = "float-or-nan"  # a float field that may hold NaN (e.g. accuracy of unl
 
 def parse_json(text: str | bytes, where: str, fix: str, nan_ok: bool = False) -> Any:
     """json.loads with Infinity (and, unless `nan_ok`, NaN) refused and nesting bounded; every
-    failure is an InputError. NaN is taken where Python's json wrote it for a missing number."""
+    failure is an InputError. NaN is taken where Python's json wrote it for a missing number.
+
+    Args:
+        text: the JSON document (bytes are decoded as json.loads does: UTF-8/16/32).
+        where: what the text is, for the message ("config.json").
+        fix: what the user should do, appended to the message.
+        nan_ok: accept NaN (as math.nan); Infinity and -Infinity are refused either way.
+
+    Returns:
+        The parsed value, nested at most MAX_DEPTH lists / objects deep.
+
+    Raises:
+        InputError: invalid JSON, a refused constant, or nesting deeper than MAX_DEPTH.
+    """
     def constant(name: str) -> Any:
         if nan_ok and name == "NaN":
             return math.nan
@@ -45,6 +58,17 @@ def _short(e: Exception) -> str:
 
 
 def check_depth(value: Any, where: str, fix: str) -> None:
+    """Refuse a parsed JSON value nested more than MAX_DEPTH lists / objects deep (checked
+    without recursion, so any depth is safe to check).
+
+    Args:
+        value: a parsed JSON value.
+        where: what the value is, for the message.
+        fix: what the user should do, appended to the message.
+
+    Raises:
+        InputError: nested deeper than MAX_DEPTH.
+    """
     stack = [(value, 0)]
     while stack:
         v, d = stack.pop()
@@ -95,7 +119,21 @@ def _fits(value: Any, schema: Any) -> bool:
 
 
 def validate(value: Any, schema: Any, where: str, fix: str) -> None:
-    """Raise an InputError naming the first field of `value` that does not fit `schema`."""
+    """Raise an InputError naming the first field of `value` that does not fit `schema`.
+
+    Args:
+        value: a parsed JSON value.
+        schema: its schema (the module docstring's forms: a type, Any, a tuple of
+            alternatives, [item schema] or {field: schema, "*": every other value's}).
+        where: the value's name in the message; fields extend it ("config.json.train.lr",
+            "...seeds[2]").
+        fix: what the user should do, appended to the message.
+
+    Raises:
+        InputError: the first value (depth first) that does not fit; fields the schema does
+            not name are not checked.
+        TypeError: `schema` is not one of the forms (a bug, not input).
+    """
     if not _fits(value, schema):
         raise InputError(f"{where}: expected {_name(schema)}, got {_show(value)}; {fix}")
     if isinstance(schema, tuple):
@@ -119,13 +157,32 @@ def _show(value: Any) -> str:
 
 
 def require(value: dict[str, Any], keys: tuple[str, ...], where: str, fix: str) -> None:
+    """Refuse an object that lacks any of `keys` (validate allows missing fields).
+
+    Args:
+        value: a parsed JSON object.
+        keys: the fields it must have.
+        where: the object's name in the message.
+        fix: what the user should do, appended to the message.
+
+    Raises:
+        InputError: naming every missing key.
+    """
     missing = [k for k in keys if k not in value]
     if missing:
         raise InputError(f"{where}: missing {', '.join(missing)}; {fix}")
 
 
 def of_dataclass(cls: type) -> dict[str, Any]:
-    """The schema of a config dataclass's fields (nested dataclasses included) from its hints."""
+    """The schema of a config dataclass's fields (nested dataclasses included) from its hints.
+
+    Args:
+        cls: a dataclass whose fields are int, float, str, bool, Literal, optional, tuple
+            (typed by its first element) or dataclasses; any other hint becomes Any.
+
+    Returns:
+        {field: schema}; a Literal field is a str (its choices are not checked here).
+    """
     out: dict[str, Any] = {}
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
