@@ -75,6 +75,14 @@ def scaled_env_config(n_agents: int, n_goals: int | None = None, **overrides: An
     (crowding); scaling only the arena still leaves 0.83 at N = 10 and 0.35 at N = 50 with 25
     steps (distance); with both, 0.95 at N = 10, 20 and 50, with 0.05 colliding pairs per
     agent-step (0.03 at N = 3). `overrides` set any other EnvConfig field.
+
+    Args:
+        n_agents: N.
+        n_goals: K; None: K = N.
+        **overrides: other EnvConfig fields; "arena" or "horizon" here replace the scaled values.
+
+    Returns:
+        The EnvConfig (its own checks apply: an invalid field is a ValueError).
     """
     fields = {**scaled_arena(n_agents), **overrides}
     return EnvConfig(n_agents=n_agents, n_goals=n_agents if n_goals is None else n_goals, **fields)
@@ -83,7 +91,15 @@ def scaled_env_config(n_agents: int, n_goals: int | None = None, **overrides: An
 def scaled_arena(n_agents: int) -> dict[str, Any]:
     """The arena half-side and horizon of `scaled_env_config` for N agents, as explicit
     EnvConfig values (what `lga generate --scaled-arena` stores, so a stored config never
-    scales twice)."""
+    scales twice).
+
+    Args:
+        n_agents: N; N <= 3 gives the paper's arena and horizon.
+
+    Returns:
+        {"arena": half-side in world units, paper's x max(1, sqrt(N / 3)); "horizon": steps,
+        25 x the same factor rounded up}.
+    """
     scale = max(1.0, math.sqrt(n_agents / PAPER_AGENTS))
     paper = EnvConfig()
     return {"arena": paper.arena * scale, "horizon": math.ceil(paper.horizon * scale - 1e-9)}
@@ -113,7 +129,15 @@ class StepResult:
 
 
 def to_mpe2_action(u: np.ndarray) -> np.ndarray:
-    """Map our native force command [..., 2] in [-1, 1] to mpe2's continuous action [..., 5]."""
+    """Map our native force command [..., 2] in [-1, 1] to mpe2's continuous action [..., 5].
+
+    Args:
+        u: [..., 2] force commands; values outside [-1, 1] are clipped first, as the env does.
+
+    Returns:
+        [..., 5] = [no_op 0, left max(-u_x, 0), right max(u_x, 0), down max(-u_y, 0),
+        up max(u_y, 0)], each in [0, 1].
+    """
     u = np.clip(u, -1.0, 1.0)
     zero = np.zeros_like(u[..., 0])
     return np.stack(
@@ -124,7 +148,14 @@ def to_mpe2_action(u: np.ndarray) -> np.ndarray:
 
 
 def other_agent_index(n_agents: int) -> torch.Tensor:
-    """[N, N-1] indices of the other agents of each agent, in increasing order."""
+    """[N, N-1] indices of the other agents of each agent, in increasing order.
+
+    Args:
+        n_agents: N.
+
+    Returns:
+        [N, N-1] long on the CPU: row i is 0..N-1 without i (the observation's order of others).
+    """
     idx = torch.arange(n_agents)
     return torch.stack([idx[idx != i] for i in range(n_agents)])
 
@@ -136,14 +167,29 @@ def _cached_other_agent_index(n_agents: int, device: torch.device) -> torch.Tens
 
 
 def observe(pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
-    """o_i = (own velocity, own position, other agents' positions relative to i)  [B, N, obs_dim]."""
+    """o_i = (own velocity, own position, other agents' positions relative to i)  [B, N, obs_dim].
+
+    Args:
+        pos: [B, N, 2] agent positions.
+        vel: [B, N, 2] agent velocities.
+
+    Returns:
+        [B, N, 4 + 2 (N-1)]: v_i, p_i, then p_j - p_i for j != i in increasing j.
+    """
     others = _cached_other_agent_index(pos.shape[1], pos.device)  # [N, N-1]
     rel = pos[:, others, :] - pos[:, :, None, :]  # [B, N, N-1, 2]
     return torch.cat([vel, pos, rel.flatten(2)], dim=-1)
 
 
 def obs_position(obs: torch.Tensor) -> torch.Tensor:
-    """The agent's own absolute position inside an observation [..., obs_dim] -> [..., 2]."""
+    """The agent's own absolute position inside an observation [..., obs_dim] -> [..., 2].
+
+    Args:
+        obs: [..., obs_dim] observations in lga's layout (velocity first, then position).
+
+    Returns:
+        [..., 2] view obs[..., 2:4].
+    """
     return obs[..., 2:4]
 
 
@@ -152,6 +198,13 @@ def policy_input(obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
 
     A relative goal makes "go to g" translation invariant, which a small MLP learns far more
     easily than absolute coordinates. obs [..., D], goal [..., 2] absolute -> [..., D + 2].
+
+    Args:
+        obs: [..., D] observations in lga's layout (the position at [2:4]).
+        goal: [..., 2] absolute goal positions, broadcastable with obs[..., :2].
+
+    Returns:
+        [..., D + 2]: obs, then g - p_i.
     """
     return torch.cat([obs, goal - obs_position(obs)], dim=-1)
 
@@ -160,6 +213,13 @@ def all_goal_inputs(obs: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
     """Policy inputs for every (agent, candidate goal) pair.
 
     obs [..., N, D], goals [..., K, 2] -> [..., N, K, D + 2].
+
+    Args:
+        obs: [..., N, D] observations in lga's layout.
+        goals: [..., K, 2] absolute candidate goals, the same leading dimensions as obs.
+
+    Returns:
+        [..., N, K, D + 2]: row (i, k) is policy_input(o_i, G_k).
     """
     n, k = obs.shape[-2], goals.shape[-2]
     obs_nk = obs.unsqueeze(-2).expand(*obs.shape[:-1], k, obs.shape[-1])
@@ -168,14 +228,32 @@ def all_goal_inputs(obs: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
 
 
 def assigned_goal(goals: torch.Tensor, assignment: torch.Tensor) -> torch.Tensor:
-    """G_{z_i}: goals [..., K, 2], assignment [..., N] -> [..., N, 2]."""
+    """G_{z_i}: goals [..., K, 2], assignment [..., N] -> [..., N, 2].
+
+    Args:
+        goals: [..., K, 2] goal positions.
+        assignment: [..., N] long goal indices in [0, K) (z_i).
+
+    Returns:
+        [..., N, 2]: agent i's goal.
+    """
     idx = assignment.unsqueeze(-1).expand(*assignment.shape, 2)
     return torch.gather(goals, -2, idx)
 
 
 def random_assignment(batch: int, n_agents: int, n_goals: int,
                       generator: torch.Generator) -> torch.Tensor:
-    """A uniformly random injective map agents -> goals for each episode  [B, N] long."""
+    """A uniformly random injective map agents -> goals for each episode  [B, N] long.
+
+    Args:
+        batch: B episodes.
+        n_agents: N.
+        n_goals: K >= N (with K < N the result has only K columns).
+        generator: the CPU generator the B K float64 sort keys are drawn from.
+
+    Returns:
+        [B, N] long, distinct goal indices in [0, K) per row (the first N of a random permutation).
+    """
     keys = torch.rand(batch, n_goals, generator=generator, dtype=torch.float64)
     return torch.argsort(keys, dim=1)[:, :n_agents]
 
@@ -418,6 +496,11 @@ class NavEnv:
 
     @property
     def state(self) -> NavState:
+        """The live simulator state of the B episodes (it holds the hidden assignment z^t).
+
+        Raises:
+            RuntimeError: before the first `reset`.
+        """
         if self._state is None:
             raise RuntimeError("NavEnv.reset() must be called before stepping or reading the state")
         return self._state
@@ -440,6 +523,18 @@ class NavEnv:
         The scenario's options (lga.scenarios) are "schedule" [(step, assignment), ...], which
         re-tasks the agents at given steps, and "landmark_vel" (moving scenario).
         The returned goals are a copy: changing them does not change the environment.
+
+        Args:
+            seed: reseeds the env's generator (and the scenario's, derived from it); None goes
+                on with the generator's current stream.
+            options: scripted parts of the scene, as above; None: all drawn.
+
+        Returns:
+            (obs [B, N, D] o^0, goals [B, K, 2] G^0).
+
+        Raises:
+            ValueError: an unknown option, an option of the wrong shape, or an assignment that
+                is not injective into [0, K) (the scenario checks its own options likewise).
         """
         cfg = self.config
         b, n, k = self.batch_size, cfg.n_agents, cfg.n_goals
@@ -499,7 +594,14 @@ class NavEnv:
         return self._observe(pos, vel, delta), state.goals.clone()
 
     def collisions(self, pos: torch.Tensor) -> torch.Tensor:
-        """Number of other agents overlapping each agent (distance < sum of radii)  [B, N]."""
+        """Number of other agents overlapping each agent (distance < sum of radii)  [B, N].
+
+        Args:
+            pos: [B, N, 2] positions (any B; the state is not read or changed).
+
+        Returns:
+            [B, N] long contact counts.
+        """
         if self.backend == "numba" and pos.device.type == "cpu" and pos.dtype == self.dtype:
             b, n = pos.shape[:2]
             rows = np.empty((4, n, b), dtype=self._params.dtype)
@@ -517,6 +619,18 @@ class NavEnv:
         """Advance every episode by one step with force commands action [B, N, 2].
 
         The returned tensors are new (none aliases the state); `goals` is a copy of the state's.
+
+        Args:
+            action: [B, N, 2] force commands u, clipped to [-1, 1].
+
+        Returns:
+            The observation o^{t+1}, the goals G^{t+1}, the reward r^t [B, N] (minus the distance
+            to the goal acted on, minus collision_penalty per contact, plus a scenario's bonus),
+            contact counts [B, N], and whether the horizon is reached.
+
+        Raises:
+            RuntimeError: before `reset`, or once the horizon's steps are done.
+            ValueError: (numba backend) an action not of shape [B, N, 2].
         """
         s = self.state
         if s.t >= self.config.horizon:
@@ -773,7 +887,11 @@ class NavEnv:
         return torch.linalg.vector_norm(s.pos - goal, dim=-1)
 
     def goal_distance(self) -> torch.Tensor:
-        """Distance of each agent to its assigned landmark now  [B, N]."""
+        """Distance of each agent to its assigned landmark now  [B, N].
+
+        Returns:
+            [B, N] |p_i - G_{z_i}| in world units, for the current state.
+        """
         s = self.state
         return torch.linalg.vector_norm(s.pos - assigned_goal(s.goals, s.assignment), dim=-1)
 
@@ -792,6 +910,20 @@ class NavEnv:
         calls `step`, bit for bit. Actions are recorded in the environment's dtype. Where the
         goals or the assignment move within the episode (a scenario other than static, or a
         schedule), the episode goes through `step`, recording G^t and z^t at every step.
+
+        Args:
+            policy: (obs [B, N, D], assigned goal [B, N, 2] absolute) -> action [B, N, 2].
+            seed: passed to `reset`.
+            options: passed to `reset`.
+            noise: standard deviation of the Gaussian action noise (0: none).
+            noise_generator: where the noise is drawn from; None: the env's generator.
+
+        Returns:
+            The B episodes, batch first, with the executed (noisy, clipped) actions and the
+            hidden z^t (evaluation only).
+
+        Raises:
+            ValueError: the policy returns an action of another shape (fused path).
         """
         cfg = self.config
         obs0, goals = self.reset(seed=seed, options=options)

@@ -34,7 +34,16 @@ from numba.extending import intrinsic
 
 def tile_size(n_agents: int, batch_size: int, budget: int = 131072) -> int:
     """Episodes per tile: the scratch rows of a tile (about 4 P + 6 N of them) stay in L2, and a
-    tile is long enough that the per-tile overhead (row views) is paid rarely."""
+    tile is long enough that the per-tile overhead (row views) is paid rarely.
+
+    Args:
+        n_agents: N (P = N (N-1) / 2 pairs).
+        batch_size: B; a tile is never longer than the batch.
+        budget: scratch elements a tile may use.
+
+    Returns:
+        Episodes per tile: a multiple of 16 in [64, 4096], or B where B is smaller.
+    """
     pairs = max(n_agents * (n_agents - 1) // 2, 1)
     tile = budget // (4 * pairs + 6 * n_agents)
     return int(min(max(tile // 16 * 16, 64), 4096, max(batch_size, 1)))
@@ -48,7 +57,14 @@ inline = njit(cache=True, error_model="numpy", inline="always")
 
 
 def xy_words(a: np.ndarray) -> np.ndarray:
-    """A float array [..., 2] (C-contiguous) viewed as complex words [...], one per (x, y)."""
+    """A float array [..., 2] (C-contiguous) viewed as complex words [...], one per (x, y).
+
+    Args:
+        a: float32 or float64 [..., 2], C-contiguous in its last dimension.
+
+    Returns:
+        A complex64 / complex128 view [...] (no copy): writing it writes `a`.
+    """
     word = np.complex64 if a.dtype == np.float32 else np.complex128
     return a.view(word).reshape(a.shape[:-1])
 
@@ -76,7 +92,13 @@ def _pair(i: int, j: int, n: int) -> int:
 
 @kernel
 def load_state_kernel(pos: np.ndarray, vel: np.ndarray, state: np.ndarray) -> None:
-    """The public state pos, vel [B, N] (xy words) into the batch-last state [4, N, B]."""
+    """The public state pos, vel [B, N] (xy words) into the batch-last state [4, N, B].
+
+    Args:
+        pos: [B, N] complex (x, y) words of the positions.
+        vel: [B, N] complex (v_x, v_y) words of the velocities.
+        state: [4, N, B] float, written: rows X, Y, VX, VY.
+    """
     for i in range(pos.shape[1]):
         p, v = pos[:, i], vel[:, i]
         x, y, vx, vy = state[X, i], state[Y, i], state[VX, i], state[VY, i]
@@ -89,7 +111,12 @@ def load_state_kernel(pos: np.ndarray, vel: np.ndarray, state: np.ndarray) -> No
 
 @kernel
 def squared_distance_kernel(state: np.ndarray, sq_out: np.ndarray) -> None:
-    """dx^2 + dy^2, dx = p_i - p_j, of every pair into sq_out [P, B] (mpe2's form of |d|^2)."""
+    """dx^2 + dy^2, dx = p_i - p_j, of every pair into sq_out [P, B] (mpe2's form of |d|^2).
+
+    Args:
+        state: [4, N, B] batch-last state (only X, Y are read).
+        sq_out: [P, B] written, pairs i < j in triu order.
+    """
     n = state.shape[1]
     p = 0
     for i in range(n):
@@ -106,7 +133,15 @@ def squared_distance_kernel(state: np.ndarray, sq_out: np.ndarray) -> None:
 def contact_kernel(dist: np.ndarray, params: np.ndarray, x_out: np.ndarray,
                    hits_out: np.ndarray) -> None:
     """From pair distances dist [P, B]: the softplus argument x = (2 r - d) / margin into
-    x_out [P, B] and the contact counts (d < 2 r) of each agent into hits_out [B, N]."""
+    x_out [P, B] and the contact counts (d < 2 r) of each agent into hits_out [B, N].
+
+    Args:
+        dist: [P, B] pair distances d.
+        params: [8] the constants at SENSITIVITY .. PENALTY (sensitivity, contact margin,
+            contact force, dt, 1 - damping, mass, 2 r, collision penalty), the state's dtype.
+        x_out: [P, B] written.
+        hits_out: [B, N] int64, overwritten with the counts.
+    """
     n = hits_out.shape[1]
     two_r, margin = params[TWO_R], params[MARGIN]
     hits_out[:] = 0
@@ -306,7 +341,23 @@ def _finish(state: np.ndarray, dist: np.ndarray, goals: np.ndarray, assignment: 
 def force_kernel(state: np.ndarray, action: np.ndarray, dist: np.ndarray, softplus: np.ndarray,
                  params: np.ndarray, tile: int, state_out: np.ndarray, pos_out: np.ndarray,
                  vel_out: np.ndarray, act_out: np.ndarray, sq_out: np.ndarray) -> None:
-    """`_force` as a kernel (torch's sqrt of sq_out follows)."""
+    """`_force` as a kernel (torch's sqrt of sq_out follows): contact forces, integration, and
+    the squared pair distances of the new positions.
+
+    Args:
+        state: [4, N, B] the current batch-last state.
+        action: [B, N, 2] force commands, clipped here to [-1, 1].
+        dist: [P, B] pair distances of the current positions.
+        softplus: [P, B] softplus((2 r - dist) / margin) of the current positions.
+        params: [8] the constants at SENSITIVITY .. PENALTY (sensitivity, contact margin,
+            contact force, dt, 1 - damping, mass, 2 r, collision penalty), the state's dtype.
+        tile: episodes per tile (tile_size).
+        state_out: [4, N, B] the new state, written (not `state`).
+        pos_out: [B, N] xy words of the new positions, written.
+        vel_out: [B, N] xy words of the new velocities, written.
+        act_out: [B, N] xy words of the clipped action, written.
+        sq_out: [P, B] squared pair distances of the new positions, written (may be `dist`).
+    """
     _force(state, action, dist, softplus, params, tile, state_out, pos_out, vel_out, act_out, sq_out)
 
 
@@ -315,7 +366,22 @@ def finish_kernel(state: np.ndarray, dist: np.ndarray, goals: np.ndarray,
                   assignment: np.ndarray, params: np.ndarray, tile: int, with_reward: bool,
                   obs_out: np.ndarray, reward_out: np.ndarray, hits_out: np.ndarray,
                   x_out: np.ndarray) -> None:
-    """`_finish` as a kernel (torch's softplus of x_out follows)."""
+    """`_finish` as a kernel (torch's softplus of x_out follows): what a state shows.
+
+    Args:
+        state: [4, N, B] the batch-last state.
+        dist: [P, B] its pair distances.
+        goals: [B, K] xy words of G^t.
+        assignment: [B, N] int64 z^t.
+        params: [8] the constants at SENSITIVITY .. PENALTY (sensitivity, contact margin,
+            contact force, dt, 1 - damping, mass, 2 r, collision penalty), the state's dtype.
+        tile: episodes per tile (tile_size).
+        with_reward: also write the reward (not at a reset, which has none).
+        obs_out: [B, N, D / 2] xy words of the observation, written.
+        reward_out: [B, N] -|p_i - G_{z_i}| - penalty * contacts, written if with_reward.
+        hits_out: [B, N] int64 contact counts, written.
+        x_out: [P, B] the next softplus argument (2 r - d) / margin, written.
+    """
     _finish(state, dist, goals, assignment, params, tile, with_reward, obs_out, reward_out,
             hits_out, x_out)
 
@@ -333,7 +399,14 @@ VML_MODE = 0x00000002 | 0x00140000 | 0x00000100  # VML_HA | VML_FTZDAZ_OFF | VML
 
 
 def mkl_sqrt_address(dtype: np.dtype) -> int:
-    """Address of MKL's vmsSqrt (float32) or vmdSqrt (float64) in libtorch, or 0 if absent."""
+    """Address of MKL's vmsSqrt (float32) or vmdSqrt (float64) in libtorch, or 0 if absent.
+
+    Args:
+        dtype: float32 picks vmsSqrt, anything else vmdSqrt.
+
+    Returns:
+        The function's address, or 0 where libtorch_cpu.so cannot be loaded or lacks it.
+    """
     import ctypes
     import os
 
@@ -390,7 +463,29 @@ def small_step_kernel(state: np.ndarray, action: np.ndarray, dist: np.ndarray,
                       act_out: np.ndarray, goals: np.ndarray, assignment: np.ndarray,
                       obs_out: np.ndarray, reward_out: np.ndarray, hits_out: np.ndarray,
                       sqrt_address: int) -> None:
-    """force_kernel, torch.sqrt, finish_kernel and torch.logaddexp of one step, in one call."""
+    """force_kernel, torch.sqrt, finish_kernel and torch.logaddexp of one step, in one call.
+
+    Only for buffers below scalar_softplus_limit, where the scalar softplus is torch's.
+
+    Args:
+        state: [4, N, B] the current batch-last state.
+        action: [B, N, 2] force commands, clipped here to [-1, 1].
+        dist: [P, B] pair distances of the current positions; overwritten with the new ones.
+        softplus: [P, B] softplus of the current positions' argument; overwritten with the new.
+        params: [8] the constants at SENSITIVITY .. PENALTY (sensitivity, contact margin,
+            contact force, dt, 1 - damping, mass, 2 r, collision penalty), the state's dtype.
+        tile: episodes per tile.
+        state_out: [4, N, B] the new state, written.
+        pos_out: [B, N] xy words of the new positions, written.
+        vel_out: [B, N] xy words of the new velocities, written.
+        act_out: [B, N] xy words of the clipped action, written.
+        goals: [B, K] xy words of G^t.
+        assignment: [B, N] int64 z^t.
+        obs_out: [B, N, D / 2] xy words of the new observation, written.
+        reward_out: [B, N] the step's reward, written.
+        hits_out: [B, N] int64 contact counts, written.
+        sqrt_address: MKL's sqrt (mkl_sqrt_address), nonzero.
+    """
     _force(state, action, dist, softplus, params, tile, state_out, pos_out, vel_out, act_out, dist)
     _sqrt_in_place(sqrt_address, dist)
     _finish(state_out, dist, goals, assignment, params, tile, True, obs_out, reward_out,
@@ -404,7 +499,24 @@ def small_reset_kernel(pos: np.ndarray, vel: np.ndarray, state: np.ndarray, dist
                        assignment: np.ndarray, obs_out: np.ndarray, reward_out: np.ndarray,
                        hits_out: np.ndarray, sqrt_address: int) -> None:
     """What a new state shows (load_state_kernel, squared_distance_kernel, torch.sqrt,
-    finish_kernel without reward, torch.logaddexp), in one call."""
+    finish_kernel without reward, torch.logaddexp), in one call.
+
+    Args:
+        pos: [B, N] xy words of the positions.
+        vel: [B, N] xy words of the velocities.
+        state: [4, N, B] batch-last state, written.
+        dist: [P, B] pair distances, written.
+        softplus: [P, B] softplus of the next step's argument, written.
+        params: [8] the constants at SENSITIVITY .. PENALTY (sensitivity, contact margin,
+            contact force, dt, 1 - damping, mass, 2 r, collision penalty), the state's dtype.
+        tile: episodes per tile.
+        goals: [B, K] xy words of G^0.
+        assignment: [B, N] int64 z^0.
+        obs_out: [B, N, D / 2] xy words of the observation, written.
+        reward_out: [B, N] not written (a reset has no reward).
+        hits_out: [B, N] int64 contact counts, written.
+        sqrt_address: MKL's sqrt (mkl_sqrt_address), nonzero.
+    """
     load_state_kernel(pos, vel, state)
     squared_distance_kernel(state, dist)
     _sqrt_in_place(sqrt_address, dist)
@@ -415,7 +527,15 @@ def small_reset_kernel(pos: np.ndarray, vel: np.ndarray, state: np.ndarray, dist
 
 def scalar_softplus_limit(dtype: np.dtype) -> int:
     """Buffers shorter than this many elements go through torch's scalar loop whole (two SIMD
-    vectors of the CPU capability torch dispatches to); 0 where unknown."""
+    vectors of the CPU capability torch dispatches to); 0 where unknown.
+
+    Args:
+        dtype: the buffer's float dtype.
+
+    Returns:
+        Elements in two SIMD vectors (AVX512: 32 float32 / 16 float64; AVX2: half that), 0 for
+        any other capability.
+    """
     import torch
 
     width = {"AVX512": 64, "AVX2": 32}.get(torch.backends.cpu.get_cpu_capability(), 0)
@@ -429,7 +549,18 @@ def scene_kernel(draws: np.ndarray, arena: float, pos_out: np.ndarray, goals_out
     """A new scene from uniform draws [B (N + K) 2 + B K] (float64), as `NavEnv.reset`'s torch
     ops make it: starts and landmarks (2 u - 1) * arena cast to the state's dtype, and each
     episode's assignment = the first N of argsort(keys). False (nothing to trust) if two keys
-    of an episode tie, where torch's unstable sort may order them either way."""
+    of an episode tie, where torch's unstable sort may order them either way.
+
+    Args:
+        draws: [B (N + K) 2 + B K] float64 uniforms: starts, landmarks, then sort keys.
+        arena: the half-side of the arena.
+        pos_out: [B, N, 2] starting positions, written.
+        goals_out: [B, K, 2] landmarks, written.
+        assignment_out: [B, N] int64 z^0, written.
+
+    Returns:
+        True when the outputs are torch's; False on a tie (the caller then uses torch).
+    """
     bsz, n, k = pos_out.shape[0], pos_out.shape[1], goals_out.shape[1]
     two, one = np.float64(2.0), np.float64(1.0)
     m = 0
@@ -479,7 +610,18 @@ def compact_kernel(x: np.ndarray, body: int, floor: float, values: np.ndarray,
                    index: np.ndarray) -> int:
     """Of the first `body` elements of x (C-contiguous): those at or above `floor` (or NaN) into
     values and their flat indices into index; the others set to +0, their softplus. Returns
-    how many were gathered."""
+    how many were gathered.
+
+    Args:
+        x: [P, B] softplus arguments, C-contiguous; elements below floor are set to 0 in place.
+        body: how many leading elements to look at.
+        floor: SOFTPLUS_ZERO_BELOW of x's dtype.
+        values: at least `body` elements, written with the gathered values.
+        index: at least `body` int64, written with their flat indices.
+
+    Returns:
+        The number gathered (the filled prefix of values and index).
+    """
     flat = x.reshape(-1)
     zero = np.zeros(1, x.dtype)[0]
     count = 0
@@ -496,7 +638,14 @@ def compact_kernel(x: np.ndarray, body: int, floor: float, values: np.ndarray,
 
 @kernel
 def scatter_kernel(values: np.ndarray, index: np.ndarray, count: int, x: np.ndarray) -> None:
-    """x.flat[index[i]] = values[i] for i < count."""
+    """x.flat[index[i]] = values[i] for i < count.
+
+    Args:
+        values: the softplus values computed for the gathered elements.
+        index: their flat indices in x (compact_kernel's).
+        count: how many.
+        x: the buffer (C-contiguous), written in place.
+    """
     flat = x.reshape(-1)
     for i in range(count):
         flat[index[i]] = values[i]
@@ -506,9 +655,22 @@ def chunks(n_agents: int, obs_dim: int, batch_size: int, itemsize: int,
            budget: int = 8 << 20) -> list[tuple[int, int]]:
     """Episode ranges [lo, hi) that a step processes one after the other, each touching about
     `budget` bytes, so that its data stays in cache from one pass to the next. Only batches a
-    multiple of 64 wide are split, into ranges that are too (see `NavEnv._advance`); each range
+    multiple of 64 wide are split, into ranges that are too (see `NavEnv._softplus`); each range
     has its own buffers, so that no two rows of a range lie a large power of two apart in
-    memory (which would map them onto the same cache sets)."""
+    memory (which would map them onto the same cache sets).
+
+    Args:
+        n_agents: N.
+        obs_dim: D.
+        batch_size: B.
+        itemsize: bytes per float of the state (4 or 8).
+        budget: bytes a range should touch per pass.
+
+    Returns:
+        [(lo, hi), ...] covering 0..B in order: one range unless B is a multiple of 64 larger
+        than the budget's width (at least 256 episodes), then ranges of a multiple of 64 each
+        but the last.
+    """
     pairs = max(n_agents * (n_agents - 1) // 2, 1)
     per_episode = itemsize * (n_agents * obs_dim + 8 * n_agents + 4 * pairs + 8 * n_agents) + 16 * n_agents
     width = max(budget // per_episode // 64 * 64, 256)

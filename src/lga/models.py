@@ -60,7 +60,15 @@ class DecoderSpec:
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations) -> DecoderSpec:
         """The decoder a dataset needs: image encoder for [C, H, W] observations, a categorical
-        head for discrete actions, and the dataset's goal and feature widths."""
+        head for discrete actions, and the dataset's goal and feature widths.
+
+        Args:
+            demos: the dataset (labels are not read); metadata["observation"] of kind
+                EGOCENTRIC makes the spec carry the image view for rendering in the env.
+
+        Returns:
+            The spec (action_dim 0 for discrete actions).
+        """
         feats = demos.features
         seen = demos.metadata.get("observation", {})
         render = {k: v for k, v in seen.items() if k != "kind"} if seen.get("kind") == EGOCENTRIC else None
@@ -71,22 +79,44 @@ class DecoderSpec:
 
     @classmethod
     def lga_layout(cls, in_dim: int) -> DecoderSpec:
-        """lga's own layout: vector observations of in_dim - 2, 2-D goals and forces."""
+        """lga's own layout: vector observations of in_dim - 2, 2-D goals and forces.
+
+        Args:
+            in_dim: the MLP's input width, observation D + 2 for the relative goal.
+
+        Returns:
+            The spec of the paper's decoder (no features, continuous 2-D actions).
+        """
         return cls(obs_shape=(in_dim - 2,))
 
     @property
     def image(self) -> bool:
+        """Whether observations are images [C, H, W] (read by the conv encoder)."""
         return len(self.obs_shape) == 3
 
     @property
     def discrete(self) -> bool:
+        """Whether actions are indices into n_actions (a categorical head)."""
         return self.n_actions is not None
 
     def to_dict(self) -> dict[str, Any]:
+        """The spec as JSON-able values, for a run's model.pt and config.
+
+        Returns:
+            Its fields, obs_shape as a list.
+        """
         return {**asdict(self), "obs_shape": list(self.obs_shape)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DecoderSpec:
+        """The spec `to_dict` wrote.
+
+        Args:
+            d: the spec's fields (obs_shape a list of integers).
+
+        Returns:
+            The spec; an unknown field is a TypeError, as for the dataclass itself.
+        """
         return cls(**{**d, "obs_shape": tuple(int(x) for x in d["obs_shape"])})
 
 
@@ -103,6 +133,14 @@ class ConvEncoder(nn.Module):
         self.out = nn.Sequential(nn.Linear(32 * (h // 4) * (w // 4), IMAGE_FEATURES), nn.ReLU())
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Encode images.
+
+        Args:
+            obs: [..., C, H, W] images, uint8 (scaled by 1/255) or float (as they are).
+
+        Returns:
+            [..., IMAGE_FEATURES] float32 features (after a ReLU).
+        """
         lead = obs.shape[:-3]
         x = obs.reshape(-1, *self.shape)
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
@@ -144,14 +182,28 @@ class GaussianPolicy(nn.Module):
     # ------------------------------------------------------------------ inputs
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs [..., *obs_shape] -> [..., E]: the conv encoder's output, or the flat vector."""
+        """obs [..., *obs_shape] -> [..., E]: the conv encoder's output, or the flat vector.
+
+        Args:
+            obs: [..., *obs_shape] observations.
+
+        Returns:
+            [..., E] in the model's float dtype: IMAGE_FEATURES for images, prod(obs_shape) else.
+        """
         if self.encoder is not None:
             return self.encoder(obs)
         flat = obs.reshape(*obs.shape[:obs.ndim - len(self.spec.obs_shape)], -1)
         return flat.to(self._linears()[0].weight.dtype)  # the model's float type (float32 unless .double())
 
     def join(self, x: torch.Tensor | Inputs) -> torch.Tensor:
-        """The MLP's input [..., in_dim]: a ready vector, or Inputs encoded and concatenated."""
+        """The MLP's input [..., in_dim]: a ready vector, or Inputs encoded and concatenated.
+
+        Args:
+            x: ready MLP inputs [..., in_dim], or Inputs (encoded and concatenated by `join`).
+
+        Returns:
+            [..., in_dim]: a tensor x as it is, else [encode(obs); features; goal].
+        """
         if isinstance(x, torch.Tensor):
             return x
         parts = [self.encode(x.obs)] + ([x.features] if x.features is not None else []) + [x.goal]
@@ -164,7 +216,15 @@ class GaussianPolicy(nn.Module):
 
     def head(self, pre: torch.Tensor) -> torch.Tensor:
         """The first layer's pre-activation [R, hidden] -> raw outputs [R, n_out]: ReLU, then the
-        other layers, each one addmm (bias fused) and an in-place ReLU. `pre` is overwritten."""
+        other layers, each one addmm (bias fused) and an in-place ReLU. `pre` is overwritten.
+
+        Args:
+            pre: [R, hidden] W_1 x + b_1 of R rows; the ReLU is applied to it in place.
+
+        Returns:
+            [R, n_out] the last layer's output (mean, raw std and any off-diagonal terms, or
+            unnormalised logits).
+        """
         layers = self._linears()
         h = torch.relu_(pre)
         for layer in layers[1:-1]:
@@ -173,7 +233,14 @@ class GaussianPolicy(nn.Module):
         return torch.addmm(last.bias, h, last.weight.t())
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
-        """MLP inputs [..., in_dim] -> raw outputs [..., n_out]."""
+        """MLP inputs [..., in_dim] -> raw outputs [..., n_out].
+
+        Args:
+            x: [..., in_dim] MLP inputs.
+
+        Returns:
+            [..., n_out] the network's output before any distribution is formed.
+        """
         first = self._linears()[0]
         flat = x.reshape(-1, x.shape[-1])
         out = self.head(torch.addmm(first.bias, flat, first.weight.t()))
@@ -186,7 +253,15 @@ class GaussianPolicy(nn.Module):
     # ------------------------------------------------------------------ distributions
 
     def forward(self, x: torch.Tensor | Inputs) -> tuple[torch.Tensor, torch.Tensor]:
-        """x -> (mu [..., A], scale_tril [..., A, A]) (continuous actions only)."""
+        """x -> (mu [..., A], scale_tril [..., A, A]) (continuous actions only).
+
+        Args:
+            x: ready MLP inputs [..., in_dim], or Inputs (encoded and concatenated by `join`).
+
+        Returns:
+            (mu [..., A], scale_tril [..., A, A]): the Gaussian's mean and Cholesky factor, its
+            diagonal softplus(raw) + min_std. Meaningless for a discrete decoder.
+        """
         out = self.raw(self.join(x))
         return out[..., :self.act_dim], self._tril(out)
 
@@ -200,14 +275,29 @@ class GaussianPolicy(nn.Module):
         return tril
 
     def logits(self, x: torch.Tensor | Inputs) -> torch.Tensor:
-        """x -> log pi over the discrete actions [..., n_actions] (normalised)."""
+        """x -> log pi over the discrete actions [..., n_actions] (normalised).
+
+        Args:
+            x: ready MLP inputs [..., in_dim], or Inputs (encoded and concatenated by `join`).
+
+        Returns:
+            [..., n_actions] log-probabilities (log_softmax of the raw outputs).
+        """
         return torch.log_softmax(self.raw(self.join(x)), dim=-1)
 
     def log_prob_raw(self, out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | .) from raw outputs [..., n_out]: actions [..., A] or indices [...] -> [...].
 
         The diagonal Gaussian is torch.distributions.Normal's expression, term for term (the
-        same bits and gradients), without building the distribution object."""
+        same bits and gradients), without building the distribution object.
+
+        Args:
+            out: [..., n_out] raw outputs (`raw`, `head`).
+            action: [..., A] continuous actions, or [...] discrete indices.
+
+        Returns:
+            [...] log-density (continuous, summed over A) or log-probability (discrete), in nats.
+        """
         if self.spec.discrete:
             logp = torch.log_softmax(out, dim=-1)
             return logp.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
@@ -219,12 +309,28 @@ class GaussianPolicy(nn.Module):
         return MultivariateNormal(mu, scale_tril=self._tril(out)).log_prob(action)
 
     def log_prob_joined(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(a | x) for MLP inputs x [..., in_dim]: actions [..., A] or indices [...] -> [...]."""
+        """log pi(a | x) for MLP inputs x [..., in_dim]: actions [..., A] or indices [...] -> [...].
+
+        Args:
+            x: [..., in_dim] MLP inputs.
+            action: [..., A] continuous actions, or [...] discrete indices.
+
+        Returns:
+            [...] log pi(a | x) in nats.
+        """
         return self.log_prob_raw(self.raw(x), action)
 
     def log_prob(self, x: torch.Tensor | Inputs, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | o, g): the Gaussian density N(a; mu, Sigma), or the categorical's log
-        probability of the action index."""
+        probability of the action index.
+
+        Args:
+            x: ready MLP inputs [..., in_dim], or Inputs (encoded and concatenated by `join`).
+            action: [..., A] continuous actions, or [...] discrete indices.
+
+        Returns:
+            [...] log pi(a | o, g) in nats.
+        """
         return self.log_prob_joined(self.join(x), action)
 
     @torch.no_grad()
@@ -235,7 +341,20 @@ class GaussianPolicy(nn.Module):
         split (module docstring): obs [S, N, *obs_shape], features [S, N, F] or None, goals
         [S, K, G], positions [S, N, G] or None (absolute goals), actions [S, N, ...];
         candidates [S, N, C] goal indices (None: all K) -> [S, N, C] (or [S, N, K]). Equal to
-        log_prob on the concatenated inputs up to float rounding."""
+        log_prob on the concatenated inputs up to float rounding.
+
+        Args:
+            obs: [S, N, *obs_shape] observations of S steps.
+            features: [S, N, F] the vector beside them, or None.
+            goals: [S, K, G] candidate goals G^t (absolute).
+            positions: [S, N, G] agent positions, the origin of the relative goal input; None:
+                the decoder reads absolute goals.
+            actions: [S, N, A] continuous actions or [S, N] discrete indices.
+            candidates: [S, N, C] long goal indices to score per agent-step; None: all K.
+
+        Returns:
+            [S, N, C] (or [S, N, K]) log pi(a_i^t | o_i^t, G^t_k), computed without gradients.
+        """
         s, n = obs.shape[:2]
         own = self.encode(obs)  # [S, N, E]
         if features is not None:
@@ -260,7 +379,14 @@ class GaussianPolicy(nn.Module):
         return self.log_prob_raw(out, act)
 
     def mean_action(self, x: torch.Tensor | Inputs) -> torch.Tensor:
-        """The deterministic action: the Gaussian's mean, or the most likely discrete action."""
+        """The deterministic action: the Gaussian's mean, or the most likely discrete action.
+
+        Args:
+            x: ready MLP inputs [..., in_dim], or Inputs (encoded and concatenated by `join`).
+
+        Returns:
+            [..., A] mean actions, or [...] long argmax indices for a discrete decoder.
+        """
         out = self.raw(self.join(x))
         if self.spec.discrete:
             return out.argmax(-1)
@@ -269,7 +395,15 @@ class GaussianPolicy(nn.Module):
     @torch.no_grad()
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """The deterministic policy (mean action) in the rollout signature (obs, goal) -> action,
-        on lga's vector observations (an egocentric-image decoder renders its images from them)."""
+        on lga's vector observations (an egocentric-image decoder renders its images from them).
+
+        Args:
+            obs: [B, N, D] lga env observations (converted to the model's device and dtype).
+            goal: [B, N, 2] each agent's absolute goal.
+
+        Returns:
+            [B, N, 2] mean actions (unclipped; the env clips), without gradients.
+        """
         p = next(self.parameters())
         obs, goal = obs.to(device=p.device, dtype=p.dtype), goal.to(device=p.device, dtype=p.dtype)
         if self.spec.render is not None:

@@ -71,12 +71,28 @@ class Scene(Protocol):
 
 
 def scenario_seed(seed: int) -> int:
-    """The scenario generator's seed for an env reset with `seed` (independent of the scene's)."""
+    """The scenario generator's seed for an env reset with `seed` (independent of the scene's).
+
+    Args:
+        seed: the reset seed (taken modulo 2^64).
+
+    Returns:
+        A 32-bit seed from a SeedSequence branch (spawn key 0x5CE) of `seed`.
+    """
     return int(np.random.SeedSequence(int(seed) % 2**64, spawn_key=(_SPAWN_KEY,)).generate_state(1)[0])
 
 
 def check_assignment(z: torch.Tensor, n_goals: int, name: str) -> None:
-    """Refuse an assignment [B, N] that is not injective into [0, K)."""
+    """Refuse an assignment [B, N] that is not injective into [0, K).
+
+    Args:
+        z: [B, N] (or [N]) long goal indices.
+        n_goals: K.
+        name: what z is, the start of the message ("options['schedule'] at step 12").
+
+    Raises:
+        ValueError: an index outside [0, K), or two agents of an episode on one goal.
+    """
     in_range = bool(((z >= 0) & (z < n_goals)).all())
     distinct = bool(torch.sort(z, dim=-1).values.diff(dim=-1).ne(0).all())
     if not (in_range and distinct):
@@ -96,7 +112,22 @@ def _batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) 
 def schedule_plan(schedule: Schedule, batch: int, config: EnvConfig,
                   what: str = "options['schedule']") -> torch.Tensor:
     """z^t of every step under a schedule  [H, B, N] long; a bad schedule is a ValueError
-    whose message starts with `what`."""
+    whose message starts with `what`.
+
+    Args:
+        schedule: (step, assignment [N] or [B, N]) pairs; the steps are integers that start at
+            0 and increase strictly within [0, H); each z holds until the next entry's step.
+        batch: B episodes.
+        config: the env (N, K, H).
+        what: the schedule's name in the message.
+
+    Returns:
+        [H, B, N] long on the CPU, every row injective into [0, K).
+
+    Raises:
+        ValueError: not a list of pairs, empty, bad steps, or an assignment of the wrong shape
+            or not injective.
+    """
     n, k, h = config.n_agents, config.n_goals, config.horizon
     example = "e.g. [(0, [2, 0, 1]), (12, [0, 2, 1])]"
     try:
@@ -124,7 +155,20 @@ def schedule_plan(schedule: Schedule, batch: int, config: EnvConfig,
 
 def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> list[tuple[int, list[int]]]:
     """The schedule written "STEP:Z,Z,...;STEP:Z,..." (e.g. "0:2,0,1;12:0,2,1"), checked
-    against `config`; bad text is an InputError naming the fix."""
+    against `config`; bad text is an InputError naming the fix.
+
+    Args:
+        text: the option's value.
+        config: the env it is for (N, K, H).
+        flag: the option named in the message.
+
+    Returns:
+        [(step, [z_1, ..., z_N]), ...] as written, ready for reset's options["schedule"].
+
+    Raises:
+        InputError: unparsable text, a wrong number of goal indices, or what `schedule_plan`
+            refuses.
+    """
     example = "e.g. 0:2,0,1;12:0,2,1 (agents take goals 2,0,1 from step 0 and 0,2,1 from step 12)"
     schedule: list[tuple[int, list[int]]] = []
     for part in text.split(";"):
@@ -159,7 +203,20 @@ class Dynamics:
 
     def start(self, scene: Scene, seed: int | None, options: dict[str, Any]) -> None:
         """Called at the end of NavEnv.reset with the fresh scene: draw the episode's dynamics
-        and apply a schedule's z^0. Everything is checked before the scene changes."""
+        and apply a schedule's z^0. Everything is checked before the scene changes.
+
+        Args:
+            scene: the env's fresh state (t = 0); a schedule replaces its assignment, relay may
+                redraw its landmarks.
+            seed: the reset seed; it reseeds the scenario generator (scenario_seed); None goes
+                on with its stream.
+            options: the reset options; this reads "schedule", "landmark_vel", "assignment"
+                and "landmark_pos".
+
+        Raises:
+            ValueError: both "assignment" and "schedule", a bad schedule, or an option the
+                scenario does not take.
+        """
         if seed is not None:
             self.generator.manual_seed(scenario_seed(seed))
         schedule = options.get("schedule")
@@ -174,7 +231,11 @@ class Dynamics:
 
     def advance(self, scene: Scene) -> None:
         """Called at the end of NavEnv.step (scene.t already counts it): z^t -> z^{t+1} from
-        (G^t, z^t, p^{t+1}), then G^t -> G^{t+1}. Nothing advances after the last step."""
+        (G^t, z^t, p^{t+1}), then G^t -> G^{t+1}. Nothing advances after the last step.
+
+        Args:
+            scene: the env's state after the move; its goals and assignment are replaced.
+        """
         if scene.t >= self.config.horizon:
             return
         z_next = self._switch(scene) if self._plan is None else self._plan[scene.t].clone()
@@ -184,7 +245,14 @@ class Dynamics:
 
     def reward_bonus(self, goal_distance: torch.Tensor) -> torch.Tensor | None:
         """What the scenario adds to the reward of this step [B, N] (None: nothing), from each
-        agent's distance after the move to the landmark it acted on [B, N]."""
+        agent's distance after the move to the landmark it acted on [B, N].
+
+        Args:
+            goal_distance: [B, N] |p_i^{t+1} - G^t_{z_i^t}|.
+
+        Returns:
+            [B, N] to add to the reward, or None (here: the static scenario adds nothing).
+        """
         return None
 
     def _switched(self, changed: torch.Tensor) -> None:
@@ -257,6 +325,15 @@ class Relay(Dynamics):
     inside: torch.Tensor  # [B, N] bool: within relay_radius of the landmark acted on
 
     def reward_bonus(self, goal_distance: torch.Tensor) -> torch.Tensor:
+        """relay_bonus for each agent that entered the relay_radius of its landmark in this step
+        (it was outside after the last step, or has just turned to this landmark).
+
+        Args:
+            goal_distance: [B, N] |p_i^{t+1} - G^t_{z_i^t}|.
+
+        Returns:
+            [B, N] relay_bonus or 0, in goal_distance's dtype.
+        """
         inside = goal_distance < self.config.relay_radius  # [B, N]
         entered = inside & ~self.inside
         self.inside = inside
@@ -310,5 +387,16 @@ DYNAMICS: dict[str, type[Dynamics]] = {"static": Dynamics, "swap": Swap, "moving
 
 def make_dynamics(config: EnvConfig, batch_size: int, device: torch.device,
                   dtype: torch.dtype) -> Dynamics:
-    """The dynamics of `config.scenario` for an env of `batch_size` episodes."""
+    """The dynamics of `config.scenario` for an env of `batch_size` episodes.
+
+    Args:
+        config: the env; its scenario picks the class (DYNAMICS).
+        batch_size: B episodes.
+        device: where the scene's tensors live.
+        dtype: the scene's float dtype.
+
+    Returns:
+        A Dynamics (Dynamics itself for "static"), seeded from torch's default seed until the
+        first seeded `start`.
+    """
     return DYNAMICS[config.scenario](config, batch_size, device, dtype)
