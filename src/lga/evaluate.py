@@ -34,7 +34,16 @@ class PolicyScore:
 
 
 def episode_scores(tr: Trajectories, success_radius: float) -> dict[str, torch.Tensor]:
-    """The scores of each recorded episode (the fields of PolicyScore), each [B]."""
+    """The scores of each recorded episode (the fields of PolicyScore), each [B].
+
+    Args:
+        tr: B recorded episodes.
+        success_radius: distance to the assigned landmark at the end that counts as success.
+
+    Returns:
+        {"team_reward", "success" (share of agents), "final_distance" (mean over agents),
+        "collisions" (colliding pairs summed over steps)}, each [B] float64.
+    """
     return {"team_reward": tr.rewards.sum(dim=(1, 2)).double(),
             "success": (tr.final_distance < success_radius).double().mean(1),
             "final_distance": tr.final_distance.double().mean(1),
@@ -44,7 +53,19 @@ def episode_scores(tr: Trajectories, success_radius: float) -> dict[str, torch.T
 def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int,
                  assignment: Any = None, schedule: Any = None) -> PolicyScore:
     """Roll out `episodes` episodes seeded with `seed` in env_config's scenario; `assignment`
-    [N] re-tasks every episode, `schedule` [(step, assignment), ...] re-tasks at given steps."""
+    [N] re-tasks every episode, `schedule` [(step, assignment), ...] re-tasks at given steps.
+
+    Args:
+        policy: (obs [B, N, D], goal [B, N, 2]) -> action [B, N, 2]; rolled out without noise.
+        env_config: the environment.
+        episodes: B, all rolled out in one batch.
+        seed: the reset seed (the same seed gives every policy the same scenes).
+        assignment: [N] goal indices for every episode, or None (the env's own).
+        schedule: [(step, assignment), ...], or None.
+
+    Returns:
+        The means over episodes of episode_scores.
+    """
     env = NavEnv(env_config, batch_size=episodes)
     options = {k: v for k, v in (("assignment", assignment), ("schedule", schedule)) if v is not None}
     tr = rollout(env, policy, seed=seed, options=options)
@@ -54,13 +75,32 @@ def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int
 
 def random_network(spec: int | DecoderSpec, config: ModelConfig, seed: int) -> GaussianPolicy:
     """An untrained decoder (of an input width, or a spec), initialised from `seed` without
-    touching the global RNG."""
+    touching the global RNG.
+
+    Args:
+        spec: the decoder's input width (lga's layout) or its DecoderSpec.
+        config: its architecture.
+        seed: the initialisation seed.
+
+    Returns:
+        The decoder with PyTorch's default initialisation.
+    """
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         return GaussianPolicy(spec, config)
 
 
 def normalised(value: float, zero: float, one: float) -> float:
+    """`value` on the scale where `zero` maps to 0 and `one` to 1.
+
+    Args:
+        value: the score to place (a team reward).
+        zero: the score that maps to 0 (random networks, or the zero-action policy).
+        one: the score that maps to 1 (the expert).
+
+    Returns:
+        (value - zero) / (one - zero); inf or nan when one == zero.
+    """
     return (value - zero) / (one - zero)
 
 
@@ -105,7 +145,15 @@ SWITCH_RADIUS = 2  # "near a switch": within this many steps of a change of an a
 
 def near_switch(assignments: np.ndarray, radius: int = SWITCH_RADIUS) -> np.ndarray:
     """Which (episode, step, agent) lie within `radius` steps of a change of z_i  [M, H, N] bool:
-    the `radius` steps before the agent's goal changes and the `radius` steps after."""
+    the `radius` steps before the agent's goal changes and the `radius` steps after.
+
+    Args:
+        assignments: [M, H, N] hidden goals z^t.
+        radius: steps on each side of a change.
+
+    Returns:
+        [M, H, N] bool; all False where no agent's goal changes.
+    """
     change = assignments[:, 1:] != assignments[:, :-1]  # [M, H-1, N]: z^t != z^{t+1}
     near = np.zeros(assignments.shape, dtype=bool)
     h = assignments.shape[1]
@@ -122,6 +170,14 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, f
     the argmax of lambda summed over the episode equals the agent's most frequent true goal.
     Near switches (only where z changes within an episode): the per-step accuracy on the steps
     within SWITCH_RADIUS of a change.
+
+    Args:
+        lam: [M, H, N, K] goal weights (a posterior, or one-hot).
+        assignments: [M, H, N] hidden goals z^t.
+
+    Returns:
+        {"acc_step", "acc_episode"} in [0, 1], and "acc_near_switch" where z changes; means
+        over every (episode, step, agent), padded steps of shorter episodes included.
     """
     correct = lam.argmax(-1) == assignments  # [M, H, N]
     k = lam.shape[-1]
@@ -136,7 +192,14 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, f
 
 def label_monitor(demos: Demonstrations) -> Monitor | None:
     """A training monitor reporting assignment accuracy per iteration, when the data carries
-    labels. The labels go to the measurement only; the learner never sees them."""
+    labels. The labels go to the measurement only; the learner never sees them.
+
+    Args:
+        demos: the training data, with or without hidden_assignments.
+
+    Returns:
+        (iteration, weights [T, N, K]) -> assignment_accuracy of the weights; None without labels.
+    """
     labels = demos.hidden_assignments
     if labels is None:
         return None

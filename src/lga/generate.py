@@ -24,7 +24,16 @@ CHUNK = 1024
 
 
 def chunk_seeds(seed: int, n_chunks: int) -> list[int]:
-    """Independent, reproducible seeds for each chunk of a run seeded with `seed`."""
+    """Independent, reproducible seeds for each chunk of a run seeded with `seed`.
+
+    Args:
+        seed: the dataset seed.
+        n_chunks: how many chunks.
+
+    Returns:
+        n_chunks 32-bit seeds from SeedSequence(seed).spawn; the first c are the same for any
+        n_chunks >= c (what makes generation prefix-stable).
+    """
     return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(n_chunks)]
 
 
@@ -48,6 +57,9 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
 
     Returns:
         The demonstrations, with the hidden assignment for evaluation.
+
+    Raises:
+        ValueError: episodes < 1, or `obs` neither "vector" nor "image".
     """
     env_config = env_config or EnvConfig()
     expert_config = expert_config or ExpertConfig()

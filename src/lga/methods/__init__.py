@@ -32,7 +32,18 @@ REGISTRY: dict[str, Callable[[TrainConfig, Demonstrations], Method]] = {
 
 
 def make_method(cfg: TrainConfig, demos: Demonstrations) -> Method:
-    """The method object named by `cfg.method`; only `oracle` is handed the hidden assignment."""
+    """The method object named by `cfg.method`; only `oracle` is handed the hidden assignment.
+
+    Args:
+        cfg: the training configuration; cfg.method is a REGISTRY name.
+        demos: the dataset (its labels are read by oracle alone).
+
+    Returns:
+        A fresh method object in its starting state.
+
+    Raises:
+        InputError: an unknown method name, or oracle on data without labels.
+    """
     if cfg.method not in REGISTRY:
         raise InputError(f"method={cfg.method!r}: choose one of {', '.join(REGISTRY)}")
     return REGISTRY[cfg.method](cfg, demos)
@@ -44,7 +55,21 @@ def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstr
     lga's posterior, hard-em's hard assignment (or Viterbi path), bc's random permutation
     (drawn from its seed), oracle's hidden labels (the one that reads them). `method_state` is
     what training learned (lga's switch rate and prior; lga.runs.Run.method_state); without it
-    the configuration's starting values are used."""
+    the configuration's starting values are used.
+
+    Args:
+        model: the trained decoder (the data goes to its device).
+        cfg: the run's training configuration (method, posterior, candidates, seed).
+        demos: the dataset to explain, with the run's N and K.
+        method_state: the method's saved state; None or {}: cfg's starting values.
+
+    Returns:
+        [M, H, N, K] float weights, each (episode, step, agent) row summing to one (one-hot
+        for hard-em, bc and oracle).
+
+    Raises:
+        InputError: oracle on data without labels.
+    """
     if cfg.method == "oracle" and demos.hidden_assignments is None:
         raise InputError("--data: oracle's assignment is the dataset's hidden labels, and this dataset "
                          "has none; use a generated dataset or a run of another method")

@@ -51,7 +51,18 @@ class TrainingData:
         """Build from the unlabelled view: the hidden assignment cannot reach a learner from here.
 
         `candidates` C < K keeps, per episode and agent, the C goals the agent comes nearest to
-        (lga.methods.candidates); None or C >= K scores every goal."""
+        (lga.methods.candidates); None or C >= K scores every goal.
+
+        Args:
+            demos: the dataset; only `demos.unlabeled()` is read.
+            device: where the tensors go.
+            candidates: C goals scored per (episode, agent); None: all K. Ignored (all goals)
+                for data without positions.
+
+        Returns:
+            The steps flattened to T = M H (the final observation dropped), discrete actions
+            as long.
+        """
         d = demos.unlabeled()
 
         def flat(arr: np.ndarray | None) -> torch.Tensor | None:
@@ -84,14 +95,31 @@ class TrainingData:
 
     @property
     def device(self) -> torch.device:
+        """Where the data lives (the observations' device)."""
         return self.obs.device
 
     def goal_input(self, goals: torch.Tensor, positions: torch.Tensor | None) -> torch.Tensor:
-        """The goal as the decoder sees it: relative to the agent where positions are known."""
+        """The goal as the decoder sees it: relative to the agent where positions are known.
+
+        Args:
+            goals: [..., G] absolute goals.
+            positions: [..., G] the agents' positions, or None.
+
+        Returns:
+            [..., G] g - p, or g itself without positions.
+        """
         return goals if positions is None else goals - positions
 
     def rows(self, index: torch.Tensor) -> tuple[Inputs, torch.Tensor]:
-        """Decoder inputs and actions of flat (step, agent, goal) row indices [R]."""
+        """Decoder inputs and actions of flat (step, agent, goal) row indices [R].
+
+        Args:
+            index: [R] long flat indices into [T, N, K] (t N K + i K + k).
+
+        Returns:
+            (Inputs of R rows: obs [R, *obs_shape], features [R, F] or None, goal input [R, G];
+            actions [R, A] or [R]).
+        """
         _, n, k = self.shape
         t, i, g = index // (n * k), index // k % n, index % k
         pos = None if self.positions is None else self.positions[t, i]
@@ -110,7 +138,16 @@ class TrainingData:
         return real, total - real
 
     def step_candidates(self, start: int, stop: int) -> torch.Tensor | None:
-        """The candidate goals of steps start..stop-1  [stop - start, N, C], or None (all)."""
+        """The candidate goals of steps start..stop-1  [stop - start, N, C], or None (all).
+
+        Args:
+            start: the first flat step index.
+            stop: one past the last.
+
+        Returns:
+            [stop - start, N, C] long goal indices (each step gets its episode's), or None when
+            every goal is scored.
+        """
         if self.candidates is None:
             return None
         episode = torch.arange(start, stop, device=self.device) // self.horizon
@@ -125,6 +162,14 @@ def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
     Streams over chunks of steps with the decoder's split first layer (no [.., N, K, E+G]
     input is built). With `data.candidates`, only those goals are scored; every other goal of
     an agent-step gets the lowest candidate's value there (lga.methods.candidates says why).
+
+    Args:
+        model: the decoder.
+        data: the unlabelled training data.
+
+    Returns:
+        [T, N, K] log pi in nats (float32 for images, else the observations' dtype), on
+        data's device, without gradients.
     """
     t, n, k = data.shape
     c = k if data.candidates is None else data.candidates.shape[-1]
@@ -148,13 +193,28 @@ def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
 
 
 def uniform_log_prior(k: int, device: str | torch.device = "cpu") -> torch.Tensor:
-    """log theta of the uniform prior over K goal indices  [K]."""
+    """log theta of the uniform prior over K goal indices  [K].
+
+    Args:
+        k: K.
+        device: where the tensor goes.
+
+    Returns:
+        [K] float32, every entry -log K.
+    """
     return torch.full((k,), -math.log(k), device=device)
 
 
 def uniform_weights(data: TrainingData) -> torch.Tensor:
     """Every candidate goal weighted equally  [T, N, K] (all K, or the C candidates of each
-    (episode, agent) with data.candidates)."""
+    (episode, agent) with data.candidates).
+
+    Args:
+        data: the training data (its shape and candidates).
+
+    Returns:
+        [T, N, K] float32: 1/K everywhere, or 1/C on each agent-step's candidates and 0 elsewhere.
+    """
     t, n, k = data.shape
     if data.candidates is None:
         return torch.full((t, n, k), 1.0 / k, device=data.device)
@@ -178,11 +238,35 @@ class Method(Protocol):
 
     loss: Loss
 
-    def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment: ...
+    def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        """The weights the next M-step trains on (the E-step, or a fixed assignment).
 
-    def state_dict(self) -> dict[str, Any]: ...  # what a checkpoint must keep to resume exactly
+        Args:
+            model: the current decoder.
+            data: the unlabelled training data.
+            iteration: the 0-based EM iteration (a method may treat 0, the untrained decoder,
+                apart).
 
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+        Returns:
+            Weights [T, N, K] with rows summing to one, and the evidence where there is one.
+        """
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint must keep to resume exactly.
+
+        Returns:
+            Tensors and plain values (loaded with weights_only=True).
+        """
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned.
+
+        Args:
+            state: a state_dict of the same method and configuration.
+        """
+        ...
 
 
 # Called after each iteration with (iteration, weights [T, N, K]); returns extra metrics.

@@ -26,9 +26,29 @@ class BehaviourCloning:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> BehaviourCloning:
+        """The registry's constructor.
+
+        Args:
+            cfg: the training configuration; its seed draws the permutations.
+            demos: not read.
+
+        Returns:
+            The method, no weights drawn yet.
+        """
         return cls(seed=cfg.seed)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        """One-hot weights of a uniformly random injective map per episode, the same at every
+        step and iteration (drawn from the seed on first use).
+
+        Args:
+            model: not read.
+            data: the unlabelled training data (its shape and device).
+            iteration: not read.
+
+        Returns:
+            [T, N, K] one-hot float32 weights, no evidence.
+        """
         if self.weights is None:
             _, n, k = data.shape
             gen = torch.Generator().manual_seed(self.seed)
@@ -38,7 +58,17 @@ class BehaviourCloning:
         return Assignment(self.weights)
 
     def state_dict(self) -> dict[str, Any]:
+        """Nothing: the labels are redrawn from the seed, identically.
+
+        Returns:
+            {}.
+        """
         return {}  # the labels are redrawn from the seed, identically
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Nothing to restore.
+
+        Args:
+            state: ignored.
+        """
         pass

@@ -32,6 +32,15 @@ def nearest_goals(positions: torch.Tensor, goals: torch.Tensor, horizon: int, co
 
     min over t of |p_i^t - G_k^t|, with positions p [T, N, G] and goals [T, K, G], T = M H
     steps; ordered nearest first (ties by goal index).
+
+    Args:
+        positions: [T, N, G] agent positions, T = M H.
+        goals: [T, K, G] goals per step.
+        horizon: H, the steps of each episode in the flat layout.
+        count: C, how many goals to keep (min(C, K) are returned).
+
+    Returns:
+        [M, N, min(C, K)] long goal indices.
     """
     t, n, _ = positions.shape
     k = goals.shape[1]
@@ -48,6 +57,14 @@ def nearest_goals(positions: torch.Tensor, goals: torch.Tensor, horizon: int, co
 def coverage(candidates: torch.Tensor, assignments: torch.Tensor) -> float:
     """Share of (episode, step, agent) whose hidden goal is among its candidates (measurement
     only: for benchmarks and tests, never for a learner). candidates [M, N, C], assignments
-    [M, H, N]."""
+    [M, H, N].
+
+    Args:
+        candidates: [M, N, C] goal indices per (episode, agent).
+        assignments: [M, H, N] the hidden goals z^t.
+
+    Returns:
+        The share in [0, 1].
+    """
     hit = (candidates[:, None] == assignments[..., None]).any(-1)  # [M, H, N]
     return float(hit.double().mean())

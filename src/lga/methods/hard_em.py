@@ -21,7 +21,15 @@ from lga.models import GaussianPolicy
 
 
 def hard_assignment(log_lik: torch.Tensor) -> torch.Tensor:
-    """argmax over injective maps of sum_i log_lik[t, i, sigma(i)], per step  [T, N, K] one-hot."""
+    """argmax over injective maps of sum_i log_lik[t, i, sigma(i)], per step  [T, N, K] one-hot.
+
+    Args:
+        log_lik: [T, N, K] log pi of every (step, agent, goal), K >= N.
+
+    Returns:
+        [T, N, K] one-hot in log_lik's dtype and device (scipy's linear_sum_assignment, one
+        step at a time on the CPU).
+    """
     t, n, k = log_lik.shape
     cost = -log_lik.double().cpu().numpy()
     cols = np.empty((t, n), dtype=np.int64)
@@ -36,9 +44,30 @@ class HardEM:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> HardEM:
+        """The registry's constructor.
+
+        Args:
+            cfg: not read (hard EM has no settings).
+            demos: not read.
+
+        Returns:
+            The method.
+        """
         return cls()
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        """The hard E-step: each step's most likely one-goal-per-agent map under the decoder
+        (uniform weights at iteration 0, when the decoder is untrained).
+
+        Args:
+            model: the current decoder.
+            data: the unlabelled training data.
+            iteration: the 0-based EM iteration.
+
+        Returns:
+            [T, N, K] one-hot weights, and as log_evidence the summed log pi of the chosen
+            pairs (the complete-data log-likelihood, not the evidence).
+        """
         if iteration == 0:
             return Assignment(uniform_weights(data))  # as lga: no argmax of an untrained decoder
         log_lik = log_likelihood(model, data)
@@ -46,9 +75,19 @@ class HardEM:
         return Assignment(weights, float((weights * log_lik).sum()))
 
     def state_dict(self) -> dict[str, Any]:
+        """Nothing: each E-step depends only on the current decoder.
+
+        Returns:
+            {}.
+        """
         return {}  # each E-step depends only on the current decoder
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Nothing to restore.
+
+        Args:
+            state: ignored.
+        """
         pass
 
 
@@ -66,9 +105,31 @@ class HardEMViterbi:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> HardEMViterbi:
+        """The registry's constructor.
+
+        Args:
+            cfg: the training configuration (switch_rate, the starting eps; learn_switch_rate).
+            demos: not read.
+
+        Returns:
+            The method at eps = cfg.switch_rate.
+        """
         return cls(cfg)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        """The hard E-step over paths: each episode's Viterbi path of maps under the current eps
+        (uniform weights at iteration 0), then, with learn_switch_rate, eps refitted from the
+        path's switches for the next E-step.
+
+        Args:
+            model: the current decoder.
+            data: the unlabelled training data.
+            iteration: the 0-based EM iteration.
+
+        Returns:
+            [T, N, K] one-hot weights on data's device; as log_evidence the paths' log joint
+            log p(a, path); extras the eps used and the number of switches.
+        """
         if iteration == 0:
             return Assignment(uniform_weights(data))  # as lga: no path of an untrained decoder
         t, n, k = data.shape
@@ -86,7 +147,17 @@ class HardEMViterbi:
         return Assignment(weights.to(data.device), log_joint, {"switch_rate": used, "switches": switches})
 
     def state_dict(self) -> dict[str, Any]:
+        """The switch rate the next E-step uses.
+
+        Returns:
+            {"eps": float}.
+        """
         return {"eps": self.eps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the switch rate.
+
+        Args:
+            state: {"eps": float} from `state_dict`.
+        """
         self.eps = float(state["eps"])

@@ -25,17 +25,49 @@ class OracleBC:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> OracleBC:
+        """The registry's constructor: the one that reads the dataset's hidden labels.
+
+        Args:
+            cfg: not read.
+            demos: the dataset, with hidden_assignments [M, H, N].
+
+        Returns:
+            The method holding the labels as [T, N].
+
+        Raises:
+            InputError: the dataset has no labels.
+        """
         if demos.hidden_assignments is None:
             raise InputError("--method oracle: the dataset has no assignments to read; "
                              "use a generated dataset or another method")
         return cls(demos.hidden_assignments)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        """The true goals z^t as one-hot weights.
+
+        Args:
+            model: not read.
+            data: the unlabelled training data (its shape and device).
+            iteration: not read.
+
+        Returns:
+            [T, N, K] one-hot float32 weights on data's device, no evidence.
+        """
         _, _, k = data.shape
         return Assignment(torch.nn.functional.one_hot(self.labels, k).float().to(data.device))
 
     def state_dict(self) -> dict[str, Any]:
+        """Nothing: the labels come with the dataset, which a resume checks is the same.
+
+        Returns:
+            {}.
+        """
         return {}  # the labels come with the dataset, which a resume checks is the same
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Nothing to restore.
+
+        Args:
+            state: ignored.
+        """
         pass

@@ -16,12 +16,28 @@ SINKHORN_ITERS = 100
 
 
 def injective_maps(n: int, k: int) -> torch.Tensor:
-    """Every injective map from N agents to K goals  [P, N] with P = K! / (K - N)!."""
+    """Every injective map from N agents to K goals  [P, N] with P = K! / (K - N)!.
+
+    Args:
+        n: N agents.
+        k: K goals.
+
+    Returns:
+        [P, N] long, row p the goals of agents 0..N-1, in itertools.permutations order.
+    """
     return torch.tensor(list(itertools.permutations(range(k), n)), dtype=torch.long)
 
 
 def independent_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-agent softmax over goals: log_joint [..., N, K] -> (lambda, log normaliser [...])."""
+    """Per-agent softmax over goals: log_joint [..., N, K] -> (lambda, log normaliser [...]).
+
+    Args:
+        log_joint: [..., N, K] log prior + log-likelihood of each agent's goal.
+
+    Returns:
+        (lambda [..., N, K], each agent's row summing to one; log normaliser [...], summed
+        over the N agents).
+    """
     log_z = torch.logsumexp(log_joint, dim=-1)  # [..., N]
     return torch.exp(log_joint - log_z.unsqueeze(-1)), log_z.sum(-1)
 
@@ -32,6 +48,13 @@ def assignment_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.T
     log_joint [B, N, K] -> (lambda [B, N, K], log normaliser [B]). Exact by enumeration when
     there are at most MAX_EXACT_MAPS maps; otherwise Sinkhorn's marginals (row sums one, column
     sums at most one) with the mean-field bound as the normaliser.
+
+    Args:
+        log_joint: [B, N, K] log score of agent i taking goal k, K >= N.
+
+    Returns:
+        (lambda [B, N, K] marginals p(sigma(i) = k); log normaliser [B], exact log sum over maps
+        or Sinkhorn's approximation).
     """
     b, n, k = log_joint.shape
     if math.perm(k, n) <= MAX_EXACT_MAPS:
@@ -48,6 +71,13 @@ def sinkhorn_posterior(log_joint: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     """Approximate marginals for large N: Sinkhorn on a K x K matrix padded with dummy agents.
 
     Rows sum to one exactly; after SINKHORN_ITERS iterations columns sum to one within ~1e-2.
+
+    Args:
+        log_joint: [B, N, K] log score of agent i taking goal k, K >= N.
+
+    Returns:
+        (lambda [B, N, K]; sum lambda log_joint + the entropy of lambda [B], a mean-field
+        stand-in for the log normaliser).
     """
     b, n, k = log_joint.shape
     pad = torch.zeros(b, k - n, k, dtype=log_joint.dtype, device=log_joint.device)
