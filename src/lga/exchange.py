@@ -45,7 +45,12 @@ def _minari() -> Any:
 
 @contextlib.contextmanager
 def minari_root(root: str | Path | None) -> Iterator[None]:
-    """Minari reads its datasets folder from MINARI_DATASETS_PATH: set it for the block."""
+    """Minari reads its datasets folder from MINARI_DATASETS_PATH: set it for the block.
+
+    Args:
+        root: the datasets folder (made absolute); None leaves the environment as it is. The
+            old value (or its absence) is restored when the block ends.
+    """
     if root is None:
         yield
         return
@@ -61,6 +66,14 @@ def minari_root(root: str | Path | None) -> Iterator[None]:
 
 
 def agent_names(n: int) -> list[str]:
+    """The agents' keys in the joint Dict spaces, as NavParallelEnv names them.
+
+    Args:
+        n: N agents.
+
+    Returns:
+        ["agent_0", ..., "agent_{N-1}"].
+    """
     return [f"agent_{i}" for i in range(n)]
 
 
@@ -71,7 +84,16 @@ def _box(shape: tuple[int, ...], dtype: Any) -> spaces.Box:
 
 
 def joint_spaces(demos: Demonstrations) -> tuple[spaces.Dict, spaces.Dict]:
-    """The joint observation and action spaces: a Dict of the N agents' own."""
+    """The joint observation and action spaces: a Dict of the N agents' own.
+
+    Args:
+        demos: the dataset.
+
+    Returns:
+        (observation space: per agent a Box of obs_shape (uint8 0..255 for images, else
+        float32 unbounded), or a Dict of it and a features Box; action space: per agent
+        Discrete(n_actions) or an unbounded float32 Box [A]).
+    """
     names = agent_names(demos.n_agents)
     own: spaces.Space = _box(demos.obs_shape, demos.observations.dtype)
     if demos.features is not None:
@@ -124,7 +146,15 @@ def _episode_buffers(demos: Demonstrations) -> list[Any]:
 
 
 def lga_metadata(demos: Demonstrations) -> dict[str, Any]:
-    """What an import needs beyond the episodes to rebuild the identical Demonstrations."""
+    """What an import needs beyond the episodes to rebuild the identical Demonstrations.
+
+    Args:
+        demos: the dataset being exported.
+
+    Returns:
+        {"metadata", "horizon", "final_goals" (goals hold H + 1 steps), "lengths" (the dataset
+        has them), "rewards" (it has them), "n_actions"}, JSON-able.
+    """
     return {"metadata": demos.metadata, "horizon": demos.horizon, "final_goals":
             demos.goals.shape[1] == demos.horizon + 1, "lengths": demos.lengths is not None,
             "rewards": demos.rewards is not None, "n_actions": demos.n_actions}
@@ -143,6 +173,10 @@ def to_minari(demos: Demonstrations, dataset_id: str, root: str | Path | None = 
 
     Returns:
         The `minari.MinariDataset` written.
+
+    Raises:
+        InputError: Minari missing, a format-1 dataset, an existing id without `force`, or an
+            id Minari refuses.
     """
     minari = _minari()
     if demos.version == 1:
@@ -189,6 +223,10 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
 
     Returns:
         The format-2 Demonstrations.
+
+    Raises:
+        InputError: Minari missing, no such dataset, spaces that are not Dicts, episodes
+            without infos["goals"], or arrays Demonstrations.from_arrays refuses.
     """
     minari = _minari()
     with minari_root(root), warnings.catch_warnings():
@@ -255,14 +293,17 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
 def per_agent_trajectories(demos: Demonstrations) -> list[dict[str, Any]]:
     """One trajectory per (episode, agent), in imitation's `Trajectory` fields: `obs` [L + 1, ...]
     (the final observation included), `acts` [L, ...], `infos` None, `terminal` (whether it
-    ended in a terminal state rather than a cut); `goals` [L + 1, K, G] beside them. The hidden
-    assignment is never included.
+    ended in a terminal state rather than a cut); `goals` [L + 1, K, G] beside them ([L, K, G]
+    where the dataset holds no final goal set). The hidden assignment is never included.
 
     Args:
         demos: a format-2 dataset.
 
     Returns:
-        M N dicts, episode-major (episode m, agent i at index m N + i).
+        M N dicts, episode-major (episode m, agent i at index m N + i), views of the arrays.
+
+    Raises:
+        InputError: a format-1 dataset.
     """
     if demos.version == 1:
         raise InputError("DATA: a format-1 dataset has no final observation, which a trajectory holds; "
@@ -284,7 +325,18 @@ def save_flat(demos: Demonstrations, path: str | Path) -> Path:
     """`per_agent_trajectories` as one .npz: `obs` [M N, H + 1, ...], `acts` [M N, H, ...],
     `lengths` [M N], `terminal` [M N], `goals` [M N, H(+1), K, G], zero-padded; trajectory j
     is `Trajectory(obs=obs[j, :L + 1], acts=acts[j, :L], infos=None, terminal=terminal[j])`
-    with L = lengths[j]."""
+    with L = lengths[j].
+
+    Args:
+        demos: a format-2 dataset.
+        path: the .npz to write, atomically (an existing file is replaced).
+
+    Returns:
+        The path written.
+
+    Raises:
+        InputError: a format-1 dataset.
+    """
     trajectories = per_agent_trajectories(demos)
     h = demos.horizon
     arrays: dict[str, Any] = {

@@ -30,20 +30,51 @@ class ImageView:
 
     @classmethod
     def of(cls, env: EnvConfig, size: int = 32, view: float = 1.0) -> ImageView:
+        """The view of an environment: its agent radius and arena.
+
+        Args:
+            env: the environment the images show.
+            size: pixels per side.
+            view: half-width of the window around the agent, in world units.
+
+        Returns:
+            The view.
+        """
         return cls(size=size, view=view, agent_radius=env.agent_radius, arena=env.arena)
 
     @classmethod
     def of_dict(cls, metadata: dict[str, Any]) -> ImageView:
-        """The view a dataset's metadata["observation"] describes."""
+        """The view a dataset's metadata["observation"] describes.
+
+        Args:
+            metadata: dataset metadata with an "observation" entry (its "kind" is skipped).
+
+        Returns:
+            The view; a missing entry is a KeyError, an unknown field a TypeError.
+        """
         return cls(**{k: v for k, v in metadata["observation"].items() if k != "kind"})
 
     def to_dict(self) -> dict[str, Any]:
+        """The view's fields, for metadata["observation"] and DecoderSpec.render.
+
+        Returns:
+            {"size", "view", "agent_radius", "arena"}.
+        """
         return asdict(self)
 
 
 def render_observations(obs: torch.Tensor, view: ImageView) -> torch.Tensor:
     """Egocentric images from lga's vector observations: obs [..., 4 + 2 (N - 1)] -> uint8
-    [..., 2, S, S] (row 0 is the top of the window, +y)."""
+    [..., 2, S, S] (row 0 is the top of the window, +y).
+
+    Args:
+        obs: [..., 4 + 2 (N - 1)] observations in lga's layout (any float dtype).
+        view: how to draw.
+
+    Returns:
+        [..., 2, S, S] uint8 on obs's device: channel 0 the other agents (255 inside a disc,
+        anti-aliased over one pixel), channel 1 255 outside the arena.
+    """
     s, px = view.size, 2 * view.view / view.size
     centres = (torch.arange(s, dtype=torch.float32) + 0.5) * px - view.view  # [S]
     gx, gy = centres[None, :], centres.flip(0)[:, None]  # [1, S], [S, 1]
@@ -60,7 +91,16 @@ def render_observations(obs: torch.Tensor, view: ImageView) -> torch.Tensor:
 
 def render_dataset(obs: np.ndarray, view: ImageView, chunk: int = 64) -> np.ndarray:
     """`render_observations` over a dataset's observations [M, H+1, N, D], in chunks of episodes
-    -> [M, H+1, N, 2, S, S] uint8."""
+    -> [M, H+1, N, 2, S, S] uint8.
+
+    Args:
+        obs: [M, T, N, D] vector observations (numpy).
+        view: how to draw.
+        chunk: episodes rendered at a time (bounds the intermediate [c, T, N, N-1, S, S]).
+
+    Returns:
+        [M, T, N, 2, S, S] uint8.
+    """
     parts = [render_observations(torch.from_numpy(obs[s:s + chunk]), view).numpy()
              for s in range(0, len(obs), chunk)]
     return np.concatenate(parts)

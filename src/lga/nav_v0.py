@@ -42,6 +42,10 @@ def parallel_env(max_cycles: int | None = None, goal_in_obs: bool = False, rende
 def raw_env(**kwargs: Any) -> AECEnv:
     """The AEC form of `parallel_env(**kwargs)`, unwrapped.
 
+    Args:
+        **kwargs: parallel_env's arguments (max_cycles, goal_in_obs, render_mode, config,
+            EnvConfig fields).
+
     Returns:
         An AECEnv.
     """
@@ -51,6 +55,10 @@ def raw_env(**kwargs: Any) -> AECEnv:
 def env(**kwargs: Any) -> AECEnv:
     """The AEC form, with PettingZoo's usual wrappers (actions clipped to the box, call order
     enforced).
+
+    Args:
+        **kwargs: parallel_env's arguments (max_cycles, goal_in_obs, render_mode, config,
+            EnvConfig fields).
 
     Returns:
         An AECEnv.

@@ -58,7 +58,14 @@ PALETTE = [
 
 
 def landmark_color(index: int) -> tuple[int, int, int]:
-    """A distinct RGB colour per landmark index (agents take their landmark's colour)."""
+    """A distinct RGB colour per landmark index (agents take their landmark's colour).
+
+    Args:
+        index: the landmark index k >= 0.
+
+    Returns:
+        (r, g, b) in 0..255: PALETTE's for the first 10, then a golden-ratio hue walk.
+    """
     if index < len(PALETTE):
         return PALETTE[index]
     hue = (index * 0.618033988749895) % 1.0
@@ -109,11 +116,25 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
                                       dtype=self.np_dtype)
 
     def observation_space(self, agent: str) -> spaces.Box:
-        """The cached observation space of `agent`."""
+        """The cached observation space of `agent`.
+
+        Args:
+            agent: a name of possible_agents ("agent_0"); another is a KeyError.
+
+        Returns:
+            Box(-inf, inf, (obs_dim,)), 2 wider with goal_in_obs; the same object every call.
+        """
         return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Box:
-        """The cached action space of `agent`."""
+        """The cached action space of `agent`.
+
+        Args:
+            agent: a name of possible_agents; another is a KeyError.
+
+        Returns:
+            Box(-1, 1, (2,)); the same object every call.
+        """
         return self.action_spaces[agent]
 
     def _numpy(self, t: torch.Tensor) -> np.ndarray:
@@ -148,6 +169,17 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
         Only NavEnv's options are forwarded ("agent_pos", "landmark_pos", "assignment" and the
         scenario's "schedule", "landmark_vel"); other keys are ignored, as PettingZoo's API test
         passes arbitrary options.
+
+        Args:
+            seed: reset seed of the core env; None goes on with its generator.
+            options: reset options, as above.
+
+        Returns:
+            (observations {agent: [obs_dim] array}, infos {agent: {"goals", "goal",
+            "collisions"}}).
+
+        Raises:
+            ValueError: the core env refuses an option.
         """
         known = {k: v for k, v in (options or {}).items() if k in RESET_OPTIONS}
         obs, goals = self.core.reset(seed=seed, options=known)
@@ -159,7 +191,19 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
     def step(self, actions: dict[str, Any]) -> tuple[
             dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool],
             dict[str, dict]]:
-        """Apply every live agent's force command; all agents are truncated at the horizon."""
+        """Apply every live agent's force command; all agents are truncated at the horizon.
+
+        Args:
+            actions: {agent: [2] force command} for every live agent (clipped to [-1, 1]).
+
+        Returns:
+            (observations, rewards {agent: float}, terminations (all False), truncations (all
+            True at the horizon), infos), each keyed by agent.
+
+        Raises:
+            RuntimeError: no live agents (before reset, or after the last step).
+            KeyError: a live agent without an action.
+        """
         if not self.agents:
             raise RuntimeError("no live agents: the episode is over (or not started); call reset()")
         missing = [a for a in self.agents if a not in actions]
@@ -178,7 +222,12 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        """Global state (all positions, velocities, landmark positions); no assignment."""
+        """Global state (all positions, velocities, landmark positions); no assignment.
+
+        Returns:
+            [4 N + 2 K] in the spaces' dtype: positions [N, 2], velocities [N, 2], landmarks
+            [K, 2], each flattened.
+        """
         s = self.core.state
         return np.concatenate([self._numpy(s.pos[0]).ravel(), self._numpy(s.vel[0]).ravel(),
                                self._numpy(s.goals[0]).ravel()])
@@ -186,7 +235,11 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
     def render(self) -> np.ndarray | None:
         """An H x W x 3 uint8 frame: landmarks as small outlined discs, agents as discs of
         radius agent_radius in their assigned landmark's colour. The view is [-1.5, 1.5]^2,
-        enlarged to contain every entity."""
+        enlarged to contain every entity.
+
+        Returns:
+            [render_size, render_size, 3] uint8, or None (with a warning) without a render mode.
+        """
         if self.render_mode is None:
             gymnasium.logger.warn(
                 "You are calling render method without specifying any render mode."
@@ -232,17 +285,44 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
 
 
 def nav_goals(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.record`)."""
+    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.record`).
+
+    Args:
+        env: the adapter being recorded.
+        observations: the observations just returned (not read: read from the simulator).
+        infos: the infos just returned (not read).
+
+    Returns:
+        [K, 2] copy of the landmark positions.
+    """
     return env._numpy(env.core.state.goals[0])
 
 
 def nav_positions(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.record`)."""
+    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.record`).
+
+    Args:
+        env: the adapter being recorded.
+        observations: the observations just returned (not read: read from the simulator).
+        infos: the infos just returned (not read).
+
+    Returns:
+        [N, 2] copy of the positions.
+    """
     return env._numpy(env.core.state.pos[0])
 
 
 def nav_assignment(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """z^t, read from the simulator by the recorder that runs it (the hidden label)."""
+    """z^t, read from the simulator by the recorder that runs it (the hidden label).
+
+    Args:
+        env: the adapter being recorded.
+        observations: the observations just returned (not read: read from the simulator).
+        infos: the infos just returned (not read).
+
+    Returns:
+        [N] int64 copy of the assignment (evaluation only).
+    """
     return env.core.state.assignment[0].cpu().numpy().copy()
 
 
@@ -256,6 +336,11 @@ class ExpertPolicy:
         self.rng = np.random.default_rng(0)
 
     def reset(self, seed: int) -> None:
+        """Restart the action noise for an episode.
+
+        Args:
+            seed: the episode's seed; the noise stream is numpy's default_rng(seed).
+        """
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, observations: dict[str, Any], infos: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -37,12 +37,32 @@ class ParallelPolicy(Protocol):
 
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
-    """Independent, reproducible reset seeds of `episodes` episodes (prefix-stable in `episodes`)."""
+    """Independent, reproducible reset seeds of `episodes` episodes (prefix-stable in `episodes`).
+
+    Args:
+        seed: the recording's seed.
+        episodes: how many.
+
+    Returns:
+        32-bit seeds from SeedSequence(seed).spawn(episodes).
+    """
     return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(episodes)]
 
 
 def action_kind(env: Any, agents: list[str]) -> tuple[int | None, tuple[int, ...]]:
-    """(n_actions, ()) for a Discrete action space shared by all agents, (None, shape) for a Box."""
+    """(n_actions, ()) for a Discrete action space shared by all agents, (None, shape) for a Box.
+
+    Args:
+        env: the ParallelEnv (its action_space(agent)).
+        agents: its agent names, at least one.
+
+    Returns:
+        (n, ()) for Discrete(n) starting at 0, (None, box shape) for a Box.
+
+    Raises:
+        InputError: agents with different spaces, a Discrete space not starting at 0, or a
+            space of another kind.
+    """
     first = env.action_space(agents[0])
     for a in agents[1:]:
         if env.action_space(a) != first:
@@ -105,6 +125,11 @@ def record(env: Any, policy: ParallelPolicy, goals_fn: Reader, episodes: int, *,
 
     Returns:
         Format-2 Demonstrations (discrete actions with `n_actions` from the Discrete space).
+
+    Raises:
+        InputError: episodes < 1, an agent that ends before the others or is missing from a
+            step's dicts, an episode that ends at its reset, readers whose shapes change, or
+            arrays Demonstrations.from_arrays refuses.
     """
     if episodes < 1:
         raise InputError(f"episodes={episodes}: must be at least 1")

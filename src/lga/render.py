@@ -28,7 +28,17 @@ CONTACT_COLOR = (220, 0, 0)
 
 
 def as_policy(model_or_policy: GaussianPolicy | PolicyFn) -> PolicyFn:
-    """The (obs, goal) -> action callable of a trained decoder, or the callable itself."""
+    """The (obs, goal) -> action callable of a trained decoder, or the callable itself.
+
+    Args:
+        model_or_policy: a decoder (put in eval mode; its mean action is used) or a callable.
+
+    Returns:
+        (obs [B, N, D], goal [B, N, 2]) -> action [B, N, 2].
+
+    Raises:
+        TypeError: neither a GaussianPolicy nor callable.
+    """
     if isinstance(model_or_policy, GaussianPolicy):
         return model_or_policy.eval().act
     if not callable(model_or_policy):
@@ -60,6 +70,21 @@ def render_gif(model_or_policy: GaussianPolicy | PolicyFn, out_path: str | Path,
     schedule, landmark_vel); the env's scenario (env_config) runs as in training; the
     rest of the scene is drawn from `seed`. The policy acts deterministically (its mean action
     for a GaussianPolicy). The file is written atomically: an interruption leaves no partial GIF.
+
+    Args:
+        model_or_policy: a trained decoder or an (obs, goal) -> action callable.
+        out_path: the GIF to write (its folder is created).
+        seed: the episode's reset seed.
+        options: reset options; None: the scene is all drawn from the seed.
+        fps: frames per second of the GIF, at least 1.
+        env_config: the environment (default: the paper's task).
+        render_size: pixels per side of each frame.
+
+    Returns:
+        The path written.
+
+    Raises:
+        InputError: fps < 1, or reset options the env refuses.
     """
     if fps < 1:
         raise InputError(f"fps={fps}: must be at least 1 frame per second")

@@ -22,7 +22,19 @@ ENV_NAME = "simple_spread_v3"
 
 
 def make_env(n_agents: int = 3, horizon: int = 25, **kwargs: Any) -> Any:
-    """mpe2's simple_spread_v3 parallel env with discrete actions (N agents, N landmarks)."""
+    """mpe2's simple_spread_v3 parallel env with discrete actions (N agents, N landmarks).
+
+    Args:
+        n_agents: N (mpe2's N).
+        horizon: steps per episode (mpe2's max_cycles).
+        **kwargs: other simple_spread_v3.parallel_env arguments (e.g. render_mode).
+
+    Returns:
+        The mpe2 ParallelEnv.
+
+    Raises:
+        InputError: mpe2 is not installed.
+    """
     try:
         from mpe2 import simple_spread_v3
     except ImportError:
@@ -32,12 +44,30 @@ def make_env(n_agents: int = 3, horizon: int = 25, **kwargs: Any) -> Any:
 
 
 def landmarks(env: Any, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """The goal set G^t: every landmark's position  [K, 2]."""
+    """The goal set G^t: every landmark's position  [K, 2].
+
+    Args:
+        env: an mpe2 spread env (read through env.unwrapped.world).
+        observations: not read.
+        infos: not read.
+
+    Returns:
+        [K, 2] float64 landmark positions.
+    """
     return np.stack([lm.state.p_pos for lm in env.unwrapped.world.landmarks])
 
 
 def agent_positions(env: Any, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """Each agent's position, in the landmarks' coordinates  [N, 2]."""
+    """Each agent's position, in the landmarks' coordinates  [N, 2].
+
+    Args:
+        env: an mpe2 spread env (read through env.unwrapped.world).
+        observations: not read.
+        infos: not read.
+
+    Returns:
+        [N, 2] float64 agent positions.
+    """
     return np.stack([ag.state.p_pos for ag in env.unwrapped.world.agents])
 
 
@@ -57,13 +87,26 @@ class SpreadController:
         self.assignment = np.arange(len(self.agents))
 
     def reset(self, seed: int) -> None:
-        """A new episode: its own assignment and noise stream, both from `seed`."""
+        """A new episode: its own assignment and noise stream, both from `seed`.
+
+        Args:
+            seed: the episode's reset seed (record passes it after env.reset).
+        """
         self.rng = np.random.default_rng(seed)
         k = len(self.env.unwrapped.world.landmarks)
         self.assignment = self.rng.permutation(k)[:len(self.agents)]
 
     def act(self, vel: np.ndarray, pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Discrete actions [N] for velocities, positions and own goals [N, 2]."""
+        """Discrete actions [N] for velocities, positions and own goals [N, 2].
+
+        Args:
+            vel: [N, 2] agent velocities.
+            pos: [N, 2] agent positions.
+            goal: [N, 2] each agent's own landmark.
+
+        Returns:
+            [N] int indices into SPREAD_ACTIONS (0 = no-op within the deadband), without noise.
+        """
         wish = goal - (pos + self.coast * vel)  # [N, 2]
         best = (wish @ SPREAD_ACTIONS[1:].T).argmax(-1) + 1  # [N]
         return np.where(np.abs(wish).max(-1) < self.deadband, 0, best)
@@ -78,5 +121,14 @@ class SpreadController:
         return {a: int(u) for a, u in zip(self.agents, actions, strict=True)}
 
     def assignments(self, env: Any, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-        """z^t for `lga.record`: the episode's assignment (fixed within it)."""
+        """z^t for `lga.record`: the episode's assignment (fixed within it).
+
+        Args:
+            env: not read.
+            observations: not read.
+            infos: not read.
+
+        Returns:
+            [N] int64 copy of the assignment (the hidden label).
+        """
         return self.assignment.copy()
