@@ -84,6 +84,8 @@ class Cell:
 
     @property
     def id(self) -> str:
+        """The cell's name, its run folder's and record's: [scenario-]method-preset-n<count>-s<seed>
+        [-variant], the scenario only where not static."""
         base = f"{self.method}-{self.preset}-n{self.n_demos}-s{self.seed}"
         if self.scenario != "static":
             base = f"{self.scenario}-{base}"
@@ -141,16 +143,37 @@ class GridConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:8]
 
     def cells(self) -> list[Cell]:
+        """Every cell of the grid, scenario-major, then seed, count, preset and method (the paper
+        preset only with lga).
+
+        Returns:
+            The cells in that order.
+        """
         return [Cell(m, p, n, s, self.variant, sc) for sc in self.scenarios for s in self.seeds
                 for n in self.demos for p in self.presets for m in self.methods
                 if not (p in LGA_ONLY_PRESETS and m != "lga")]
 
     def env_config(self, scenario: Scenario) -> EnvConfig:
-        """The environment of a scenario's datasets: its recommended defaults, then `env`."""
+        """The environment of a scenario's datasets: its recommended defaults, then `env`.
+
+        Args:
+            scenario: the goal dynamics.
+
+        Returns:
+            scenario_config(scenario, **env); an invalid field is a ValueError or TypeError.
+        """
         return scenario_config(scenario, **self.env)
 
     def dataset_name(self, scenario: Scenario, seed: int) -> str:
-        """data/<name>.npz: seed<s> for the paper's task, else prefixed by scenario and env hash."""
+        """data/<name>.npz: seed<s> for the paper's task, else prefixed by scenario and env hash.
+
+        Args:
+            scenario: the goal dynamics.
+            seed: the grid seed.
+
+        Returns:
+            "seed<s>", "<scenario>-seed<s>", or "<scenario>-<8 hex of env>-seed<s>" with env fields.
+        """
         if scenario == "static" and not self.env:
             return f"seed{seed}"
         if not self.env:
@@ -159,6 +182,15 @@ class GridConfig:
         return f"{scenario}-{env}-seed{seed}"
 
     def train_config(self, cell: Cell) -> TrainConfig:
+        """The training configuration of a cell: its method's preset with the cell's seed, the
+        grid's threads and overrides.
+
+        Args:
+            cell: a cell of this grid.
+
+        Returns:
+            The TrainConfig.
+        """
         return preset_config(cell.method, cell.preset, seed=cell.seed, threads=self.threads,
                              **self.overrides)
 
@@ -181,7 +213,15 @@ SUITES: dict[str, tuple[GridConfig, ...]] = {
 
 def git_commit(package: Path | None = None) -> str:
     """The commit of the lga checkout this code runs from ('-dirty' with local changes), or
-    'unknown' when lga is installed outside its own repository (`package`: the lga folder)."""
+    'unknown' when lga is installed outside its own repository (`package`: the lga folder).
+
+    Args:
+        package: the lga package folder; None: this module's folder.
+
+    Returns:
+        The 40-hex commit, with "-dirty" when tracked files changed; "unknown" without git, in
+        another repository, or when git fails or takes over 5 s.
+    """
     package = (package or Path(__file__).parent).resolve()
 
     def git(*args: str) -> str:
@@ -201,14 +241,43 @@ def git_commit(package: Path | None = None) -> str:
 
 def dataset_path(results: Path, seed: int, grid: GridConfig | None = None,
                  scenario: Scenario = "static") -> Path:
+    """Where the dataset of a (scenario, seed) lives in a results folder.
+
+    Args:
+        results: the results folder.
+        seed: the grid seed.
+        grid: the grid (its env settings name the file); None: the default grid.
+        scenario: the goal dynamics.
+
+    Returns:
+        RESULTS/data/<GridConfig.dataset_name>.npz.
+    """
     return results / "data" / f"{(grid or GridConfig()).dataset_name(scenario, seed)}.npz"
 
 
 def run_path(results: Path, cell: Cell) -> Path:
+    """A cell's run folder.
+
+    Args:
+        results: the results folder.
+        cell: the cell.
+
+    Returns:
+        RESULTS/runs/<cell id>.
+    """
     return results / "runs" / cell.id
 
 
 def record_path(results: Path, cell: Cell) -> Path:
+    """A cell's record.
+
+    Args:
+        results: the results folder.
+        cell: the cell.
+
+    Returns:
+        RESULTS/cells/<cell id>.json.
+    """
     return results / "cells" / f"{cell.id}.json"
 
 
@@ -219,6 +288,20 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
     Generation is prefix-stable, so extending the file keeps every episode a finished cell
     trained on; a file that is not the prefix of what this lga generates is refused. A format-1
     file (written before format 2) is extended in format 1, so the records naming it still hold.
+
+    Args:
+        results: the results folder.
+        grid: the grid (its env settings).
+        scenario: the goal dynamics.
+        seed: the grid seed (generated with DATA_SEED_OFFSET + seed).
+        episodes: how many episodes are needed.
+
+    Returns:
+        The first `episodes` episodes, hidden labels included (for the monitor and oracle);
+        the file on disk holds at least that many afterwards.
+
+    Raises:
+        InputError: the file on disk is damaged, or not a prefix of what this lga generates.
     """
     path = dataset_path(results, seed, grid, scenario)
     if path.is_file():
@@ -239,20 +322,45 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
 
 
 def prepare_datasets(results: Path, grid: GridConfig) -> None:
-    """Generate each (scenario, seed) dataset once, with as many episodes as the largest count."""
+    """Generate each (scenario, seed) dataset once, with as many episodes as the largest count.
+
+    Args:
+        results: the results folder.
+        grid: the grid.
+    """
     for scenario in grid.scenarios:
         for seed in grid.seeds:
             seed_dataset(results, grid, scenario, seed, max(grid.demos))
 
 
 def cell_data(results: Path, grid: GridConfig, cell: Cell) -> Demonstrations:
+    """A cell's training data: the first n_demos episodes of its (scenario, seed) dataset.
+
+    Args:
+        results: the results folder (its datasets prepared).
+        grid: the grid.
+        cell: the cell.
+
+    Returns:
+        The demonstrations, labels included (the trainer hands learners the unlabelled view).
+    """
     return Demonstrations.load(dataset_path(results, cell.seed, grid, cell.scenario)).subset(cell.n_demos)
 
 
 def run_cell(results: str, grid: GridConfig, cell: Cell, wait: bool = False) -> dict[str, Any] | None:
     """Claim one cell, train (or resume) and evaluate it in its run folder; writes and returns
     its record. None if another process holds the cell (with `wait`: wait for it instead, then
-    return its record, or finish the cell if that process died)."""
+    return its record, or finish the cell if that process died).
+
+    Args:
+        results: the results folder, as a string (it crosses to pool and Ray workers).
+        grid: the grid.
+        cell: the cell to run.
+        wait: block on a cell another process holds instead of returning None.
+
+    Returns:
+        The cell's record, or None when another process holds it and not `wait`.
+    """
     torch.set_num_threads(grid.threads)
     root = Path(results)
     run_dir = run_path(root, cell)
@@ -313,6 +421,10 @@ def die_with_parent(parent: int, use_prctl: bool = True) -> None:
     Linux: the kernel sends SIGKILL on the parent's death (prctl PR_SET_PDEATHSIG). Elsewhere,
     or if that fails, a watchdog thread polls the parent's id. A parent already gone when this
     runs ends the process at once.
+
+    Args:
+        parent: the parent's PID.
+        use_prctl: try prctl first (False forces the watchdog, for tests).
     """
     armed = False
     if use_prctl and sys.platform.startswith("linux"):
@@ -343,6 +455,14 @@ def _init_worker(threads: int, parent: int | None) -> None:
 
 
 def done_cells(results: Path) -> set[str]:
+    """The ids of the cells with a record (not checked).
+
+    Args:
+        results: the results folder.
+
+    Returns:
+        The stems of RESULTS/cells/*.json.
+    """
     return {p.stem for p in (results / "cells").glob("*.json")}
 
 
@@ -361,7 +481,20 @@ MAX_RECORD_BYTES = 1024**2
 
 
 def check_record(record: Any, where: str, fix: str) -> dict[str, Any]:
-    """A cell record with every field the tables and figures read, of the right type."""
+    """A cell record with every field the tables and figures read, of the right type.
+
+    Args:
+        record: a parsed record.
+        where: its name in the message.
+        fix: what the user should do, appended to the message.
+
+    Returns:
+        `record` itself, once it fits RECORD_SCHEMA, has RECORD_REQUIRED and a known method
+        and preset.
+
+    Raises:
+        InputError: it does not.
+    """
     validate(record, RECORD_SCHEMA, where, fix)
     require(record, RECORD_REQUIRED, where, fix)
     for key, allowed in (("method", METHODS), ("preset", PRESETS)):
@@ -371,6 +504,17 @@ def check_record(record: Any, where: str, fix: str) -> dict[str, Any]:
 
 
 def read_record(path: Path) -> dict[str, Any]:
+    """Read and check one cell record (NaN accepted: accuracies of unlabelled data).
+
+    Args:
+        path: RESULTS/cells/<cell>.json.
+
+    Returns:
+        The record.
+
+    Raises:
+        InputError: unreadable, over 1 MiB, invalid JSON, or a record check_record refuses.
+    """
     fix = "delete it to re-run that cell"
     try:
         with open(path, "rb") as f:
@@ -384,11 +528,35 @@ def read_record(path: Path) -> dict[str, Any]:
 
 
 def load_records(results: Path) -> list[dict[str, Any]]:
+    """Every cell record of a results folder, checked.
+
+    Args:
+        results: the results folder.
+
+    Returns:
+        The records in file-name order.
+
+    Raises:
+        InputError: a damaged record.
+    """
     return [read_record(p) for p in sorted((results / "cells").glob("*.json"))]
 
 
 def check_finished(results: Path, grid: GridConfig, cells: list[Cell]) -> list[Cell]:
-    """The cells still to run; a finished cell made on other data than the grid's is refused."""
+    """The cells still to run; a finished cell made on other data than the grid's is refused.
+
+    Args:
+        results: the results folder (its datasets prepared).
+        grid: the grid.
+        cells: the grid's cells.
+
+    Returns:
+        The cells without a record, in the given order.
+
+    Raises:
+        InputError: a record of an older version, or one whose data_sha256 is not that of the
+            unlabelled data the grid gives the cell now.
+    """
     todo = []
     datasets: dict[tuple[Scenario, int], Demonstrations] = {}
     for cell in cells:
@@ -409,7 +577,16 @@ def check_finished(results: Path, grid: GridConfig, cells: list[Cell]) -> list[C
 
 
 def write_tables(results: Path) -> list[dict[str, Any]]:
-    """Rebuild results.csv and results.json from the cell records."""
+    """Rebuild results.csv and results.json from the cell records.
+
+    Holds the results folder's lock (waiting for it), so concurrent grids do not interleave.
+
+    Args:
+        results: the results folder.
+
+    Returns:
+        The records written (none written when there are none).
+    """
     with hold(results, "lga reproduce, tables", wait=True):
         return _write_tables(results)
 
@@ -489,7 +666,12 @@ def _run_ray(results: Path, grid: GridConfig, cells: list[Cell], address: str | 
 
 
 def record_invocation(results: Path, grid: GridConfig) -> None:
-    """Append this grid to RESULTS_DIR/grid.json, the list of every grid run into the folder."""
+    """Append this grid to RESULTS_DIR/grid.json, the list of every grid run into the folder.
+
+    Args:
+        results: the results folder.
+        grid: the grid being run (written with its variant, lga version, commit and start time).
+    """
     path = results / "grid.json"
     history: list[Any] = []
     if path.is_file():
@@ -505,7 +687,11 @@ def record_invocation(results: Path, grid: GridConfig) -> None:
 
 
 def sweep_results(results: Path) -> None:
-    """Remove the temporary files killed processes left in a results folder (only ours)."""
+    """Remove the temporary files killed processes left in a results folder (only ours).
+
+    Args:
+        results: the results folder: itself, cells/, data/ and every runs/<cell>/ are swept.
+    """
     for folder in (results, results / "cells", results / "data"):
         sweep_temp(folder)
     runs = results / "runs"
@@ -516,7 +702,23 @@ def sweep_results(results: Path) -> None:
 
 def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "local", workers: int = 1,
               address: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
-    """Run every cell of the grid not yet done; returns all records."""
+    """Run every cell of the grid not yet done; returns all records.
+
+    Args:
+        results_dir: the results folder (created).
+        grid: the grid.
+        backend: "local" (this process, or a process pool) or "ray".
+        workers: cells at a time (local: pool processes; ray: CPUs of a local cluster).
+        address: a Ray cluster to join; None starts a local one.
+        progress: show a progress bar.
+
+    Returns:
+        Every record of the folder (results.json), other grids' included.
+
+    Raises:
+        InputError: no cells, a bad --out, a damaged record, a cell made on other data, an
+            unknown backend, ray missing, or a worker process that died.
+    """
     results = Path(results_dir)
     cells = grid.cells()
     if not cells:
@@ -573,7 +775,20 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "loc
 
 
 def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Mean and 95 % confidence half-width (Student t) per (method, preset, n_demos)."""
+    """Mean and 95 % confidence half-width (Student t) per (method, preset, n_demos).
+
+    Records are grouped by (scenario, n_demos, method, preset) alone: records of different
+    variants (overrides, env) in one folder fall into one group.
+
+    Args:
+        records: cell records.
+
+    Returns:
+        One row per group (scenarios in the order static, swap, moving, relay, then others):
+        its keys, "seeds" (records in it), and for each of normalised_reward,
+        normalised_vs_zero, success, acc_step, acc_episode and train_seconds the mean and
+        "<key>_ci" (NaN with one record).
+    """
     from scipy import stats
 
     groups: dict[tuple[str, int, str, str], list[dict[str, Any]]] = {}
@@ -598,6 +813,14 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """The README's results table of `summarise` rows.
+
+    Args:
+        rows: summarise's rows.
+
+    Returns:
+        A Markdown table, one line per row, with a scenario column only where a row is not static.
+    """
     scenarios = len({r["scenario"] for r in rows}) > 1 or any(r["scenario"] != "static" for r in rows)
     lines = [("| scenario " if scenarios else "") + "| demos | method | preset | seeds | normalised reward "
              "| vs zero-action | success | acc/step | acc/episode | train s |",

@@ -54,7 +54,15 @@ CONFIG_SCHEMA: dict[str, Any] = {
 
 
 def run_state(run: str | Path) -> str:
-    """empty, running, interrupted or finished (see the module's docstring); creates nothing."""
+    """empty, running, interrupted or finished (see the module's docstring); creates nothing.
+
+    Args:
+        run: the run folder (it need not exist: then "empty").
+
+    Returns:
+        One of EMPTY, RUNNING, INTERRUPTED, FINISHED; RUNNING wins over the files (another
+        process holds the lock exclusively).
+    """
     run = Path(run)
     if is_locked(run):
         return RUNNING
@@ -66,7 +74,16 @@ def run_state(run: str | Path) -> str:
 
 
 def check_run_folder(run: Path, field: str = "--out") -> None:
-    """`run` may become a run folder: not a file, and not a folder of other things."""
+    """`run` may become a run folder: not a file, and not a folder of other things.
+
+    Args:
+        run: the intended run folder.
+        field: the option named in the message.
+
+    Raises:
+        InputError: `run` is a file, or a folder without config.json that holds files other
+            than a run's and our temporary files.
+    """
     if run.exists() and not run.is_dir():
         raise InputError(f"{field} {run}: is a file; give a folder for the run")
     if run.is_dir() and not (run / CONFIG).exists():
@@ -79,7 +96,21 @@ def check_run_folder(run: Path, field: str = "--out") -> None:
 
 def plan_run(run: Path, resume: bool, force: bool, field: str = "--out") -> bool:
     """Whether `lga train` on `run` resumes (True) or starts afresh (False), from the folder's
-    state and the flags; a refusal names the fix. Run before and again under the lock."""
+    state and the flags; a refusal names the fix. Run before and again under the lock.
+
+    Args:
+        run: the run folder.
+        resume: --resume was given.
+        force: --force was given (replace whatever is there; it wins over resume).
+        field: the option named in the message.
+
+    Returns:
+        True to resume an interrupted or finished run; False for an empty folder or with force.
+
+    Raises:
+        InUse: another process is training there.
+        InputError: not a run folder, or a finished / interrupted run without --force / --resume.
+    """
     check_run_folder(run, field)
     state = run_state(run)
     if state == RUNNING:
@@ -95,7 +126,15 @@ def plan_run(run: Path, resume: bool, force: bool, field: str = "--out") -> bool
 
 
 def data_info(demos: Demonstrations) -> dict[str, Any]:
-    """What a run records of its dataset: shape, the unlabelled checksum and where it came from."""
+    """What a run records of its dataset: shape, the unlabelled checksum and where it came from.
+
+    Args:
+        demos: the training data.
+
+    Returns:
+        config.json's "data": episodes, n_agents, n_goals, horizon, sha256 of the unlabelled
+        arrays, and the metadata's env and expert ({} when absent: data from elsewhere).
+    """
     return {"episodes": demos.n_episodes, "n_agents": demos.n_agents, "n_goals": demos.n_goals,
             "horizon": demos.horizon, "sha256": checksum(demos.unlabeled().arrays()),
             "env": demos.metadata.get("env", {}), "expert": demos.metadata.get("expert", {})}
@@ -104,7 +143,13 @@ def data_info(demos: Demonstrations) -> dict[str, Any]:
 def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:
     """Make `run` a fresh run folder: the artefacts of any earlier run there go first (the model
     first, so every moment in between is a consistent state), then the new config.json, so no
-    verb can read an old model under a new configuration. Call it holding the run's lock."""
+    verb can read an old model under a new configuration. Call it holding the run's lock.
+
+    Args:
+        run: the run folder (created if missing).
+        cfg: the training configuration, written with its thread count.
+        demos: the training data (data_info).
+    """
     run.mkdir(parents=True, exist_ok=True)
     for name in (MODEL, CHECKPOINT, METRICS, CONFIG):
         (run / name).unlink(missing_ok=True)
@@ -115,6 +160,13 @@ def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:
 
 
 def write_metrics(path: Path, metrics: list[dict[str, float]]) -> None:
+    """Write metrics rows as CSV, atomically.
+
+    Args:
+        path: the file (RUN/metrics.csv).
+        metrics: one dict per iteration; the columns are every key in order of first
+            appearance, empty where a row lacks one.
+    """
     keys: list[str] = []
     for row in metrics:
         keys += [k for k in row if k not in keys]
@@ -127,6 +179,12 @@ def write_metrics(path: Path, metrics: list[dict[str, float]]) -> None:
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """torch.save `state` to `path` atomically (a kill leaves the old file or the new one).
+
+    Args:
+        path: the file (RUN/checkpoint.pt, RUN/model.pt).
+        state: tensors, numbers, strings, lists and dicts of them (what weights_only loads).
+    """
     with atomic_write(path) as f:
         torch.save(state, f)
 
@@ -177,7 +235,19 @@ def _require_state(path: Path, state: dict[str, Any], types: dict[str, type | tu
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """A training checkpoint (model, optimiser, RNG, method state, metrics), checked for its keys."""
+    """A training checkpoint (model, optimiser, RNG, method state, metrics), checked for its keys.
+
+    Args:
+        path: RUN/checkpoint.pt.
+
+    Returns:
+        The state dict: iteration, model, optimizer, generator, method, metrics and argmax
+        ([T, N] integer tensor, or absent / None).
+
+    Raises:
+        InputError: missing, over the size limit, damaged, holding non-tensor objects, or
+            lacking a key or holding one of the wrong type (a model.pt is named as such).
+    """
     state = _load_torch_file(path, "checkpoint")
     swapped = " (it looks like a model.pt)" if "in_dim" in state else ""
     _require_state(path, state, {"iteration": int, "model": dict, "optimizer": dict,
@@ -195,7 +265,17 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def load_model_state(path: Path) -> dict[str, Any]:
-    """A finished model's weights and input width, checked for its keys."""
+    """A finished model's weights and input width, checked for its keys.
+
+    Args:
+        path: RUN/model.pt.
+
+    Returns:
+        The state dict: model, in_dim, and where saved, method and decoder.
+
+    Raises:
+        InputError: missing, damaged, or lacking a key (a checkpoint.pt is named as such).
+    """
     state = _load_torch_file(path, "model")
     swapped = " (it looks like a checkpoint.pt)" if "optimizer" in state else ""
     _require_state(path, state, {"model": dict, "in_dim": int}, "model", swapped)
@@ -207,7 +287,14 @@ def load_model_state(path: Path) -> dict[str, Any]:
 
 def save_model(run: Path, model: GaussianPolicy, method_state: dict[str, Any] | None = None) -> None:
     """RUN/model.pt: the decoder, and the method's learned state (e.g. lga's switch rate), so
-    inference on new data uses what training learned."""
+    inference on new data uses what training learned.
+
+    Args:
+        run: the run folder.
+        model: the trained decoder; its DecoderSpec is saved unless it equals lga's own layout
+            for its input width.
+        method_state: the method's state_dict; None: {}.
+    """
     state: dict[str, Any] = {"model": model.state_dict(), "in_dim": model.in_dim,
                              "method": method_state or {}}
     if model.spec != DecoderSpec.lga_layout(model.in_dim):  # lga's own layout needs only the width
@@ -216,7 +303,17 @@ def save_model(run: Path, model: GaussianPolicy, method_state: dict[str, Any] | 
 
 
 def read_metrics(run: Path) -> list[dict[str, float]]:
-    """RUN/metrics.csv as numbers; a damaged file is an InputError."""
+    """RUN/metrics.csv as numbers; a damaged file is an InputError.
+
+    Args:
+        run: the run folder.
+
+    Returns:
+        One dict per row, values as floats; empty cells left out.
+
+    Raises:
+        InputError: unreadable or not numeric (a missing file included).
+    """
     path = run / METRICS
     try:
         text = path.read_text()
@@ -247,7 +344,19 @@ LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "st
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
-    """RUN/config.json, checked field by field to hold a valid training configuration."""
+    """RUN/config.json, checked field by field to hold a valid training configuration.
+
+    Args:
+        run_dir: the run folder.
+
+    Returns:
+        The parsed config.json, TrainConfig fields added since older runs filled in with the
+        values that reproduce those runs (LATER_FIELDS).
+
+    Raises:
+        InputError: no config.json, too large, invalid JSON or types, fields of another lga
+            version, an invalid configuration or environment, or N, K that do not fit.
+    """
     run = Path(run_dir)
     path = run / CONFIG
     if run.exists() and not run.is_dir():
@@ -296,12 +405,31 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
 
 
 def is_finished(run_dir: str | Path) -> bool:
+    """Whether the run has its model.pt (it may still be locked by a trainer).
+
+    Args:
+        run_dir: the run folder.
+
+    Returns:
+        True when RUN/model.pt is a file.
+    """
     return (Path(run_dir) / MODEL).is_file()
 
 
 def load_run(run_dir: str | Path) -> Run:
     """Load RUN/config.json and RUN/model.pt of a finished run, holding the run's lock shared so
-    no trainer replaces them meanwhile; a missing, running or damaged run is an InputError."""
+    no trainer replaces them meanwhile; a missing, running or damaged run is an InputError.
+
+    Args:
+        run_dir: the run folder.
+
+    Returns:
+        The run: its decoder (in eval mode, on the CPU), config, config.json and method state.
+
+    Raises:
+        InUse: a trainer holds the folder.
+        InputError: not finished, damaged, or a model that does not fit config.json.
+    """
     run = Path(run_dir)
     with hold(run, "reading", shared=True):
         info = read_run_info(run)
@@ -338,7 +466,16 @@ def load_run(run_dir: str | Path) -> Run:
 
 
 def check_data_fits(info: dict[str, Any], demos: Demonstrations, field: str = "--data") -> None:
-    """Refuse a dataset whose agents or goals differ from the data the run (config.json) saw."""
+    """Refuse a dataset whose agents or goals differ from the data the run (config.json) saw.
+
+    Args:
+        info: the run's config.json (read_run_info).
+        demos: the dataset to use with the run.
+        field: the option named in the message.
+
+    Raises:
+        InputError: N or K differs.
+    """
     seen = info["data"]
     for key, actual in (("n_agents", demos.n_agents), ("n_goals", demos.n_goals)):
         if seen[key] != actual:
@@ -356,6 +493,17 @@ def run_env(run: Run, builtin: bool = False, what: str = "evaluate") -> tuple[En
 
     A run trained on data from elsewhere (e.g. `Demonstrations.from_arrays`) has no built-in
     environment to be scored in; with `builtin` the built-in one is used with the run's N and K.
+
+    Args:
+        run: the loaded run.
+        builtin: use lga's environment (with the run's N and K) where the data names none.
+        what: the verb named in the message ("evaluate", "render").
+
+    Returns:
+        (EnvConfig, ExpertConfig) rebuilt from config.json (fields they do not know dropped).
+
+    Raises:
+        InputError: no environment and not `builtin`, or invalid recorded values.
     """
     data = run.info["data"]
     env, expert = data.get("env") or {}, data.get("expert") or {}

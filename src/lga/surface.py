@@ -17,5 +17,10 @@ class CallableModule(types.ModuleType):
 
 
 def callable_module(name: str) -> None:
-    """Make the module `name` (e.g. "lga.train") callable as its function of the same name."""
+    """Make the module `name` (e.g. "lga.train") callable as its function of the same name.
+
+    Args:
+        name: a module already in sys.modules (a module calls it on its own __name__); its class
+            becomes CallableModule.
+    """
     sys.modules[name].__class__ = CallableModule
