@@ -76,7 +76,17 @@ def _threads(args: argparse.Namespace) -> int:
 
 def check_new_file(path: Path, force: bool, field: str = "--out") -> None:
     """Refuse to replace an existing file unless --force; a folder is never replaced; a path
-    the file system cannot hold is refused before any work is done."""
+    the file system cannot hold is refused before any work is done.
+
+    Args:
+        path: the output file.
+        force: --force was given.
+        field: the option named in the message.
+
+    Raises:
+        InputError: a path the file system cannot hold, a folder or other non-file there, or an
+            existing file without force.
+    """
     from lga.io import check_target
 
     check_target(path, field)
@@ -89,12 +99,33 @@ def check_new_file(path: Path, force: bool, field: str = "--out") -> None:
 
 
 def dataset_bytes(episodes: int, env: EnvConfig) -> int:
-    """What a generated dataset's arrays take (observations, actions, rewards, assignments, goals)."""
+    """What a generated dataset's arrays take (observations, actions, rewards, assignments, goals).
+
+    An estimate from H steps of vector data: format 2's final step and its positions array are
+    not counted.
+
+    Args:
+        episodes: M.
+        env: the environment (N, K, H, obs_dim).
+
+    Returns:
+        Bytes: M H (N (obs_dim + 3) 4 + 8 N + 8 K).
+    """
     per_step = env.n_agents * (env.obs_dim + 2 + 1) * 4 + env.n_agents * 8 + env.n_goals * 2 * 4
     return episodes * env.horizon * per_step
 
 
 def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
+    """Refuse, before any work, a dataset (or rollout) larger than a dataset may hold.
+
+    Args:
+        episodes: M.
+        env: the environment.
+        field: the option named in the message ("--episodes").
+
+    Raises:
+        InputError: dataset_bytes over lga.data.MAX_DATA_BYTES.
+    """
     from lga.data import MAX_DATA_BYTES, gib
 
     need = dataset_bytes(episodes, env)
@@ -105,7 +136,14 @@ def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
 
 
 def json_safe(value: Any) -> Any:
-    """`value` with NaN and infinities as null, so --json output is always valid JSON."""
+    """`value` with NaN and infinities as null, so --json output is always valid JSON.
+
+    Args:
+        value: a JSON-able value: dicts, lists, tuples (become lists), numbers, strings.
+
+    Returns:
+        A copy with every non-finite float replaced by None.
+    """
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
@@ -119,6 +157,15 @@ def json_safe(value: Any) -> Any:
 
 
 def cmd_generate(args: argparse.Namespace) -> None:
+    """`lga generate`: expert demonstrations in lga's env (a scenario's recommended K and H where
+    not given), written to --out and summarised.
+
+    Args:
+        args: the parsed options of `lga generate`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.generate import generate_demonstrations
 
     _threads(args)
@@ -148,7 +195,14 @@ RECORD_ENVS = ("lga", "simple_spread_v3")
 
 def cmd_record(args: argparse.Namespace) -> None:
     """Record demonstrations from a PettingZoo env through `lga.record`: lga's own env with the
-    PD expert, or mpe2's simple_spread_v3 (discrete actions) with lga.spread's controller."""
+    PD expert, or mpe2's simple_spread_v3 (discrete actions) with lga.spread's controller.
+
+    Args:
+        args: the parsed options of `lga record`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga import __version__
     from lga.record import record
 
@@ -195,7 +249,14 @@ def cmd_record(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
-    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.exchange)."""
+    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.exchange).
+
+    Args:
+        args: the parsed options of `lga export`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.data import Demonstrations
     from lga.exchange import save_flat, to_minari
 
@@ -216,7 +277,14 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_import(args: argparse.Namespace) -> None:
-    """A Minari dataset laid out as `lga export --to minari` writes it, as an lga dataset file."""
+    """A Minari dataset laid out as `lga export --to minari` writes it, as an lga dataset file.
+
+    Args:
+        args: the parsed options of `lga import`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.exchange import from_minari
 
     out = Path(args.out)
@@ -229,7 +297,15 @@ def cmd_import(args: argparse.Namespace) -> None:
 
 def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     """The EnvConfig fields the user gave; with --scaled-arena, the scaled arena's half-side and
-    horizon for the given N (lga.env.scaled_arena) where --arena / --horizon are not given."""
+    horizon for the given N (lga.env.scaled_arena) where --arena / --horizon are not given.
+
+    Args:
+        args: parsed options with EnvConfig's fields and --scaled-arena.
+        skip: EnvConfig fields not to read.
+
+    Returns:
+        {field: value} for lga.options.apply.
+    """
     from lga.env import scaled_arena
 
     changes = given(args, EnvConfig, skip=skip)
@@ -239,6 +315,14 @@ def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[st
 
 
 def cmd_inspect(args: argparse.Namespace) -> None:
+    """`lga inspect FILE`: a dataset's summary, or a run folder's state (describe_run).
+
+    Args:
+        args: the parsed options of `lga inspect`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.data import Demonstrations
 
     path = Path(args.file)
@@ -249,7 +333,17 @@ def cmd_inspect(args: argparse.Namespace) -> None:
 
 
 def describe_run(run: Path) -> str:
-    """One line on a run folder: its state (empty, running, interrupted, finished) and what it is."""
+    """One line on a run folder: its state (empty, running, interrupted, finished) and what it is.
+
+    Args:
+        run: a folder.
+
+    Returns:
+        The line: state, how to continue, method and preset, and the data's size and checksum.
+
+    Raises:
+        InputError: a folder that is neither running nor has a config.json, or a damaged run.
+    """
     from lga.lock import owner
     from lga.runs import CONFIG, INTERRUPTED, RUNNING, read_metrics, read_run_info, run_state
 
@@ -272,7 +366,17 @@ def describe_run(run: Path) -> str:
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
-    """The preset's configuration with every option the user gave applied on top."""
+    """The preset's configuration with every option the user gave applied on top.
+
+    Args:
+        args: the parsed options of `lga train`; sets torch's threads as a side effect.
+
+    Returns:
+        The TrainConfig, with the thread count resolved (--threads, else default_threads()).
+
+    Raises:
+        InputError: a value the config refuses.
+    """
     base = preset_config(args.method, args.preset)
     changes = given(args, TrainConfig, skip=("method", "preset"))
     changes["threads"] = _threads(args)
@@ -280,6 +384,15 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
+    """`lga train`: train a method on --data into the run folder --out (resuming or replacing it
+    as --resume / --force say), holding the folder's lock, and print the last metrics row.
+
+    Args:
+        args: the parsed options of `lga train`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.data import Demonstrations
     from lga.evaluate import label_monitor
     from lga.io import check_target
@@ -316,6 +429,19 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int] | None:
+    """The --assignment option: one goal index per agent, comma-separated ("2,0,1").
+
+    Args:
+        text: the option's value, or None.
+        n_agents: N.
+        n_goals: K.
+
+    Returns:
+        [z_1, ..., z_N], or None when not given.
+
+    Raises:
+        InputError: not integers, not distinct, outside [0, K), or not N of them.
+    """
     if text is None:
         return None
     try:
@@ -331,7 +457,18 @@ def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int]
 
 
 def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[Any, Any]:
-    """(assignment, schedule) from --assignment / --schedule, checked against the env."""
+    """(assignment, schedule) from --assignment / --schedule, checked against the env.
+
+    Args:
+        args: parsed options with --assignment and --schedule.
+        env_config: the environment they re-task.
+
+    Returns:
+        (assignment [N] or None, schedule [(step, [N]), ...] or None).
+
+    Raises:
+        InputError: both given, or either invalid.
+    """
     from lga.scenarios import parse_schedule
 
     if args.assignment is not None and args.schedule is not None:
@@ -343,6 +480,15 @@ def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[An
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
+    """`lga evaluate RUN`: Section 4's protocol in the run's environment (or --builtin-env),
+    printed or as --json.
+
+    Args:
+        args: the parsed options of `lga evaluate`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.evaluate import evaluate
     from lga.runs import load_run, run_env
 
@@ -372,6 +518,15 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def cmd_infer(args: argparse.Namespace) -> None:
+    """`lga infer RUN`: the run's goal weights lambda [M, H, N, K] on --data, saved as
+    --out (.npz, key "posterior"), with the accuracy where the data has labels.
+
+    Args:
+        args: the parsed options of `lga infer`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     import numpy as np
 
     from lga.data import Demonstrations
@@ -412,7 +567,14 @@ def cmd_infer(args: argparse.Namespace) -> None:
 
 
 def grid_configs(args: argparse.Namespace) -> list[Any]:
-    """The grids to run: the paper's, the quick one or a suite's, with the user's options applied."""
+    """The grids to run: the paper's, the quick one or a suite's, with the user's options applied.
+
+    Args:
+        args: the parsed options of `lga reproduce`.
+
+    Returns:
+        The GridConfigs, in order.
+    """
     from lga.experiments import QUICK, SUITES, GridConfig
 
     if args.suite is not None:
@@ -421,6 +583,18 @@ def grid_configs(args: argparse.Namespace) -> list[Any]:
 
 
 def grid_config(args: argparse.Namespace, base: Any) -> Any:
+    """One grid: `base` with the grid options, environment fields and training overrides given.
+
+    Args:
+        args: the parsed options of `lga reproduce`.
+        base: a GridConfig (paper's, QUICK or a suite's).
+
+    Returns:
+        The GridConfig.
+
+    Raises:
+        InputError: a value a config refuses (checked before anything is written).
+    """
     from lga.experiments import GridConfig
 
     changes = given(args, GridConfig, skip=("overrides", "env"))
@@ -438,6 +612,15 @@ def grid_config(args: argparse.Namespace, base: Any) -> Any:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> None:
+    """`lga reproduce`: run the grid(s) into --out, print the summary table and, unless
+    --no-plot, write the figures.
+
+    Args:
+        args: the parsed options of `lga reproduce`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.experiments import markdown_table, reproduce, summarise
 
     grids = grid_configs(args)
@@ -459,6 +642,14 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
+    """`lga plot RESULTS`: the figures of a results folder (lga.plots.plot_all).
+
+    Args:
+        args: the parsed options of `lga plot`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.plots import plot_all
 
     for path in plot_all(args.results, args.out):
@@ -466,6 +657,14 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> None:
+    """`lga render RUN`: a GIF of one episode of the run's decoder in its environment.
+
+    Args:
+        args: the parsed options of `lga render`.
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     from lga.render import render_gif
     from lga.runs import load_run, run_env
 
@@ -481,7 +680,14 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    """The main job on its embedded default: the quick grid, its table and the figures."""
+    """The main job on its embedded default: the quick grid, its table and the figures.
+
+    Args:
+        args: the parsed options of `lga demo` (--out and --workers).
+
+    Raises:
+        InputError: bad options or files (main prints it on one line and exits 2).
+    """
     cmd_reproduce(build_parser().parse_args(
         ["reproduce", "--quick", "--out", args.out, "--workers", str(args.workers)]))
 
@@ -493,6 +699,11 @@ class Parser(argparse.ArgumentParser):
     """argparse with one-line errors (exit code 2), like every other bad-input error here."""
 
     def error(self, message: str) -> NoReturn:
+        """Print the usage error on one line and exit 2 (argparse's default adds the usage).
+
+        Args:
+            message: argparse's message.
+        """
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
@@ -529,6 +740,12 @@ def _debug_option(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The `lga` parser: one subcommand per verb, each with its options (many derived from the
+    config dataclasses) and `func` set to its cmd_* function.
+
+    Returns:
+        The parser.
+    """
     p = Parser(prog="lga", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     _debug_option(p)
     p.register("action", "parsers", _Subparsers)
@@ -727,6 +944,16 @@ def _field_of(args: argparse.Namespace, filename: str | None) -> str:
 
 
 def os_error_message(e: OSError, args: argparse.Namespace) -> str:
+    """The one-line message of an OSError: the option the path came from, the OS's words and,
+    for known errnos, the fix.
+
+    Args:
+        e: the error.
+        args: the parsed options (to name the option a path belongs to, and the verb).
+
+    Returns:
+        The message, for `train` with a note that finished files are intact.
+    """
     fix = _OS_FIX.get(e.errno or 0, "")
     what = e.strerror or type(e).__name__
     name = e.filename if isinstance(e.filename, str) else None
@@ -743,6 +970,15 @@ def _one_line(text: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The `lga` command: parse, run the verb, and turn every failure into one line on stderr.
+
+    Args:
+        argv: the arguments after the program name; None: sys.argv[1:].
+
+    Returns:
+        The exit code: 0, 2 for bad input (and usage errors, OS errors, out of memory), 130 for
+        Ctrl-C, 141 for a closed pipe, 1 for a bug.
+    """
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # argparse has printed its one-line error or the help

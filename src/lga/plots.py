@@ -83,6 +83,14 @@ def save_figure(fig: Figure, out_dir: str | Path, name: str) -> list[Path]:
     """Write `fig` as out_dir/name.png and out_dir/name.pdf, each atomically; returns the paths.
 
     The PDF's creation date is left out so that the same figure gives the same bytes.
+
+    Args:
+        fig: the figure.
+        out_dir: the folder (created).
+        name: the file stem.
+
+    Returns:
+        [out_dir/name.png, out_dir/name.pdf].
     """
     out = Path(out_dir)
     paths = []
@@ -102,7 +110,15 @@ def _rgb(index: int) -> tuple[float, float, float]:
 
 
 def series_label(method: str, preset: str) -> str:
-    """Legend label of one (method, preset): the method alone for the default preset."""
+    """Legend label of one (method, preset): the method alone for the default preset.
+
+    Args:
+        method: the method name.
+        preset: the preset name.
+
+    Returns:
+        "lga" or "lga (paper preset)".
+    """
     return method if preset == "default" else f"{method} ({preset} preset)"
 
 
@@ -124,6 +140,16 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
 
     One line per (method, preset), the mean over seeds with its 95 % Student-t band (no band
     where a point has a single seed); the oracle, which trains on the hidden labels, is dashed.
+
+    Args:
+        records: cell records (read_results), static ones for the paper's figure; iterated
+            twice, so give a list.
+
+    Returns:
+        The figure.
+
+    Raises:
+        InputError: no records.
     """
     rows = summarise(list(records))
     if not rows:
@@ -189,7 +215,15 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
 
 
 def fig2(records: Iterable[dict[str, Any]], out_dir: str | Path) -> list[Path]:
-    """Write Fig. 2 (see `build_fig2`) as out_dir/fig2.png and fig2.pdf; returns the paths."""
+    """Write Fig. 2 (see `build_fig2`) as out_dir/fig2.png and fig2.pdf; returns the paths.
+
+    Args:
+        records: cell records, as a list.
+        out_dir: the folder the PNG and PDF go to (created).
+
+    Returns:
+        The two paths written (PNG, PDF).
+    """
     return save_figure(build_fig2(records), out_dir, "fig2")
 
 
@@ -199,7 +233,21 @@ def fig2(records: Iterable[dict[str, Any]], out_dir: str | Path) -> list[Path]:
 def cell_runs(results_dir: str | Path, method: str, seed: int, preset: str = "default",
               scenario: str = "static") -> dict[int, Path]:
     """The finished run folders (RESULTS_DIR/runs/<cell>) of (method, preset, seed) on
-    `scenario`'s data by number of demonstrations, found through the records of results.json."""
+    `scenario`'s data by number of demonstrations, found through the records of results.json.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        method: the method name.
+        seed: the grid seed.
+        preset: the preset name.
+        scenario: the data's scenario.
+
+    Returns:
+        {n_demos: run folder} of the finished ones (a later record of the same count wins).
+
+    Raises:
+        InputError: results.json is missing or damaged.
+    """
     results = Path(results_dir)
     found: dict[int, Path] = {}
     for r in read_results(results):
@@ -213,7 +261,19 @@ def cell_runs(results_dir: str | Path, method: str, seed: int, preset: str = "de
 
 def load_cell_run(results_dir: str | Path, method: str, n_demos: int, seed: int,
                   preset: str = "default", what: str = "plot") -> Run:
-    """The trained run of one cell; a missing or damaged one is an InputError naming it."""
+    """The trained run of one cell; a missing or damaged one is an InputError naming it.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        method: the method name.
+        n_demos: the cell's number of demonstrations.
+        seed: the grid seed.
+        preset: the preset name.
+        what: the figure named in the message.
+
+    Returns:
+        The loaded run (static data).
+    """
     runs = cell_runs(results_dir, method, seed, preset)
     if n_demos not in runs:
         raise InputError(f"{what}: no finished {method} run ({preset} preset, {n_demos} demos, seed "
@@ -242,7 +302,16 @@ def _largest_count(results_dir: str | Path, methods: Sequence[str], seed: int, w
 
 def scene_rollout(policy: Policy, scene: dict[str, Any] | None = None,
                   env_config: EnvConfig | None = None) -> Trajectories:
-    """One deterministic episode: `scene` (reset options) with the rest drawn from seed 0."""
+    """One deterministic episode: `scene` (reset options) with the rest drawn from seed 0.
+
+    Args:
+        policy: (obs [1, N, D], goal [1, N, 2]) -> action [1, N, 2].
+        scene: reset options (agent_pos, landmark_pos, assignment, ...); None: all drawn.
+        env_config: the environment (default: the paper's task).
+
+    Returns:
+        The episode (B = 1), without action noise.
+    """
     env = NavEnv(env_config or EnvConfig(), batch_size=1)
     return rollout(env, policy, seed=0, options=scene)
 
@@ -291,6 +360,18 @@ def build_fig3(results_dir: str | Path, n_demos: int | None = None, seed: int = 
     defaults to the largest count that has both. Each agent's path takes the colour of its
     assigned landmark (the same colours as the GIFs of lga.render). The scene is FIG3_SCENE for
     the paper's N = K = 3, otherwise one drawn from seed 0 in the runs' environment.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        n_demos: the cells' count; None: the largest with both an lga and a bc run.
+        seed: the grid seed.
+        scene: reset options of the scene; None: as above.
+
+    Returns:
+        The figure.
+
+    Raises:
+        InputError: the runs are missing or damaged.
     """
     what = "fig3"
     if n_demos is None:
@@ -345,7 +426,17 @@ def build_fig3(results_dir: str | Path, n_demos: int | None = None, seed: int = 
 
 def fig3(results_dir: str | Path, out_dir: str | Path, n_demos: int | None = None,
          seed: int = 0) -> list[Path]:
-    """Write Fig. 3 (see `build_fig3`) as out_dir/fig3.png and fig3.pdf; returns the paths."""
+    """Write Fig. 3 (see `build_fig3`) as out_dir/fig3.png and fig3.pdf; returns the paths.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        out_dir: the folder the PNG and PDF go to (created).
+        n_demos: the cells' count; None: the largest with both runs.
+        seed: the grid seed.
+
+    Returns:
+        The two paths written (PNG, PDF).
+    """
     return save_figure(build_fig3(results_dir, n_demos, seed), out_dir, "fig3")
 
 
@@ -359,6 +450,14 @@ def assignment_over_time(model: GaussianPolicy, episode: Demonstrations,
     Per step: eq. (7) at step t alone with a uniform prior. Cumulative: the evidence of steps
     1..t summed (goals do not move within an episode), plus the uniform prior, normalised per
     agent or, with `one_goal_per_agent`, over injective agent -> goal maps.
+
+    Args:
+        model: the trained decoder.
+        episode: a one-episode dataset (its labels are not read).
+        one_goal_per_agent: normalise the cumulative posterior over injective maps.
+
+    Returns:
+        (per-step lambda [H, N, K], cumulative lambda [H, N, K]), float64.
     """
     data = TrainingData.from_demonstrations(episode.unlabeled())
     _, _, k = data.shape
@@ -381,6 +480,18 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
     demonstrations. `one_goal_per_agent` constrains the cumulative posterior; by default it
     follows the model's training configuration. The true goal (the evaluation-only label of the
     dataset) is the shaded background.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        seed: the grid seed.
+        episode: the episode of the dataset to show.
+        one_goal_per_agent: constrain the cumulative posterior; None: as the model was trained.
+
+    Returns:
+        The figure.
+
+    Raises:
+        InputError: no lga run, a missing dataset, an episode out of range, or no labels.
     """
     what = "fig_assignment"
     results = Path(results_dir)
@@ -446,7 +557,17 @@ def _draw_assignment(step: np.ndarray, solid: np.ndarray, truth: np.ndarray, sol
 
 def fig_assignment(results_dir: str | Path, out_dir: str | Path, seed: int = 0,
                    episode: int = 0) -> list[Path]:
-    """Write the assignment figure (see `build_fig_assignment`) as fig_assignment.png / .pdf."""
+    """Write the assignment figure (see `build_fig_assignment`) as fig_assignment.png / .pdf.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        out_dir: the folder the PNG and PDF go to (created).
+        seed: the grid seed.
+        episode: the episode shown.
+
+    Returns:
+        The two paths written (PNG, PDF).
+    """
     return save_figure(build_fig_assignment(results_dir, seed, episode), out_dir, "fig_assignment")
 
 
@@ -460,7 +581,14 @@ SWITCH_WINDOW = (-5, 10)  # steps before / after a switch shown
 def steps_from_switch(assignments: np.ndarray) -> np.ndarray:
     """Each (episode, step, agent)'s signed distance in steps to its nearest change of goal
     [M, H, N]: 0 is the first step with the new goal, -1 the last with the old; a large
-    sentinel (H) where the agent's goal never changes in the episode."""
+    sentinel (H) where the agent's goal never changes in the episode.
+
+    Args:
+        assignments: [M, H, N] hidden goals z^t.
+
+    Returns:
+        [M, H, N] int64 offsets (the earlier switch wins a tie).
+    """
     m, h, n = assignments.shape
     t = np.arange(h)[None, :, None]
     change = np.zeros(assignments.shape, dtype=bool)
@@ -477,7 +605,16 @@ def steps_from_switch(assignments: np.ndarray) -> np.ndarray:
 def switch_accuracy(results_dir: str | Path, scenario: str) -> dict[tuple[str, str], np.ndarray]:
     """Per-step accuracy of each method's own assignment against the signed steps from a switch,
     on each cell's training data, averaged over the seeds' runs: (method, preset) -> accuracy for
-    offsets SWITCH_WINDOW[0] .. SWITCH_WINDOW[1]."""
+    offsets SWITCH_WINDOW[0] .. SWITCH_WINDOW[1].
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        scenario: the scenario whose cells are read (swap, relay).
+
+    Returns:
+        {(method, preset): [SWITCH_WINDOW[1] - SWITCH_WINDOW[0] + 1] accuracies} for the
+        SWITCH_METHODS with a finished run; 0 at an offset no step has; {} when there are none.
+    """
     from lga.methods import inferred_assignment
 
     results = Path(results_dir)
@@ -507,7 +644,18 @@ def switch_accuracy(results_dir: str | Path, scenario: str) -> dict[tuple[str, s
 def build_fig_switches(results_dir: str | Path, scenarios: Sequence[str] = ("swap", "relay")) -> Figure:
     """Accuracy of each method's assignment against the steps since (or before) a switch of goal,
     one panel per scenario with switches: where an episode-tied posterior must fail and a
-    temporal one recovers."""
+    temporal one recovers.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        scenarios: the scenarios to draw; those without runs are left out.
+
+    Returns:
+        The figure.
+
+    Raises:
+        InputError: none of the scenarios has a run.
+    """
     curves = {sc: switch_accuracy(results_dir, sc) for sc in scenarios}
     curves = {sc: c for sc, c in curves.items() if c}
     if not curves:
@@ -537,13 +685,35 @@ def build_fig_switches(results_dir: str | Path, scenarios: Sequence[str] = ("swa
 
 
 def fig_switches(results_dir: str | Path, out_dir: str | Path) -> list[Path]:
+    """Write the switch figure (see `build_fig_switches`, swap and relay) as fig_switches.png / .pdf.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        out_dir: the folder the PNG and PDF go to (created).
+
+    Returns:
+        The two paths written (PNG, PDF).
+    """
     return save_figure(build_fig_switches(results_dir), out_dir, "fig_switches")
 
 
 def build_fig_dynamic_assignment(results_dir: str | Path, scenario: str, seed: int = 0,
                                  episode: int = 0) -> Figure:
     """lga's own posterior (its default preset's, e.g. the chain with its learned switch rate)
-    and the per-step eq. (7) over one demonstration of `scenario`, beside the true goals."""
+    and the per-step eq. (7) over one demonstration of `scenario`, beside the true goals.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        scenario: the data's scenario.
+        seed: the grid seed (the lga default-preset run on the most demonstrations is used).
+        episode: the episode of the cell's dataset to show.
+
+    Returns:
+        The figure.
+
+    Raises:
+        InputError: no such run, or the episode or its labels missing.
+    """
     what = f"fig_assignment_{scenario}"
     results = Path(results_dir)
     runs = cell_runs(results, "lga", seed, "default", scenario)
@@ -570,6 +740,17 @@ def build_fig_dynamic_assignment(results_dir: str | Path, scenario: str, seed: i
 
 def fig_dynamic_assignment(results_dir: str | Path, out_dir: str | Path, scenario: str,
                            seed: int = 0) -> list[Path]:
+    """Write `build_fig_dynamic_assignment` (episode 0) as fig_assignment_<scenario>.png / .pdf.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        out_dir: the folder the PNG and PDF go to (created).
+        scenario: the data's scenario.
+        seed: the grid seed.
+
+    Returns:
+        The two paths written (PNG, PDF).
+    """
     return save_figure(build_fig_dynamic_assignment(results_dir, scenario, seed), out_dir,
                        f"fig_assignment_{scenario}")
 
@@ -579,7 +760,14 @@ def fig_dynamic_assignment(results_dir: str | Path, out_dir: str | Path, scenari
 
 def read_results(results_dir: str | Path) -> list[dict[str, Any]]:
     """The cell records of RESULTS_DIR/results.json, each checked; a missing or damaged table is
-    an InputError naming it."""
+    an InputError naming it.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+
+    Returns:
+        The records, at least one.
+    """
     table = Path(results_dir) / "results.json"
     if not table.is_file():
         raise InputError(f"{table}: not found; run `lga reproduce --out {results_dir}` first")
@@ -596,6 +784,14 @@ def plot_all(results_dir: str | Path, out_dir: str | Path | None = None) -> list
     `out_dir` defaults to RESULTS_DIR/figures. Fig. 2 needs only results.json (an InputError if
     it is missing); the others need models and data and are skipped, with a note on stderr,
     when those are missing. They use seed 0, or the smallest seed of the records.
+
+    Args:
+        results_dir: a `lga reproduce` results folder.
+        out_dir: where the figures go; None: RESULTS_DIR/figures.
+
+    Returns:
+        Every file written (with dynamic-scenario records also the switch and per-scenario
+        assignment figures).
     """
     results = Path(results_dir)
     records = read_results(results)
