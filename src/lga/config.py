@@ -26,7 +26,17 @@ SCENARIOS: tuple[Scenario, ...] = ("static", "swap", "moving", "relay")
 
 
 def opt(default: Any, help: str, flag: str | None = None) -> Any:
-    """A dataclass field with its help text (and, optionally, a CLI flag other than its name)."""
+    """A dataclass field with its help text (and, optionally, a CLI flag other than its name).
+
+    Args:
+        default: the field's default (immutable: a frozen dataclass instance or tuple at most).
+        help: the --help text of its option (lga.options).
+        flag: the option's name without "--" and with underscores (e.g. "agents"); None: the
+            field's name.
+
+    Returns:
+        A dataclasses.field with metadata {"help", "flag"}.
+    """
     return field(default=default, metadata={"help": help, "flag": flag})
 
 
@@ -109,6 +119,11 @@ class EnvConfig:
         return 4 + 2 * (self.n_agents - 1)
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-able dict (dataset metadata, config.json).
+
+        Returns:
+            {field: value}, nested dataclasses as dicts.
+        """
         return asdict(self)
 
 
@@ -127,6 +142,11 @@ class ExpertConfig:
     noise: float = opt(0.1, "std of Gaussian noise added to the demonstrated action")
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-able dict (dataset metadata, config.json).
+
+        Returns:
+            {field: value}, nested dataclasses as dicts.
+        """
         return asdict(self)
 
 
@@ -153,6 +173,9 @@ def default_threads() -> int:
 
     One thread by measurement: the decoder's ops are small, and on a shared 2-core machine two
     threads made a 500-demonstration run 7.2x slower (201.9 s against 27.9 s, issue 10).
+
+    Returns:
+        OMP_NUM_THREADS when it is a positive integer, else 1.
     """
     text = os.environ.get("OMP_NUM_THREADS", "")
     return int(text) if text.isdigit() and int(text) >= 1 else 1
@@ -232,10 +255,23 @@ class TrainConfig:
             raise ValueError(f"seed={self.seed}: must be >= 0")
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-able dict (dataset metadata, config.json).
+
+        Returns:
+            {field: value}, nested dataclasses as dicts.
+        """
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """The configuration `to_dict` wrote (config.json's "train").
+
+        Args:
+            d: TrainConfig fields, "model" a dict of ModelConfig fields (absent: the default).
+
+        Returns:
+            The TrainConfig; an unknown field is a TypeError, an invalid value a ValueError.
+        """
         d = dict(d)
         d["model"] = ModelConfig(**d.get("model", {}))
         return cls(**d)
@@ -244,7 +280,15 @@ class TrainConfig:
 def scenario_defaults(scenario: Scenario, n_agents: int = EnvConfig.n_agents) -> dict[str, Any]:
     """The EnvConfig values a scenario recommends where the user gives none (`lga generate
     --scenario relay` uses them): relay needs K = 2N landmarks (two per agent) and 50 steps to
-    visit them more than once; the other scenarios keep the paper's K = N and H = 25."""
+    visit them more than once; the other scenarios keep the paper's K = N and H = 25.
+
+    Args:
+        scenario: the goal dynamics.
+        n_agents: N, for relay's K = 2N.
+
+    Returns:
+        {"n_goals": 2N, "horizon": 50} for relay, {} for the others.
+    """
     if scenario == "relay":
         return {"n_goals": 2 * n_agents, "horizon": 50}
     return {}
@@ -254,6 +298,13 @@ def scenario_config(scenario: Scenario = "static", **fields: Any) -> EnvConfig:
     """The EnvConfig of `scenario`: its recommended defaults, then `fields` on top.
 
     `scenario_config()` is `EnvConfig()`, the paper's static task.
+
+    Args:
+        scenario: the goal dynamics.
+        **fields: other EnvConfig fields; they win over the scenario's defaults.
+
+    Returns:
+        The EnvConfig (its checks apply: an invalid combination is a ValueError).
     """
     defaults = scenario_defaults(scenario, fields.get("n_agents", EnvConfig.n_agents))
     return EnvConfig(scenario=scenario, **{**defaults, **fields})
@@ -274,6 +325,14 @@ def preset_config(method: MethodName, preset: PresetName = "default", **override
     default: the TrainConfig defaults (lga's chain posterior with a learned switch rate), plus
     EM_DEFAULTS for the EM methods. episode / step: the same with lga's posterior tied over the
     episode or per step (the ablations of the chain).
+
+    Args:
+        method: the method.
+        preset: "default", "paper", "episode" or "step".
+        **overrides: TrainConfig fields on top of the preset's.
+
+    Returns:
+        The TrainConfig (its checks apply: an invalid value is a ValueError).
     """
     base: dict[str, Any] = {}
     if preset == "paper":

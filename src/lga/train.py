@@ -55,7 +55,15 @@ def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torc
 
 def fixed_updates(cfg: TrainConfig, data: TrainingData) -> int:
     """Adam updates of a fixed-length M-step: steps_per_iteration, capped at step_epochs passes of
-    batch_size over the T N (step, agent) pairs (at least one update)."""
+    batch_size over the T N (step, agent) pairs (at least one update).
+
+    Args:
+        cfg: steps_per_iteration, step_epochs (None: no cap) and batch_size.
+        data: the training data (T and N).
+
+    Returns:
+        max(1, min(steps_per_iteration, ceil(step_epochs T N / batch_size))).
+    """
     if cfg.step_epochs is None:
         return cfg.steps_per_iteration
     t, n, _ = data.shape
@@ -66,7 +74,16 @@ def flat_adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
     """Adam over one flat buffer that holds every parameter of `model` (each becomes a view into
     it), and their gradients likewise: Adam's arithmetic is elementwise, so this is the same
     bits as Adam over the separate tensors, in one set of kernels per update instead of one per
-    tensor (an M-step's 200 updates are small). Gradients must be zeroed in place."""
+    tensor (an M-step's 200 updates are small). Gradients must be zeroed in place.
+
+    Args:
+        model: the module; its parameters' storage is replaced by views into the buffer (their
+            state_dict is unchanged), and their .grad set to views of one zeroed buffer.
+        lr: Adam's learning rate.
+
+    Returns:
+        Adam over the single flat parameter.
+    """
     params = list(model.parameters())
     flat = torch.nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
     grad = torch.zeros_like(flat)
@@ -82,7 +99,14 @@ def flat_adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
 
 def flat_optimizer_state(state: dict) -> dict:
     """An Adam state_dict over the separate parameters (checkpoints before flat_adam) as one
-    over flat_adam's single buffer, in parameter order; a flat one is returned as it is."""
+    over flat_adam's single buffer, in parameter order; a flat one is returned as it is.
+
+    Args:
+        state: an Adam state_dict with one param group (every parameter with a state entry).
+
+    Returns:
+        A state_dict of one parameter: step, exp_avg and exp_avg_sq concatenated flat.
+    """
     ids = state["param_groups"][0]["params"]
     if len(ids) == 1:
         return state
@@ -101,6 +125,21 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
     By default an M-step is a fixed number of minibatch updates, so a cell costs the same at
     any dataset size; with `cfg.tol` set (the paper), whole epochs repeat until the full
     objective improves by less than tol.
+
+    Args:
+        model: the decoder, trained in place.
+        opt: its optimiser (flat_adam: gradients are zeroed in place).
+        weights: [T, N, K] goal weights of the rows; padded steps and rows below MIN_WEIGHT
+            are left out.
+        data: the training data.
+        kind: "nll" (eq. 8) or "mse" (behaviour cloning; -log pi for discrete actions).
+        cfg: batch_size, and steps_per_iteration / step_epochs (fixed length) or tol and
+            max_epochs_per_iteration.
+        generator: the CPU generator of the minibatch order.
+
+    Returns:
+        (objective, updates): the mean minibatch loss of the M-step's updates (fixed length),
+        or the full weighted objective after the last epoch (tol); and the Adam updates made.
     """
     if data.mask is not None:  # padded steps are no rows
         weights = weights * data.mask[:, None, None]
@@ -161,6 +200,17 @@ class TrainResult:
 
 
 def resolve_device(device: Device) -> torch.device:
+    """The torch device a run trains on.
+
+    Args:
+        device: "cpu" or "cuda".
+
+    Returns:
+        torch.device(device).
+
+    Raises:
+        InputError: "cuda" without CUDA, or another name.
+    """
     if device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda: CUDA is not available on this machine; use --device cpu")
     if device not in ("cpu", "cuda"):
@@ -169,7 +219,15 @@ def resolve_device(device: Device) -> torch.device:
 
 
 def config_difference(a: TrainConfig, b: TrainConfig) -> str:
-    """The first field (dotted for the decoder's) in which two configurations differ, or ''."""
+    """The first field (dotted for the decoder's) in which two configurations differ, or ''.
+
+    Args:
+        a: the configuration the run was started with ("there").
+        b: the one given now.
+
+    Returns:
+        "field (value there, value now)", in field order, or "" when they are equal.
+    """
     da, db = a.to_dict(), b.to_dict()
     for key in da:
         if key == "model":
@@ -185,7 +243,17 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
     """Whether training ends after `iteration` (0-based): at least `iterations` done and, with
     `max_iterations`, the share of assignments that changed in the last E-step at most settle_tol
     (a fixed assignment, bc's or oracle's, changes nothing: it ends at `iterations`, or at the
-    third iteration, the first with two E-steps to compare)."""
+    third iteration, the first with two E-steps to compare).
+
+    Args:
+        cfg: iterations, max_iterations and settle_tol.
+        iteration: the iteration just done, 0-based.
+        changed: the share of (step, agent) argmax goals that changed in its E-step (NaN when
+            there is nothing to compare yet).
+
+    Returns:
+        True when training stops here.
+    """
     if iteration + 1 < cfg.iterations:
         return False
     if cfg.max_iterations is None or iteration + 1 >= cfg.max_iterations:
@@ -195,7 +263,15 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
 
 def check_trainable(demos: Demonstrations) -> None:
     """Refuse data no method can train on: fewer goals than agents, positions whose dimension is
-    not the goals', or images the conv encoder cannot read."""
+    not the goals', or images the conv encoder cannot read.
+
+    Args:
+        demos: the training data.
+
+    Raises:
+        InputError: K < N, positions of another dimension than the goals, images under 4 x 4,
+            or observations neither [D] nor [C, H, W].
+    """
     if demos.n_goals < demos.n_agents:
         raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents; each agent "
                          "needs its own goal (one-goal-per-agent assignment), so give K >= N")
@@ -211,7 +287,15 @@ def check_trainable(demos: Demonstrations) -> None:
 
 
 def make_decoder(demos: Demonstrations, cfg: TrainConfig) -> GaussianPolicy:
-    """The decoder the dataset needs (lga.models.DecoderSpec), built with cfg's seed."""
+    """The decoder the dataset needs (lga.models.DecoderSpec), built with cfg's seed.
+
+    Args:
+        demos: the training data (its spec).
+        cfg: the decoder's architecture (cfg.model) and seed; torch's global RNG is seeded with it.
+
+    Returns:
+        The freshly initialised decoder, on the CPU.
+    """
     torch.manual_seed(cfg.seed)
     return GaussianPolicy(DecoderSpec.from_demonstrations(demos), cfg.model)
 
@@ -261,7 +345,8 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
         method: a method object to use instead of cfg.method's.
 
     Returns:
-        The trained decoder and one metrics row per iteration.
+        The trained decoder and one metrics row per iteration (with cfg.restarts > 1, also the
+        restart training went on from and each restart's log evidence).
     """
     torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
@@ -276,7 +361,15 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
 def restart_seed(seed: int, restart: int) -> int:
     """The seed of restart `restart` of a run seeded `seed`: restart 0 is the run's own seed (so
     restarts = 1 is the plain run), the others are drawn from SeedSequence([seed, restart]) so they
-    never coincide with another run's plain seed in a seed sweep."""
+    never coincide with another run's plain seed in a seed sweep.
+
+    Args:
+        seed: the run's seed.
+        restart: the restart index, 0-based.
+
+    Returns:
+        `seed` for restart 0, else a 32-bit seed.
+    """
     if restart == 0:
         return seed
     return int(np.random.SeedSequence([seed, restart]).generate_state(1, np.uint32)[0])

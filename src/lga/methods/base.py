@@ -129,7 +129,12 @@ class TrainingData:
 
     def transitions(self) -> tuple[int, int]:
         """(step transitions t-1 -> t between real steps, transitions into padding): what eps's
-        M-step divides by, and the padded tail that ragged episodes carry to H."""
+        M-step divides by, and the padded tail that ragged episodes carry to H.
+
+        Returns:
+            (real, padded): real = sum over episodes of max(length - 1, 0), padded = M (H - 1) -
+            real, the transitions into and within the padding (0 without a mask).
+        """
         total = self.n_episodes * (self.horizon - 1)
         if self.mask is None:
             return total, 0

@@ -131,7 +131,16 @@ def _map_onehot(n: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 def exact_chain_posterior(log_lik: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor,
                                                                       torch.Tensor]:
-    """Forward-backward over all P maps: (lambda [M, H, N, K], log evidence [M], switches [M])."""
+    """Forward-backward over all P maps: (lambda [M, H, N, K], log evidence [M], switches [M]).
+
+    Args:
+        log_lik: [M, H, N, K] float64 emission log-likelihoods (no theta), K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+
+    Returns:
+        (lambda [M, H, N, K] marginals p(sigma_t(i) = k | a); log p(a) [M]; expected switches
+        [M], summed over t = 2..H).
+    """
     m, h, n, k = log_lik.shape
     maps, onehot = _map_onehot(n, k)
     p = len(maps)
@@ -171,6 +180,15 @@ def switch_rate_m_step(expected_switches: float, transitions: int, n_maps: int) 
     maximised at the switch share. The floor keeps EM from locking at eps = 0 (which yields no
     switches, hence eps = 0 again); the cap 1 - 1/P is the uniform transition, past which the
     prior would prefer changing goals. No transitions (H = 1): the floor.
+
+    Args:
+        expected_switches: E[#switches] summed over the transitions counted.
+        transitions: the number of t-1 -> t transitions (real steps only for ragged episodes).
+        n_maps: P, the number of injective maps.
+
+    Returns:
+        The new eps in [EPS_FLOOR, 1 - 1/P]; min(EPS_FLOOR, 1 - 1/P) without transitions or
+        where P leaves no room.
     """
     cap = 1.0 - 1.0 / n_maps
     if transitions < 1 or cap <= EPS_FLOOR:
@@ -181,7 +199,15 @@ def switch_rate_m_step(expected_switches: float, transitions: int, n_maps: int) 
 # --- exact Viterbi --------------------------------------------------------------------------------
 
 def exact_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
-    """The most probable path of maps argmax p(sigma_1..H | a), exact  [M, H, N] long."""
+    """The most probable path of maps argmax p(sigma_1..H | a), exact  [M, H, N] long.
+
+    Args:
+        log_lik: [M, H, N, K] float64 emission log-likelihoods (no theta), K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+
+    Returns:
+        [M, H, N] long: each step's map, agent i's goal at [m, t, i].
+    """
     m, h, n, k = log_lik.shape
     maps, onehot = _map_onehot(n, k)
     p = len(maps)
@@ -206,7 +232,16 @@ def exact_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def chain_log_joint(log_lik: torch.Tensor, eps: float, paths: torch.Tensor) -> torch.Tensor:
-    """log p(a, sigma_1..H) of given paths of injective maps [M, H, N] under the chain  [M]."""
+    """log p(a, sigma_1..H) of given paths of injective maps [M, H, N] under the chain  [M].
+
+    Args:
+        log_lik: [M, H, N, K] emission log-likelihoods.
+        eps: the switch rate per step.
+        paths: [M, H, N] long, each step an injective map (not checked).
+
+    Returns:
+        [M]: emissions of the path, the transitions' log prior, and the uniform start -log P.
+    """
     m, h, n, k = log_lik.shape
     p = math.perm(k, n)
     log_stay, log_move = _log_transition(eps, p)
@@ -377,6 +412,17 @@ def segment_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SINK
     Each segment's static posterior is Sinkhorn's (rows sum to one; columns to one, or at most
     one for K > N, within tol), or, with exact_segments, enumeration over the P maps, which
     makes the whole exact (O(H^2 P): for checking the recursion, not for speed).
+
+    Args:
+        log_lik: [M, H, N, K] float64 emission log-likelihoods (no theta), K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+        iters: at most this many Sinkhorn iterations per segment.
+        tol: Sinkhorn stops once its log column sums are this close to zero.
+        exact_segments: enumerate the P maps per segment instead (exact; for checks, slow).
+
+    Returns:
+        (lambda [M, H, N, K]; log evidence [M], the Bethe estimate unless exact_segments;
+        expected switches [M]).
     """
     m, h, n, k = log_lik.shape
     p = math.perm(k, n)
@@ -423,6 +469,13 @@ def segment_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     A path is a sequence of maximal runs; scoring any split into runs as if every boundary were a
     switch never scores a path above its true value (for eps <= 1 - 1/P), so the best split is
     the best path.
+
+    Args:
+        log_lik: [M, H, N, K] float64 emission log-likelihoods (no theta), K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+
+    Returns:
+        [M, H, N] long goal indices per step (O(M H^2) linear assignments: slow, but exact).
     """
     m, h, n, k = log_lik.shape
     p = math.perm(k, n)
@@ -506,6 +559,17 @@ def one_reset_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SI
     The path is either one piece [0, H - 1] or two, [0, a - 1] and [a, H - 1] for 1 <= a < H,
     weighted as in `_reset_weights` (H - 2 keeps and a reset for two pieces, H - 1 keeps for
     one); lambda_t mixes the pieces' static posteriors. O(H) Sinkhorn problems per episode.
+
+    Args:
+        log_lik: [M, H, N, K] float64 emission log-likelihoods (no theta), K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+        iters: at most this many Sinkhorn iterations per segment.
+        tol: Sinkhorn stops once its log column sums are this close to zero.
+        exact_segments: enumerate the P maps per segment instead (exact; for checks, slow).
+
+    Returns:
+        (lambda [M, H, N, K]; log evidence [M], a lower bound on the chain's; expected
+        switches [M], at most one per episode).
     """
     m, h, n, k = log_lik.shape
     p = math.perm(k, n)
@@ -572,7 +636,18 @@ def chain_route(h: int, n: int, k: int, max_exact_maps: int = EXACT_CHAIN_MAPS,
                 max_segment_entries: int = MAX_SEGMENT_ENTRIES) -> str:
     """Which route `chain_posterior` takes for episodes of H steps, N agents and K goals:
     'exact' (P <= max_exact_maps maps), 'segment' (the H (H + 1) / 2 segments' K x K Sinkhorn
-    problems hold at most max_segment_entries entries per episode) or 'one-reset'."""
+    problems hold at most max_segment_entries entries per episode) or 'one-reset'.
+
+    Args:
+        h: H steps per episode.
+        n: N agents.
+        k: K goals.
+        max_exact_maps: the most maps enumerated exactly.
+        max_segment_entries: the most H (H + 1) / 2 K^2 entries the segment route may take.
+
+    Returns:
+        "exact", "segment" or "one-reset".
+    """
     if math.perm(k, n) <= max_exact_maps:
         return "exact"
     return "segment" if h * (h + 1) // 2 * k * k <= max_segment_entries else "one-reset"
@@ -587,6 +662,20 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
     bound once Sinkhorn has converged: the Bethe permanent is one, Gurvits 2011); and where even
     that is too large (`chain_route`: many agents over long episodes), the chain with at most one
     reset per episode (`one_reset_chain_posterior`). Requires 0 <= eps <= 1 - 1/P; returns float64.
+
+    Args:
+        log_lik: [M, H, N, K] emission log-likelihoods (any dtype or device; computed in float64
+            on the CPU), finite, K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+        max_exact_maps: the most maps for the exact route.
+        max_segment_entries: the most entries for the segment route (chain_route).
+
+    Returns:
+        ChainPosterior: lambda [M, H, N, K] float64 on the CPU, the log evidence and the
+        expected switches, each summed over episodes (floats).
+
+    Raises:
+        ValueError: log_lik not 4-D or not finite, K < N, or eps out of range.
     """
     log_lik = _checked(log_lik, eps)
     m, h, n, k = log_lik.shape
@@ -607,7 +696,20 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
 def chain_viterbi(log_lik: torch.Tensor, eps: float,
                   max_exact_maps: int = EXACT_CHAIN_MAPS) -> torch.Tensor:
     """The most probable path of maps [M, H, N] long (hard-EM's Viterbi variant), exact at any N:
-    over the maps up to max_exact_maps of them, else over segments with Hungarian per segment."""
+    over the maps up to max_exact_maps of them, else over segments with Hungarian per segment.
+
+    Args:
+        log_lik: [M, H, N, K] emission log-likelihoods (computed in float64 on the CPU),
+            finite, K >= N.
+        eps: the switch rate per step, in [0, 1 - 1/P].
+        max_exact_maps: the most maps for the exact route.
+
+    Returns:
+        [M, H, N] long goal indices on the CPU.
+
+    Raises:
+        ValueError: as chain_posterior.
+    """
     log_lik = _checked(log_lik, eps)
     m, h, n, k = log_lik.shape
     exact = math.perm(k, n) <= max_exact_maps

@@ -48,6 +48,20 @@ def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posteri
 
     Computed in float64: summed over an episode, log-likelihoods reach magnitudes where float32
     normalisation leaves rows off one by more than 1e-5.
+
+    Args:
+        log_lik: [T, N, K] log pi(a_i^t | o_i^t, g_k^t), T = M H.
+        log_theta: [K] log prior over goal indices.
+        horizon: H, to group the T steps into episodes ("episode").
+        posterior: "step" (eq. 7 at each step) or "episode" (tied over each episode).
+        one_goal_per_agent: over injective agent -> goal maps instead of per agent.
+
+    Returns:
+        (lambda [T, N, K] in log_lik's dtype, each row summing to one; log evidence summed over
+        steps or episodes, Sinkhorn's approximation where the maps are too many).
+
+    Raises:
+        ValueError: posterior "chain" (chain_e_step has its switch rate).
     """
     if posterior == "chain":
         raise ValueError("posterior='chain' needs a switch rate: use chain_e_step")
@@ -71,7 +85,17 @@ def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posteri
 def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch.Tensor, float, float]:
     """The chain posterior lambda [T, N, K] from log_lik [T, N, K] with switch rate eps; returns
     (lambda, log evidence, expected number of switches). Its prior over maps is the chain's own
-    (uniform at each episode's first step), so there is no theta."""
+    (uniform at each episode's first step), so there is no theta.
+
+    Args:
+        log_lik: [T, N, K] log pi, T = M H (the chain runs in float64 on the CPU).
+        horizon: H.
+        eps: the switch rate per step.
+
+    Returns:
+        (lambda [T, N, K] on log_lik's device and dtype; log evidence; expected switches over
+        all M (H - 1) transitions, padded ones included).
+    """
     t, n, k = log_lik.shape
     chain = chain_posterior(log_lik.double().cpu().view(t // horizon, horizon, n, k), eps)
     lam = chain.lam.view(t, n, k).to(device=log_lik.device, dtype=log_lik.dtype)
@@ -90,9 +114,32 @@ class LatentGoalAllocation:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
+        """The registry's constructor.
+
+        Args:
+            cfg: the training configuration (posterior, one_goal_per_agent, update_prior,
+                switch_rate, learn_switch_rate).
+            demos: not read.
+
+        Returns:
+            The method: uniform prior, eps = cfg.switch_rate.
+        """
         return cls(cfg)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
+        """The E-step (eq. 7) under the current decoder, then the method's own M-steps: eps from
+        the expected switches of real transitions (chain, learn_switch_rate) or theta (update_prior),
+        used from the next E-step on.
+
+        Args:
+            model: the current decoder.
+            data: the unlabelled training data.
+            iteration: the 0-based EM iteration; 0 gives uniform weights (no E-step).
+
+        Returns:
+            lambda [T, N, K] and the log evidence; for the chain, extras "switch_rate" (the eps
+            used) and "switches" (expected switches of real transitions).
+        """
         if iteration == 0:
             # The untrained decoder's likelihoods are arbitrary, and an episode-tied posterior
             # would lock onto them: the first M-step fits every goal with equal weight instead.
@@ -116,14 +163,33 @@ class LatentGoalAllocation:
         return Assignment(lam, log_evidence)
 
     def state_dict(self) -> dict[str, Any]:
+        """What the next E-step uses beyond the decoder.
+
+        Returns:
+            {"log_theta": [K] tensor or None (uniform), "eps": float}.
+        """
         return {"log_theta": self.log_theta, "eps": self.eps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the prior and the switch rate.
+
+        Args:
+            state: {"log_theta", "eps"} from `state_dict`.
+        """
         self.log_theta = state["log_theta"]
         self.eps = float(state["eps"])
 
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
-        """The E-step under the current decoder: lambda [T, N, K] and the log evidence."""
+        """The E-step under the current decoder: lambda [T, N, K] and the log evidence.
+
+        Args:
+            model: the decoder.
+            data: the unlabelled data.
+
+        Returns:
+            (lambda [T, N, K], log evidence) under cfg.posterior with the current theta (uniform
+            until learned) or eps; nothing is updated.
+        """
         _, _, k = data.shape
         if self.cfg.posterior == "chain":
             lam, log_evidence, _ = chain_e_step(log_likelihood(model, data), data.horizon, self.eps)
@@ -137,6 +203,15 @@ def posterior_of(model: GaussianPolicy, demos: Demonstrations, cfg: TrainConfig)
     """The E-step posterior lambda [M, H, N, K] of a trained decoder on any dataset.
 
     Uses the run's posterior settings with a uniform prior; labels are never read.
+
+    Args:
+        model: the trained decoder (the data goes to its device).
+        demos: the dataset (its unlabelled view is read).
+        cfg: the run's configuration; the chain runs at cfg.switch_rate, not a learned eps
+            (lga.methods.inferred_assignment loads the method's state for that).
+
+    Returns:
+        [M, H, N, K] float numpy array, rows summing to one.
     """
     data = TrainingData.from_demonstrations(demos, next(model.parameters()).device, cfg.candidates)
     lam, _ = LatentGoalAllocation(cfg).posterior(model, data)
