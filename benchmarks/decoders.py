@@ -94,7 +94,7 @@ def measure(demos: Demonstrations, seed: int, iterations: int | None, method: st
     seconds = time.perf_counter() - t0
     lam = inferred_assignment(result.model, cfg, demos.unlabeled() if method != "oracle" else demos)
     assert demos.hidden_assignments is not None
-    acc = assignment_accuracy(lam, demos.hidden_assignments)
+    acc = assignment_accuracy(lam, demos.hidden_assignments, demos.step_mask())
     return {**acc, "seconds": seconds, "iterations": len(result.metrics), "model": result.model,
             "restart": result.restart}
 

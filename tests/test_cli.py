@@ -179,3 +179,13 @@ def test_a_run_written_before_later_config_fields_still_evaluates(tmp_path: Path
     config["train"]["no_such_field"] = 1
     (run / "config.json").write_text(json.dumps(config))
     fails(capsys, ["evaluate", str(run)], "unknown no_such_field")
+
+
+@pytest.mark.parametrize("env", [EnvConfig(), EnvConfig(n_agents=4, n_goals=6, horizon=7),
+                                 EnvConfig(scenario="relay", n_agents=2, n_goals=4, horizon=9)],
+                         ids=["paper", "k-above-n", "relay"])
+def test_the_size_check_counts_every_array_a_generated_dataset_holds(env: EnvConfig):
+    from lga.cli import dataset_bytes
+
+    demos = generate_demonstrations(3, seed=0, env_config=env)
+    assert dataset_bytes(3, env) == sum(a.nbytes for a in demos.arrays().values())

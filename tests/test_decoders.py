@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from lga.api import infer
 from lga.config import ModelConfig, preset_config
 from lga.data import Demonstrations
 from lga.env import all_goal_inputs
@@ -103,12 +104,30 @@ def planted(m: int, image: bool, seed: int = 0) -> Demonstrations:
 
 
 @pytest.mark.parametrize("image", [False, True], ids=["shuffled-vector", "image"])
-def test_lga_recovers_the_assignment_of_unusual_data(image: bool):
+def test_lga_recovers_the_assignment_of_unusual_data(image: bool, tmp_path: Path):
     demos = planted(40, image)
     cfg = small()
-    model = train(demos, cfg).model
+    model = train(demos, cfg, run_dir=tmp_path / "run").model
     lam = inferred_assignment(model, cfg, demos.unlabeled())
     assert assignment_accuracy(lam, demos.hidden_assignments)["acc_step"] >= 0.95
+
+
+@pytest.mark.parametrize("positions", [True, False])
+def test_a_run_on_vectors_of_any_width_reopens_and_infers_the_same(positions: bool, tmp_path: Path):
+    # Without positions, 2-D forces and 2-D goals, a width-5 observation has the spec lga's own
+    # layout would have at that width: model.pt must still say so, not leave it to config.json's N.
+    rng = np.random.default_rng(0)
+    m, h, n, k, d = 4, 3, 2, 2, 5
+    demos = Demonstrations.from_arrays(rng.normal(size=(m, h + 1, n, d)).astype(np.float32),
+                                       rng.normal(size=(m, h, n, 2)).astype(np.float32),
+                                       rng.normal(size=(m, h, k, 2)).astype(np.float32),
+                                       positions=rng.normal(size=(m, h + 1, n, 2)) if positions else None)
+    cfg = small(iterations=2)
+    model = train(demos, cfg, run_dir=tmp_path / "run").model
+    run = load_run(tmp_path / "run")
+    assert run.model.spec == model.spec and run.model.in_dim == d + 2
+    np.testing.assert_array_equal(infer(tmp_path / "run", demos),
+                                  inferred_assignment(model, cfg, demos.unlabeled(), run.method_state))
 
 
 def test_lga_recovers_the_assignment_of_mpe2_discrete_spread(tmp_path: Path):

@@ -266,3 +266,13 @@ def test_rollout_with_moving_goals_equals_the_step_by_step_one(backend, scenario
     for name in vars(slow):
         assert _bytes(getattr(fast, name)) == _bytes(getattr(slow, name)), name
     assert (fast.assignments[:, 1:] != fast.assignments[:, :-1]).any() or scenario == "moving"
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_an_action_of_the_wrong_shape_is_refused_by_both_backends(backend: str):
+    env = NavEnv(batch_size=4, backend=backend)
+    env.reset(seed=0)
+    for bad in (torch.zeros(3, 2), torch.zeros(1, 3, 2), torch.zeros(4, 3, 5)):
+        with pytest.raises(ValueError, match=r"action has shape .*expected \(4, 3, 2\)"):
+            env.step(bad)
+    env.step(torch.zeros(4, 3, 2))

@@ -18,7 +18,7 @@ from lga.cli import main
 from lga.config import ModelConfig
 from lga.data import checksum
 from lga.errors import InputError
-from lga.experiments import DATA_SEED_OFFSET, GridConfig, done_cells, reproduce, summarise
+from lga.experiments import DATA_SEED_OFFSET, GridConfig, done_cells, markdown_table, reproduce, summarise
 from lga.generate import generate_demonstrations
 
 TINY = GridConfig(methods=("bc", "lga"), demos=(20, 30), seeds=(0, 1), eval_episodes=10,
@@ -46,6 +46,13 @@ def test_grid_writes_one_record_per_cell(local_records):
     rows = summarise(records)
     assert {(r["method"], r["n_demos"]) for r in rows} == {(m, n) for m in ("bc", "lga") for n in (20, 30)}
     assert all(r["seeds"] == 2 for r in rows)
+    # a grid with other settings in the same folder is summarised apart, and says which it is
+    other = [{**r, "variant": "0badc0de", "normalised_reward": 0.0} for r in records]
+    rows = summarise(records + other)
+    assert len(rows) == 8 and all(r["seeds"] == 2 for r in rows)
+    ours = records[0]["variant"]
+    assert sorted(r.get("variant", "") for r in rows) == sorted([ours] * 4 + ["0badc0de"] * 4)
+    assert markdown_table(rows).count("| default [0badc0de] |") == 4
 
 
 def test_interrupted_sweep_resumes_and_skips_finished_cells(local_records, tmp_path: Path, monkeypatch):

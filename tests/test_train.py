@@ -198,6 +198,20 @@ def test_accuracy_near_switches_counts_the_steps_around_each_change():
     assert "acc_near_switch" not in assignment_accuracy(lam, np.zeros_like(z))
 
 
+def test_accuracy_leaves_out_the_padding_of_shorter_episodes():
+    # Episode 1 is 4 steps long; its padding holds zero-filled labels and a posterior on goal 2.
+    z = np.ones((2, 8, 2), dtype=np.int64)
+    z[1, 4:] = 0
+    lam = np.eye(3)[np.ones_like(z)]
+    lam[1, 4:] = np.eye(3)[2]
+    mask = np.arange(8)[None, :] < np.array([8, 4])[:, None]
+    acc = assignment_accuracy(lam, z, mask)
+    assert acc == {"acc_step": 1.0, "acc_episode": 1.0}  # no switch into the padding either
+    lam[1, 3, 0] = np.eye(3)[0]
+    assert assignment_accuracy(lam, z, mask)["acc_step"] == 23 / 24
+    assert assignment_accuracy(lam, z)["acc_step"] < 0.75  # counted with the padding
+
+
 @pytest.fixture(scope="module")
 def swap_demos() -> Demonstrations:
     return generate_demonstrations(M, seed=12, env_config=EnvConfig(scenario="swap", swap_rate=0.08))

@@ -99,20 +99,20 @@ def check_new_file(path: Path, force: bool, field: str = "--out") -> None:
 
 
 def dataset_bytes(episodes: int, env: EnvConfig) -> int:
-    """What a generated dataset's arrays take (observations, actions, rewards, assignments, goals).
-
-    An estimate from H steps of vector data: format 2's final step and its positions array are
-    not counted.
+    """What a generated vector dataset's arrays take, exactly: observations, goals and positions
+    over H + 1 steps (float32), actions (float32) and rewards (float32), assignments (int64),
+    terminations and truncations (bool) over H.
 
     Args:
         episodes: M.
         env: the environment (N, K, H, obs_dim).
 
     Returns:
-        Bytes: M H (N (obs_dim + 3) 4 + 8 N + 8 K).
+        Bytes: M ((H + 1) 4 (N D + 2 K + 2 N) + H N (2 4 + 4 + 8 + 2)).
     """
-    per_step = env.n_agents * (env.obs_dim + 2 + 1) * 4 + env.n_agents * 8 + env.n_goals * 2 * 4
-    return episodes * env.horizon * per_step
+    n, k, h = env.n_agents, env.n_goals, env.horizon
+    per_episode = (h + 1) * 4 * (n * env.obs_dim + 2 * k + 2 * n) + h * n * (2 * 4 + 4 + 8 + 2)
+    return episodes * per_episode
 
 
 def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
@@ -553,7 +553,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
     if cfg.method == "lga":
         report["posterior"] = cfg.posterior
     if demos.hidden_assignments is not None:
-        report.update(assignment_accuracy(lam, demos.hidden_assignments))
+        report.update(assignment_accuracy(lam, demos.hidden_assignments, demos.step_mask()))
     if args.json:
         print(json.dumps(json_safe(report), indent=2, allow_nan=False))
     else:

@@ -630,11 +630,14 @@ class NavEnv:
 
         Raises:
             RuntimeError: before `reset`, or once the horizon's steps are done.
-            ValueError: (numba backend) an action not of shape [B, N, 2].
+            ValueError: an action not of shape [B, N, 2].
         """
         s = self.state
         if s.t >= self.config.horizon:
             raise RuntimeError(f"episode is over after {self.config.horizon} steps; call reset()")
+        expected = (self.batch_size, self.config.n_agents, 2)
+        if tuple(action.shape) != expected:  # both backends: torch would broadcast [N, 2]
+            raise ValueError(f"action has shape {tuple(action.shape)}; expected {expected}")
         if self.backend == "numba" and not _tracks_grad(action, s.pos, s.vel, s.goals):
             return self._step_numba(action)
         return self._step_torch(action)

@@ -143,27 +143,33 @@ def evaluate(model: GaussianPolicy, env_config: EnvConfig, episodes: int = 100, 
 SWITCH_RADIUS = 2  # "near a switch": within this many steps of a change of an agent's goal
 
 
-def near_switch(assignments: np.ndarray, radius: int = SWITCH_RADIUS) -> np.ndarray:
+def near_switch(assignments: np.ndarray, radius: int = SWITCH_RADIUS,
+                mask: np.ndarray | None = None) -> np.ndarray:
     """Which (episode, step, agent) lie within `radius` steps of a change of z_i  [M, H, N] bool:
     the `radius` steps before the agent's goal changes and the `radius` steps after.
 
     Args:
         assignments: [M, H, N] hidden goals z^t.
         radius: steps on each side of a change.
+        mask: [M, H] bool, the real steps of ragged episodes (None: all): a change into or
+            across padding is no switch, and padded steps are never near one.
 
     Returns:
         [M, H, N] bool; all False where no agent's goal changes.
     """
     change = assignments[:, 1:] != assignments[:, :-1]  # [M, H-1, N]: z^t != z^{t+1}
+    if mask is not None:
+        change &= mask[:, 1:, None]
     near = np.zeros(assignments.shape, dtype=bool)
     h = assignments.shape[1]
     for d in range(min(radius, h - 1)):
         near[:, :h - 1 - d] |= change[:, d:]  # steps t - d, the old goal's last steps
         near[:, 1 + d:] |= change[:, :h - 1 - d]  # steps t + 1 + d, the new goal's first steps
-    return near
+    return near if mask is None else near & mask[..., None]
 
 
-def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, float]:
+def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray,
+                        mask: np.ndarray | None = None) -> dict[str, float]:
     """Accuracy of the posterior against hidden labels (measurement only).
 
     lam [M, H, N, K], assignments [M, H, N]. Per step: argmax_k lambda_ik^t == z_i^t. Per episode:
@@ -174,17 +180,21 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray) -> dict[str, f
     Args:
         lam: [M, H, N, K] goal weights (a posterior, or one-hot).
         assignments: [M, H, N] hidden goals z^t.
+        mask: [M, H] bool, the real steps of ragged episodes (`Demonstrations.step_mask()`;
+            None: every step is real): padded steps count in none of the accuracies.
 
     Returns:
         {"acc_step", "acc_episode"} in [0, 1], and "acc_near_switch" where z changes; means
-        over every (episode, step, agent), padded steps of shorter episodes included.
+        over the real (episode, step, agent) triples.
     """
+    real = np.ones(assignments.shape[:2], dtype=bool) if mask is None else mask  # [M, H]
     correct = lam.argmax(-1) == assignments  # [M, H, N]
     k = lam.shape[-1]
-    counts = np.stack([(assignments == j).sum(1) for j in range(k)], axis=-1)  # [M, N, K]
-    out = {"acc_step": float(correct.mean()),
-           "acc_episode": float((lam.sum(1).argmax(-1) == counts.argmax(-1)).mean())}
-    near = near_switch(assignments)
+    counts = np.stack([((assignments == j) & real[..., None]).sum(1) for j in range(k)], axis=-1)  # [M, N, K]
+    weights = (lam * real[..., None, None]).sum(1)  # [M, N, K]
+    out = {"acc_step": float(correct[real].mean()),
+           "acc_episode": float((weights.argmax(-1) == counts.argmax(-1)).mean())}
+    near = near_switch(assignments, mask=mask)
     if near.any():
         out["acc_near_switch"] = float(correct[near].mean())
     return out
@@ -204,9 +214,10 @@ def label_monitor(demos: Demonstrations) -> Monitor | None:
     if labels is None:
         return None
     m, h, n = labels.shape
+    mask = demos.step_mask()
 
     def monitor(iteration: int, weights: torch.Tensor) -> dict[str, float]:
-        return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels)
+        return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels, mask)
 
     return monitor
 

@@ -154,11 +154,13 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     rows = summarise(list(records))
     if not rows:
         raise InputError("fig2: no cell records; run `lga reproduce` first")
-    series: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in rows:
-        series.setdefault((r["method"], r["preset"]), []).append(r)
+    series: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in rows:  # grids of other settings in the same folder are lines of their own
+        series.setdefault((r["method"], r["preset"], r.get("variant", "")), []).append(r)
     order = {m: i for i, m in enumerate(("lga", "hard-em", "bc", "oracle"))}
-    keys = sorted(series, key=lambda mp: (order.get(mp[0], len(order)), mp[0], mp[1] != "default", mp[1]))
+    keys = sorted(series, key=lambda mpv: (order.get(mpv[0], len(order)), mpv[0], mpv[1] != "default",
+                                           mpv[1], mpv[2]))
+    several = len({k[2] for k in keys}) > 1  # name the grid of each line only then
     counts = sorted({r["n_demos"] for r in rows})
     seeds = sorted({r["seeds"] for r in rows})
     seed_text = f"{seeds[0]} seeds" if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]} seeds"
@@ -167,11 +169,11 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     with matplotlib.rc_context(STYLE):
         fig = _new_figure(10.5, 4.4)
         ax_r, ax_a = fig.subplots(1, 2)
-        for method, preset in keys:
-            pts = sorted(series[(method, preset)], key=lambda r: r["n_demos"])
+        for method, preset, variant in keys:
+            pts = sorted(series[(method, preset, variant)], key=lambda r: r["n_demos"])
             x = np.array([p["n_demos"] for p in pts], dtype=float)
             style = _series_style(method, preset)
-            label = series_label(method, preset)
+            label = series_label(method, preset) + (f" [{variant or 'default grid'}]" if several else "")
             for ax, key in ((ax_r, "normalised_reward"), (ax_a, "acc_step")):
                 y = np.array([p[key] for p in pts])
                 ci = np.array([p[key + "_ci"] for p in pts])

@@ -291,14 +291,12 @@ def save_model(run: Path, model: GaussianPolicy, method_state: dict[str, Any] | 
 
     Args:
         run: the run folder.
-        model: the trained decoder; its DecoderSpec is saved unless it equals lga's own layout
-            for its input width.
+        model: the trained decoder, saved with its DecoderSpec (so a run on data of any layout
+            loads; model.pt files from before the spec was saved hold lga's own layout).
         method_state: the method's state_dict; None: {}.
     """
     state: dict[str, Any] = {"model": model.state_dict(), "in_dim": model.in_dim,
-                             "method": method_state or {}}
-    if model.spec != DecoderSpec.lga_layout(model.in_dim):  # lga's own layout needs only the width
-        state["decoder"] = model.spec.to_dict()
+                             "method": method_state or {}, "decoder": model.spec.to_dict()}
     save_checkpoint(run / MODEL, state)
 
 
@@ -442,9 +440,9 @@ def load_run(run_dir: str | Path) -> Run:
                              f"iteration, start it again with `lga train --out {run}`")
         state = load_model_state(run / MODEL)
     n = info["data"]["n_agents"]
-    want = 4 + 2 * (n - 1) + 2  # observation (own velocity, position, others) and goal
+    want = 4 + 2 * (n - 1) + 2  # older model.pt: lga's observation layout and a 2-D goal
     spec = DecoderSpec.lga_layout(state["in_dim"])
-    if isinstance(state.get("decoder"), dict):  # a decoder for another kind of data
+    if isinstance(state.get("decoder"), dict):
         try:
             spec = DecoderSpec.from_dict(state["decoder"])
         except (TypeError, ValueError, KeyError):
@@ -459,6 +457,9 @@ def load_run(run_dir: str | Path) -> Run:
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "
                          f"{RETRAIN}") from None
+    if model.in_dim != state["in_dim"]:
+        raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but its decoder "
+                         f"reads {model.in_dim}; {RETRAIN}")
     method_state = state.get("method", {})
     if not isinstance(method_state, dict):
         raise InputError(f"RUN {run}: model.pt holds no valid method state; {RETRAIN}")
