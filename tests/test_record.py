@@ -39,6 +39,16 @@ def test_recording_the_builtin_env_equals_the_batched_rollout():
     assert demos.truncations[:, -1].all() and not demos.terminations.any()
 
 
+def test_the_expert_policy_acts_the_same_with_the_goal_in_the_observation():
+    cfg = EnvConfig(horizon=6)
+    runs = []
+    for goal_in_obs in (False, True):
+        env = NavParallelEnv(cfg, goal_in_obs=goal_in_obs)
+        runs.append(record(env, ExpertPolicy(env, PDExpert()), nav_goals, 2, seed=3))
+    np.testing.assert_array_equal(runs[0].actions, runs[1].actions)
+    assert runs[1].observations.shape[-1] == runs[0].observations.shape[-1] + 2
+
+
 def spread(episodes: int, seed: int = 0, noise: float = 0.1) -> Demonstrations:
     env = make_env()
     ctl = SpreadController(env, noise=noise)

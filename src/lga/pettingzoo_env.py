@@ -346,7 +346,8 @@ class ExpertPolicy:
     def __call__(self, observations: dict[str, Any], infos: dict[str, Any]) -> dict[str, np.ndarray]:
         agents = self.env.possible_agents
         dtype = self.env.core.dtype
-        obs = torch.as_tensor(np.stack([observations[a] for a in agents])[None], dtype=dtype)
+        width = self.env.core.config.obs_dim  # with goal_in_obs, the appended goal is not the expert's
+        obs = torch.as_tensor(np.stack([observations[a][:width] for a in agents])[None], dtype=dtype)
         goal = torch.as_tensor(np.stack([infos[a]["goal"] for a in agents])[None], dtype=dtype)
         u = self.expert(obs, goal)[0].double().numpy()
         if self.noise > 0:

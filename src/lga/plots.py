@@ -142,8 +142,7 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     where a point has a single seed); the oracle, which trains on the hidden labels, is dashed.
 
     Args:
-        records: cell records (read_results), static ones for the paper's figure; iterated
-            twice, so give a list.
+        records: cell records (read_results), static ones for the paper's figure.
 
     Returns:
         The figure.
@@ -151,7 +150,8 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     Raises:
         InputError: no records.
     """
-    rows = summarise(list(records))
+    records = list(records)  # read twice: the summary, then the goal counts
+    rows = summarise(records)
     if not rows:
         raise InputError("fig2: no cell records; run `lga reproduce` first")
     series: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
@@ -245,14 +245,15 @@ def cell_runs(results_dir: str | Path, method: str, seed: int, preset: str = "de
         scenario: the data's scenario.
 
     Returns:
-        {n_demos: run folder} of the finished ones (a later record of the same count wins).
+        {n_demos: run folder} of the finished ones; where grids of other settings share the
+        folder, the default grid's record of a count wins, else the later one.
 
     Raises:
         InputError: results.json is missing or damaged.
     """
     results = Path(results_dir)
     found: dict[int, Path] = {}
-    for r in read_results(results):
+    for r in sorted(read_results(results), key=lambda r: not r.get("variant")):  # default grid last
         if (r.get("method") == method and r.get("preset") == preset and r.get("seed") == seed
                 and r.get("scenario", "static") == scenario):
             run = results / "runs" / str(r["cell"])
