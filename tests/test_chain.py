@@ -90,12 +90,17 @@ def random_log_lik(shape: tuple[int, ...], seed: int, scale: float = 2.0) -> tor
 @pytest.mark.parametrize("eps", [0.3, 0.02])
 def test_forward_backward_matches_enumeration_of_whole_chains(n, k, h, eps):
     log_lik = random_log_lik((2, h, n, k), seed=n * 10 + k)
-    lam, log_evidence, switches = chain_posterior(log_lik, eps)
+    post = chain_posterior(log_lik, eps)
+    lam, log_evidence, switches = post.lam, post.log_evidence, post.expected_switches
     seg_lam, seg_log_z, seg_switches = segment_chain_posterior(log_lik, eps, exact_segments=True)
     truth = [brute_force_chain(log_lik[e], eps) for e in range(2)]
     assert torch.allclose(lam, torch.stack([t[0] for t in truth]), atol=1e-10)
     assert math.isclose(log_evidence, sum(t[1] for t in truth), rel_tol=1e-12)
     assert math.isclose(switches, sum(t[2] for t in truth), rel_tol=1e-10)
+    assert torch.allclose(post.episode_evidence, torch.tensor([t[1] for t in truth], dtype=torch.float64),
+                          rtol=1e-12, atol=0)
+    assert torch.allclose(post.episode_switches, torch.tensor([t[2] for t in truth], dtype=torch.float64),
+                          rtol=1e-10, atol=1e-14)
     # the segment recursion (the large-N route) with exact segments is the same chain
     assert torch.allclose(seg_lam, lam, atol=1e-10)
     assert math.isclose(float(seg_log_z.sum()), log_evidence, rel_tol=1e-12)
@@ -121,7 +126,7 @@ def test_rare_switches_keep_their_relative_accuracy():
     paths = simulate_paths(2, 4, 2, 3, 0.0, seed=3)
     log_lik = planted(paths, 3, sep=40.0, noise=1.0, seed=4)
     for eps in [1e-12, 0.01]:
-        _, _, switches = chain_posterior(log_lik, eps)
+        switches = chain_posterior(log_lik, eps).expected_switches
         _, _, seg_switches = segment_chain_posterior(log_lik, eps, exact_segments=True)
         truth = sum(brute_force_chain(log_lik[e], eps)[2] for e in range(2))
         assert 0 < truth < 1e-10
@@ -138,7 +143,7 @@ def test_eps_zero_is_the_episode_tied_posterior_and_small_eps_tends_to_it():
     log_lik = random_log_lik((m, h, n, k), seed=5)
     tied, log_z = assignment_posterior(log_lik.sum(1))  # today's episode-tied posterior
     p = math.perm(k, n)
-    lam, log_evidence, switches = chain_posterior(log_lik, 0.0)
+    lam, log_evidence, switches = chain_posterior(log_lik, 0.0)[:3]
     assert torch.allclose(lam, tied[:, None].expand(m, h, n, k), atol=1e-12, rtol=0)
     assert math.isclose(log_evidence, float(log_z.sum()) - m * math.log(p), rel_tol=1e-12)
     assert switches == 0.0
@@ -153,7 +158,7 @@ def test_eps_at_the_cap_is_the_per_step_posterior():
     m, h, n, k = 3, 5, 2, 3
     log_lik = random_log_lik((m, h, n, k), seed=6)
     per_step, _ = assignment_posterior(log_lik.reshape(m * h, n, k))
-    lam, _, _ = chain_posterior(log_lik, 1 - 1 / math.perm(k, n))
+    lam = chain_posterior(log_lik, 1 - 1 / math.perm(k, n)).lam
     assert torch.allclose(lam.reshape(m * h, n, k), per_step, atol=1e-12)
 
 
@@ -219,6 +224,46 @@ def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatc
     assert learner.eps == pytest.approx(switches / (lengths - 1).sum(), rel=1e-5)
 
 
+def test_rescore_every_scores_settled_episodes_only_every_few_e_steps(monkeypatch):
+    # 20 episodes: 14 with a clear planted map (they settle), 6 ambiguous ones (they never do).
+    import lga.methods.lga as lga_module
+    from lga.config import preset_config
+    from lga.methods import make_method
+    from lga.methods.base import TrainingData
+
+    m, h, n, k, eps = 20, 6, 3, 3, 0.01
+    paths = simulate_paths(m, h, n, k, 0.0, seed=1)
+    log_lik = planted(paths, k, sep=8.0, noise=0.3, seed=2)
+    log_lik[14:] = planted(paths[14:], k, sep=0.2, noise=0.3, seed=3)
+    data = TrainingData(obs=torch.zeros(m * h, n, 4), goals=torch.zeros(m * h, k, 2),
+                        actions=torch.zeros(m * h, n, 2), n_episodes=m, horizon=h)
+    scored: list[int] = []
+
+    def fake_log_likelihood(model, d):
+        scored.append(d.n_episodes)
+        return (log_lik if d.n_episodes == m else log_lik[~settled_before]).flatten(0, 1).float()
+
+    monkeypatch.setattr(lga_module, "log_likelihood", fake_log_likelihood)
+    learner = make_method(preset_config("lga", switch_rate=eps, learn_switch_rate=False, rescore_every=3),
+                          None)  # type: ignore[arg-type]
+    settled_before = torch.zeros(m, dtype=torch.bool)
+    full = chain_posterior(log_lik.float().double(), eps)  # what the E-step sees: float32 log pi
+    out = [learner.assign(None, data, 1)]  # full: nothing has settled yet
+    settled_before = learner.settled.clone()
+    out.append(learner.assign(None, data, 2))  # the unchanged sure ones settle here ...
+    settled_before = learner.settled.clone()
+    assert settled_before[:14].all() and not settled_before[14:].any()
+    out.append(learner.assign(None, data, 3))  # ... and are left out of this E-step
+    assert scored == [m, m, 6]
+    assert [a.complete for a in out] == [True, True, False] and out[2].extras["rescored"] == 6 / m
+    lam = out[2].weights.view(m, h, n, k).double()
+    assert torch.equal(lam[:14], torch.nn.functional.one_hot(full.lam[:14].argmax(-1), k).double())
+    assert torch.allclose(lam[14:], full.lam[14:], atol=1e-7)  # scored afresh (float32 weights)
+    assert out[2].log_evidence == pytest.approx(full.log_evidence, rel=1e-12)
+    learner.assign(None, data, 4)  # every rescore_every-th E-step scores them all again
+    assert scored[-1] == m
+
+
 def test_em_on_static_data_drives_eps_to_the_floor_and_the_tied_posterior():
     m, h, n, k = 50, 10, 3, 3
     paths = simulate_paths(m, h, n, k, 0.0, seed=9)
@@ -241,12 +286,12 @@ def test_rows_sum_to_one_goal_permutation_permutes_lambda_and_no_nan(seed, scale
     m, h, n = 2, 5, 3
     eps = eps_share * (1 - 1 / math.perm(k, n))  # 1.0: the cap
     log_lik = random_log_lik((m, h, n, k), seed, scale)  # extreme log-likelihoods included
-    lam, log_evidence, switches = chain_posterior(log_lik, eps, max_exact_maps)
+    lam, log_evidence, switches = chain_posterior(log_lik, eps, max_exact_maps)[:3]
     assert torch.isfinite(lam).all() and math.isfinite(log_evidence)
     assert 0.0 <= switches <= m * (h - 1) + 1e-9
     assert torch.allclose(lam.sum(-1), torch.ones(m, h, n, dtype=torch.float64), atol=1e-9)
     perm = torch.randperm(k, generator=torch.Generator().manual_seed(seed))
-    lam_perm, log_evidence_perm, _ = chain_posterior(log_lik[..., perm], eps, max_exact_maps)
+    lam_perm, log_evidence_perm = chain_posterior(log_lik[..., perm], eps, max_exact_maps)[:2]
     assert torch.allclose(lam_perm, lam[..., perm], atol=1e-6)
     assert math.isclose(log_evidence_perm, log_evidence, rel_tol=1e-9, abs_tol=1e-6)
     path = chain_viterbi(log_lik, eps, max_exact_maps)
@@ -317,7 +362,7 @@ def test_scaled_sinkhorn_is_log_space_sinkhorn_and_falls_back_where_a_column_und
 
 def test_segment_route_with_eps_zero_is_todays_sinkhorn_posterior():
     log_lik = random_log_lik((4, 10, 9, 9), seed=14, scale=0.3)  # 9! maps: past the limit
-    lam, _, switches = chain_posterior(log_lik, 0.0)
+    lam, _, switches = chain_posterior(log_lik, 0.0)[:3]
     sinkhorn, _ = sinkhorn_posterior(log_lik.sum(1))
     assert torch.allclose(lam, sinkhorn[:, None].expand_as(lam), atol=1e-8)
     assert switches == 0.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,17 @@ def test_same_seed_same_weights_other_seed_differs(demos):
     assert weights_bytes(a.model) == weights_bytes(b.model) != weights_bytes(c.model)
 
 
+def test_rescoring_settled_episodes_less_often_still_recovers_the_assignment(demos, trained):
+    lazy = train(demos, tiny("lga", rescore_every=3), monitor=lambda it, w: assignment_accuracy(
+        w.view(M, 25, 3, 3).numpy(), demos.hidden_assignments))
+    rows = lazy.metrics
+    # E-steps 1 and 4 score every episode, the others only those not settled
+    assert rows[1]["rescored"] == rows[4]["rescored"] == 1.0 and min(r["rescored"] for r in rows[1:]) < 1
+    assert all(math.isnan(r["changed"]) for r in rows[1:] if r["rescored"] < 1)  # no stop on those
+    assert rows[-1]["acc_step"] > 0.9
+    assert abs(rows[-1]["acc_step"] - trained["lga"].metrics[-1]["acc_step"]) < 0.01
+
+
 def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
     cfg = tiny("lga", iterations=4, restarts=3, restart_iterations=2)
     result = train(demos, cfg)
@@ -105,7 +117,8 @@ def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
 
 @pytest.mark.parametrize("method, extra", [("lga", dict(update_prior=True, posterior="episode")), ("bc", {}),
                                            ("lga", dict(posterior="chain")), ("hard-em-viterbi", {}),
-                                           ("lga", dict(restarts=2, restart_iterations=1))])
+                                           ("lga", dict(restarts=2, restart_iterations=1)),
+                                           ("lga", dict(rescore_every=2))])
 def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, extra):
     cfg = tiny(method, iterations=4, **extra)
     full = train(demos, cfg, run_dir=tmp_path / "full")

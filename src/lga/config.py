@@ -207,6 +207,9 @@ class TrainConfig:
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
     candidates: int | None = opt(8, "goals scored per (episode, agent): the C an agent comes nearest to "
                                     "(no labels read; all goals when K <= C, exact); unset: all K")
+    rescore_every: int = opt(1, "lga chain: an episode whose posterior has settled (the same argmax as "
+                                "when last scored, every real step's max lambda >= 0.999) is re-scored "
+                                "only every this many E-steps, keeping its argmax until then; 1: always")
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from")
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
                                         "(or Viterbi) switch count; else eps stays fixed")
@@ -235,7 +238,7 @@ class TrainConfig:
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device={self.device!r}: use cpu or cuda")
         for name in ("iterations", "steps_per_iteration", "batch_size", "max_epochs_per_iteration",
-                     "threads", "restarts", "restart_iterations"):
+                     "threads", "restarts", "restart_iterations", "rescore_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
         if self.max_iterations is not None and self.max_iterations < self.iterations:

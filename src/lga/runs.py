@@ -338,7 +338,7 @@ class Run:
 # an older run's behaviour: no EM past `iterations`, no M-step pass cap, every goal scored.
 LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "step_epochs": None,
                                 "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None,
-                                "restarts": 1, "restart_iterations": 5}
+                                "restarts": 1, "restart_iterations": 5, "rescore_every": 1}
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:

@@ -397,7 +397,8 @@ def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: Train
     """The M-step on an E-step's assignment, and the iteration's metrics row (appended to s)."""
     objective, steps = m_step(s.model, s.opt, assignment.weights, data, s.method.loss, cfg, s.generator)
     argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
-    changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
+    changed = math.nan if s.previous is None or it < 2 or not assignment.complete else \
+        float((argmax != s.previous).float().mean())  # settling is judged on complete E-steps only
     s.previous = argmax
     row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
            "m_steps": steps, **assignment.extras, "changed": changed,

@@ -59,6 +59,8 @@ class ChainPosterior(NamedTuple):
     lam: torch.Tensor  # [M, H, N, K] marginals p(sigma_t(i) = k | a, o, G)
     log_evidence: float  # sum over episodes of log p(a | o, G)
     expected_switches: float  # sum over episodes and t >= 2 of p(sigma_t != sigma_{t-1} | data)
+    episode_evidence: torch.Tensor  # [M] each episode's log p(a | o, G)
+    episode_switches: torch.Tensor  # [M] each episode's expected switches
 
 
 # --- the stay-or-jump prior ----------------------------------------------------------------------
@@ -672,7 +674,7 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
 
     Returns:
         ChainPosterior: lambda [M, H, N, K] float64 on the CPU, the log evidence and the
-        expected switches, each summed over episodes (floats).
+        expected switches, each summed over episodes (floats) and per episode ([M] float64).
 
     Raises:
         ValueError: log_lik not 4-D or not finite, K < N, or eps out of range.
@@ -685,12 +687,14 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
              "one-reset": one_reset_chain_posterior}[route]
     size = h * n * k * 4 if route == "one-reset" else _working_size(h, n, k, exact)
     lam = torch.empty_like(log_lik)  # [M, H, N, K], filled chunk by chunk
+    episode_evidence = torch.empty(m, dtype=log_lik.dtype)  # [M]
+    episode_switches = torch.empty(m, dtype=log_lik.dtype)  # [M]
     log_evidence = switches = 0.0
     for c in _chunks(m, size):
-        lam[c], chunk_evidence, chunk_switches = solve(log_lik[c], eps)
-        log_evidence += float(chunk_evidence.sum())
-        switches += float(chunk_switches.sum())
-    return ChainPosterior(lam, log_evidence, switches)
+        lam[c], episode_evidence[c], episode_switches[c] = solve(log_lik[c], eps)
+        log_evidence += float(episode_evidence[c].sum())
+        switches += float(episode_switches[c].sum())
+    return ChainPosterior(lam, log_evidence, switches, episode_evidence, episode_switches)
 
 
 def chain_viterbi(log_lik: torch.Tensor, eps: float,

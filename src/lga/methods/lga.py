@@ -102,6 +102,9 @@ def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch
     return lam, chain.log_evidence, chain.expected_switches
 
 
+SETTLED = 0.999  # rescore_every: an unchanged episode this sure of every step waits to be re-scored
+
+
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
@@ -111,6 +114,12 @@ class LatentGoalAllocation:
         self.cfg = cfg
         self.log_theta: torch.Tensor | None = None  # log prior over goal indices [K]
         self.eps = cfg.switch_rate  # the chain's switch rate per step
+        # rescore_every > 1: each episode's argmax map when last scored, whether it has settled,
+        # and its evidence and expected switches then
+        self.argmax: torch.Tensor | None = None  # [M, H, N]
+        self.settled: torch.Tensor | None = None  # [M] bool
+        self.episode_evidence: torch.Tensor | None = None  # [M]
+        self.episode_switches: torch.Tensor | None = None  # [M]
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
@@ -145,9 +154,13 @@ class LatentGoalAllocation:
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
         if self.cfg.posterior == "chain":
-            lam, log_evidence, switches = chain_e_step(log_likelihood(model, data), data.horizon, self.eps)
             used = self.eps
             real, padded = data.transitions()
+            if self.cfg.rescore_every > 1:
+                lam, log_evidence, switches, rescored = self._lazy_chain_e_step(model, data, iteration)
+            else:
+                lam, log_evidence, switches = chain_e_step(log_likelihood(model, data), data.horizon, used)
+                rescored = 1.0
             # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
             # its prior alone: eps expected switches per padded transition, none of them data.
             switches = max(switches - used * padded, 0.0)
@@ -155,29 +168,82 @@ class LatentGoalAllocation:
                 # M-step for the switch rate: eps = expected switches / transitions.
                 _, n, k = data.shape
                 self.eps = switch_rate_m_step(switches, real, math.perm(k, n))
-            return Assignment(lam, log_evidence, {"switch_rate": used, "switches": switches})
+            extras = {"switch_rate": used, "switches": switches}
+            if self.cfg.rescore_every > 1:
+                extras["rescored"] = rescored
+            return Assignment(lam, log_evidence, extras, complete=rescored == 1.0)
         lam, log_evidence = self.posterior(model, data)
         if self.cfg.update_prior:
             # M-step for the multinomial prior: theta_k = mean of lambda_k.
             self.log_theta = torch.log(lam.mean((0, 1)).clamp_min(1e-12))
         return Assignment(lam, log_evidence)
 
+    def _lazy_chain_e_step(self, model: GaussianPolicy, data: TrainingData, iteration: int
+                           ) -> tuple[torch.Tensor, float, float, float]:
+        """The chain E-step that re-scores settled episodes only every cfg.rescore_every E-steps.
+
+        An episode is settled when its argmax map is the one it had when last scored and every
+        real step's largest lambda is at least SETTLED; until it is scored again it trains on
+        that argmax (one-hot, within 1 - SETTLED of its lambda) and keeps its evidence and
+        switch count. The first E-step and every rescore_every-th after it score every episode.
+
+        Returns:
+            (lambda [T, N, K], log evidence, expected switches, share of episodes scored).
+        """
+        t, n, k = data.shape
+        m, h = data.n_episodes, data.horizon
+        record = (self.argmax, self.settled, self.episode_evidence, self.episode_switches)
+        full = record[0] is None or (iteration - 1) % self.cfg.rescore_every == 0
+        index = torch.arange(m) if full or record[1] is None else torch.nonzero(~record[1]).squeeze(1)  # [E]
+        sub = data if full else data.episodes(index.to(data.device))
+        chain = chain_posterior(log_likelihood(model, sub).double().cpu().view(len(index), h, n, k), self.eps)
+        argmax = chain.lam.argmax(-1).to(torch.int16 if k < 2**15 else torch.int64)  # [E, H, N]
+        confident = chain.lam.amax(-1)  # [E, H, N]
+        if sub.mask is not None:  # padding follows the prior: it says nothing of settling
+            confident = confident.masked_fill(~sub.mask.cpu().view(-1, h, 1), 1.0)
+        last, settled, evidence, switches = record
+        if last is None or settled is None or evidence is None or switches is None:  # the first E-step
+            last, settled = argmax, torch.zeros(m, dtype=torch.bool)
+            evidence, switches = chain.episode_evidence, chain.episode_switches
+        else:
+            same = (argmax == last[index]).flatten(1).all(1)  # [E]
+            settled[index] = same & (confident.flatten(1).amin(1) >= SETTLED)
+            last[index] = argmax
+            evidence[index] = chain.episode_evidence
+            switches[index] = chain.episode_switches
+        self.argmax, self.settled = last, settled
+        self.episode_evidence, self.episode_switches = evidence, switches
+        if full:
+            lam = chain.lam
+        else:
+            lam = torch.nn.functional.one_hot(last.long(), k).double()  # [M, H, N, K]
+            lam[index] = chain.lam
+        lam = lam.view(t, n, k).to(device=data.device, dtype=data.goals.dtype)
+        return lam, float(evidence.sum()), float(switches.sum()), len(index) / m
+
     def state_dict(self) -> dict[str, Any]:
         """What the next E-step uses beyond the decoder.
 
         Returns:
-            {"log_theta": [K] tensor or None (uniform), "eps": float}.
+            {"log_theta": [K] tensor or None (uniform), "eps": float, and for rescore_every > 1
+            the settled episodes' record: "argmax" [M, H, N], "settled" [M], "episode_evidence"
+            and "episode_switches" [M] (None before the first E-step)}.
         """
-        return {"log_theta": self.log_theta, "eps": self.eps}
+        return {"log_theta": self.log_theta, "eps": self.eps, "argmax": self.argmax,
+                "settled": self.settled, "episode_evidence": self.episode_evidence,
+                "episode_switches": self.episode_switches}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the prior and the switch rate.
+        """Restore the prior, the switch rate and the settled episodes' record.
 
         Args:
-            state: {"log_theta", "eps"} from `state_dict`.
+            state: from `state_dict` (a state without the record, from before rescore_every,
+                restores it as None).
         """
         self.log_theta = state["log_theta"]
         self.eps = float(state["eps"])
+        for key in ("argmax", "settled", "episode_evidence", "episode_switches"):
+            setattr(self, key, state.get(key))
 
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
         """The E-step under the current decoder: lambda [T, N, K] and the log evidence.
