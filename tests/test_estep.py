@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import torch
 from hypothesis import given, settings
@@ -103,3 +104,55 @@ def test_hard_assignment_is_the_best_injective_map():
         best = max(itertools.permutations(range(4), 3),
                    key=lambda s: sum(float(log_lik[t, i, s[i]]) for i in range(3)))
         assert onehot[t].argmax(-1).tolist() == list(best)
+
+
+def _tiny_data(m: int, h: int, n: int, k: int, actions: torch.Tensor, mask: torch.Tensor | None = None):
+    from lga.methods.base import TrainingData
+
+    return TrainingData(obs=torch.zeros(m * h, n, 4), goals=torch.zeros(m * h, k, 2), actions=actions,
+                        n_episodes=m, horizon=h, mask=mask)
+
+
+def test_the_robust_emission_is_the_outlier_mixture_and_zero_on_padding():
+    from lga.config import ModelConfig
+    from lga.methods.lga import robust_log_likelihood
+    from lga.models import DecoderSpec, GaussianPolicy
+
+    m, h, n, k = 2, 3, 2, 3
+    gen = torch.Generator().manual_seed(0)
+    log_lik = 10 * torch.randn(m * h, n, k, generator=gen)
+    actions = torch.rand(m * h, n, 2, generator=gen) * torch.tensor([2.0, 0.5]) - 1  # spans ~2 x 0.5
+    mask = torch.tensor([True] * 3 + [True, False, False])
+    data = _tiny_data(m, h, n, k, actions, mask)
+    model = GaussianPolicy(DecoderSpec.lga_layout(8), ModelConfig(hidden=8))
+    assert robust_log_likelihood(log_lik, model, data, 0.0) is log_lik
+    rate = 0.05
+    span = actions[mask].flatten(0, 1)
+    u = 1 / float(((span.amax(0) - span.amin(0))).prod())
+    want = torch.log((1 - rate) * log_lik.double().exp() + rate * u) * mask[:, None, None]
+    got = robust_log_likelihood(log_lik, model, data, rate)
+    assert torch.allclose(got.double(), want, rtol=1e-5, atol=1e-5) and (got[~mask] == 0).all()
+    spec = replace(DecoderSpec.lga_layout(8), action_dim=0, n_actions=5)
+    discrete = GaussianPolicy(spec, ModelConfig(hidden=8))
+    floor = robust_log_likelihood(torch.full((m * h, n, k), -1e4), discrete, _tiny_data(m, h, n, k, actions),
+                                  rate)
+    assert torch.allclose(floor, torch.full_like(floor, math.log(rate / 5)), atol=1e-6)
+
+
+def test_one_badly_predicted_step_moves_the_chain_only_without_the_outlier_share():
+    from lga.methods.chain import chain_posterior
+
+    h, n, k = 12, 2, 2
+    log_lik = torch.zeros(1, h, n, k, dtype=torch.float64)
+    log_lik[0, :, 0, 0] = log_lik[0, :, 1, 1] = 3.0  # the map (0, 1) all along ...
+    log_lik[0, 6, 0, 0] = log_lik[0, 6, 1, 1] = -40.0  # ... but step 6 is off-model for it
+    from lga.config import ModelConfig
+    from lga.methods.lga import robust_log_likelihood
+    from lga.models import DecoderSpec, GaussianPolicy
+
+    plain = chain_posterior(log_lik, 0.01).lam.argmax(-1)[0]  # [H, N]
+    actions = torch.tensor([[-1.0, -1.0], [1.0, 1.0]]).repeat(h, 1).view(h, n, 2)  # spanning [-1, 1]^2
+    model = GaussianPolicy(DecoderSpec.lga_layout(8), ModelConfig(hidden=8))
+    robust = robust_log_likelihood(log_lik[0].float(), model, _tiny_data(1, h, n, k, actions), 0.05)
+    held = chain_posterior(robust[None].double(), 0.01).lam.argmax(-1)[0]
+    assert plain[6].tolist() == [1, 0] and (held == torch.tensor([0, 1])).all()

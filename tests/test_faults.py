@@ -1368,6 +1368,37 @@ def test_ctrl_c_exits_130_with_the_resume_hint_and_resumes_exactly(tmp_path: Pat
     _same_run(run, references["train"][0])
 
 
+def test_ctrl_c_inside_torchs_writer_is_an_interrupt_and_drops_the_write(tmp_path: Path, monkeypatch):
+    # A SIGINT that lands while torch.save's C++ zip writer is calling the file's write: raised
+    # there, the KeyboardInterrupt would come out of torch.save as a RuntimeError.
+    from lga.runs import save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"x": torch.zeros(3)})
+    before = path.read_bytes()
+    real_save = torch.save
+
+    def save(obj: Any, f: Any, *args: Any, **kwargs: Any) -> None:
+        class Interrupted:  # the file as torch's writer sees it; its second write gets a Ctrl-C
+            calls = 0
+
+            def write(self, data: Any) -> int:
+                Interrupted.calls += 1
+                if Interrupted.calls == 2:
+                    os.kill(os.getpid(), signal.SIGINT)
+                return f.write(data)
+
+            def flush(self) -> None:
+                f.flush()
+
+        real_save(obj, Interrupted(), *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", save)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, {"x": torch.ones(1000)})
+    assert path.read_bytes() == before and not temp_files(tmp_path)
+
+
 def _grid_with_two_busy_workers(tmp_path: Path) -> tuple[Path, list[str], Any, list[int]]:
     """A two-worker reproduce paused in its writes, once both workers hold a cell: (results
     folder, argv, parent, worker PIDs)."""

@@ -207,6 +207,10 @@ class TrainConfig:
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
     candidates: int | None = opt(8, "goals scored per (episode, agent): the C an agent comes nearest to "
                                     "(no labels read; all goals when K <= C, exact); unset: all K")
+    outlier_rate: float = opt(0.0, "lga: the E-step scores each action as the decoder's with this "
+                                   "share of off-model actions (uniform over the actions' range), so "
+                                   "one badly predicted step cannot make the posterior jump; 0: the "
+                                   "decoder alone")
     rescore_every: int = opt(1, "lga chain: an episode whose posterior has settled (the same argmax as "
                                 "when last scored, every real step's max lambda >= 0.999) is re-scored "
                                 "only every this many E-steps, keeping its argmax until then; 1: always")
@@ -233,6 +237,8 @@ class TrainConfig:
                              "--no-one-goal-per-agent or use --posterior step")
         if self.posterior == "chain" and self.update_prior:
             raise ValueError("posterior='chain' has its own prior over maps; drop --update-prior")
+        if not 0 <= self.outlier_rate < 1:
+            raise ValueError(f"outlier_rate={self.outlier_rate}: a share of actions, use [0, 1)")
         if not 0 <= self.switch_rate < 1:
             raise ValueError(f"switch_rate={self.switch_rate}: a probability per step, use [0, 1)")
         if self.device not in ("cpu", "cuda"):

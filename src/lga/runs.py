@@ -32,7 +32,7 @@ from lga import __version__
 from lga.config import EnvConfig, ExpertConfig, ModelConfig, TrainConfig
 from lga.data import Demonstrations, check_zip_directory, checksum, gib
 from lga.errors import InputError
-from lga.io import atomic_write, temp_files
+from lga.io import atomic_write, interrupts_deferred, temp_files
 from lga.lock import LOCK, InUse, hold, in_use_message, is_locked
 from lga.models import DecoderSpec, GaussianPolicy
 from lga.schema import of_dataclass, parse_json, require, validate
@@ -185,7 +185,7 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         path: the file (RUN/checkpoint.pt, RUN/model.pt).
         state: tensors, numbers, strings, lists and dicts of them (what weights_only loads).
     """
-    with atomic_write(path) as f:
+    with atomic_write(path) as f, interrupts_deferred():  # Ctrl-C drops the write, as a kill would
         torch.save(state, f)
 
 
@@ -338,7 +338,8 @@ class Run:
 # an older run's behaviour: no EM past `iterations`, no M-step pass cap, every goal scored.
 LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "step_epochs": None,
                                 "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None,
-                                "restarts": 1, "restart_iterations": 5, "rescore_every": 1}
+                                "restarts": 1, "restart_iterations": 5, "rescore_every": 1,
+                                "outlier_rate": 0.0}
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:

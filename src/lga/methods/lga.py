@@ -102,6 +102,39 @@ def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch
     return lam, chain.log_evidence, chain.expected_switches
 
 
+def robust_log_likelihood(log_lik: torch.Tensor, model: GaussianPolicy, data: TrainingData,
+                          rate: float) -> torch.Tensor:
+    """log((1 - rate) pi(a | o, g) + rate u(a)) for log_lik = log pi  [T, N, K]: the E-step's
+    emission with a share `rate` of off-model actions, u uniform over the actions' range (the box
+    the data's continuous actions span, each side at least 2 min_std, or the n_actions of discrete
+    ones).
+
+    One off-model step -- a collision the decoder has not learned -- then costs at most
+    log(rate u) against any goal, instead of tens of nats against the true one, and no longer
+    makes the chain jump for a step. Padded steps stay 0.
+
+    Args:
+        log_lik: [T, N, K] log pi(a_i^t | o_i^t, g_k^t) (log_likelihood).
+        model: the decoder (for the number of discrete actions).
+        data: the data whose actions set u's range.
+        rate: the share of off-model actions, in [0, 1); 0 returns log_lik unchanged.
+
+    Returns:
+        [T, N, K], log_lik's dtype.
+    """
+    if rate == 0.0:
+        return log_lik
+    if model.spec.discrete:
+        log_u = -math.log(model.spec.n_actions or 1)
+    else:
+        actions = data.actions.flatten(0, 1) if data.mask is None else data.actions[data.mask].flatten(0, 1)
+        # a dimension the data holds constant counts as wide as the decoder's narrowest Gaussian
+        span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
+        log_u = -float(span.log().sum())
+    robust = torch.logaddexp(math.log1p(-rate) + log_lik, torch.full_like(log_lik, math.log(rate) + log_u))
+    return robust if data.mask is None else robust * data.mask[:, None, None]
+
+
 SETTLED = 0.999  # rescore_every: an unchanged episode this sure of every step waits to be re-scored
 
 
@@ -159,7 +192,7 @@ class LatentGoalAllocation:
             if self.cfg.rescore_every > 1:
                 lam, log_evidence, switches, rescored = self._lazy_chain_e_step(model, data, iteration)
             else:
-                lam, log_evidence, switches = chain_e_step(log_likelihood(model, data), data.horizon, used)
+                lam, log_evidence, switches = chain_e_step(self.log_lik(model, data), data.horizon, used)
                 rescored = 1.0
             # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
             # its prior alone: eps expected switches per padded transition, none of them data.
@@ -196,7 +229,8 @@ class LatentGoalAllocation:
         full = record[0] is None or (iteration - 1) % self.cfg.rescore_every == 0
         index = torch.arange(m) if full or record[1] is None else torch.nonzero(~record[1]).squeeze(1)  # [E]
         sub = data if full else data.episodes(index.to(data.device))
-        chain = chain_posterior(log_likelihood(model, sub).double().cpu().view(len(index), h, n, k), self.eps)
+        log_lik = self.log_lik(model, sub).double().cpu().view(len(index), h, n, k)  # [E, H, N, K]
+        chain = chain_posterior(log_lik, self.eps)
         argmax = chain.lam.argmax(-1).to(torch.int16 if k < 2**15 else torch.int64)  # [E, H, N]
         confident = chain.lam.amax(-1)  # [E, H, N]
         if sub.mask is not None:  # padding follows the prior: it says nothing of settling
@@ -220,6 +254,19 @@ class LatentGoalAllocation:
             lam[index] = chain.lam
         lam = lam.view(t, n, k).to(device=data.device, dtype=data.goals.dtype)
         return lam, float(evidence.sum()), float(switches.sum()), len(index) / m
+
+    def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
+        """The E-step's emission log-likelihoods [T, N, K]: log pi, with cfg.outlier_rate's share
+        of off-model actions (robust_log_likelihood).
+
+        Args:
+            model: the decoder.
+            data: the unlabelled data.
+
+        Returns:
+            [T, N, K] float.
+        """
+        return robust_log_likelihood(log_likelihood(model, data), model, data, self.cfg.outlier_rate)
 
     def state_dict(self) -> dict[str, Any]:
         """What the next E-step uses beyond the decoder.
@@ -258,10 +305,10 @@ class LatentGoalAllocation:
         """
         _, _, k = data.shape
         if self.cfg.posterior == "chain":
-            lam, log_evidence, _ = chain_e_step(log_likelihood(model, data), data.horizon, self.eps)
+            lam, log_evidence, _ = chain_e_step(self.log_lik(model, data), data.horizon, self.eps)
             return lam, log_evidence
         log_theta = self.log_theta if self.log_theta is not None else uniform_log_prior(k, data.device)
-        return e_step(log_likelihood(model, data), log_theta, data.horizon, self.cfg.posterior,
+        return e_step(self.log_lik(model, data), log_theta, data.horizon, self.cfg.posterior,
                       self.cfg.one_goal_per_agent)
 
 
