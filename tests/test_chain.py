@@ -213,7 +213,7 @@ def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatc
     assert data.transitions() == (int((lengths - 1).sum()), int((h - lengths).sum()))
     module = lga_module if method == "lga" else hard_em_module
     monkeypatch.setattr(module, "log_likelihood", lambda model, data: log_lik.flatten(0, 1).float())
-    learner = make_method(preset_config(method, switch_rate=eps), None)  # type: ignore[arg-type]
+    learner = make_method(preset_config(method, switch_rate=eps, outlier_rate=0.0), None)  # type: ignore[arg-type]
     learner.assign(None, data, 1)
     cut = [log_lik[j:j + 1, :lengths[j]] for j in range(m)]
     if method == "lga":
@@ -244,8 +244,8 @@ def test_rescore_every_scores_settled_episodes_only_every_few_e_steps(monkeypatc
         return (log_lik if d.n_episodes == m else log_lik[~settled_before]).flatten(0, 1).float()
 
     monkeypatch.setattr(lga_module, "log_likelihood", fake_log_likelihood)
-    learner = make_method(preset_config("lga", switch_rate=eps, learn_switch_rate=False, rescore_every=3),
-                          None)  # type: ignore[arg-type]
+    learner = make_method(preset_config("lga", switch_rate=eps, learn_switch_rate=False, rescore_every=3,
+                                        outlier_rate=0.0), None)  # type: ignore[arg-type]
     settled_before = torch.zeros(m, dtype=torch.bool)
     full = chain_posterior(log_lik.float().double(), eps)  # what the E-step sees: float32 log pi
     out = [learner.assign(None, data, 1)]  # full: nothing has settled yet

@@ -31,9 +31,10 @@ def weights(model: torch.nn.Module) -> torch.Tensor:
 
 def reference_config(method: str):
     """The configuration the reference was trained with: the default preset of its day, which
-    later defaults do not change (posterior tied over the episode, no epoch cap)."""
+    later defaults do not change (posterior tied over the episode, no epoch cap, the decoder's
+    own likelihood in the E-step)."""
     return replace(preset_config(method), iterations=3, max_iterations=None, steps_per_iteration=20,
-                   posterior="episode", step_epochs=None, model=ModelConfig(hidden=32))
+                   posterior="episode", step_epochs=None, outlier_rate=0.0, model=ModelConfig(hidden=32))
 
 
 # ----------------------------------------------------------------------------- format 1

@@ -207,10 +207,10 @@ class TrainConfig:
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
     candidates: int | None = opt(8, "goals scored per (episode, agent): the C an agent comes nearest to "
                                     "(no labels read; all goals when K <= C, exact); unset: all K")
-    outlier_rate: float = opt(0.0, "lga: the E-step scores each action as the decoder's with this "
-                                   "share of off-model actions (uniform over the actions' range), so "
-                                   "one badly predicted step cannot make the posterior jump; 0: the "
-                                   "decoder alone")
+    outlier_rate: float = opt(0.05, "lga: the E-step scores each action as the decoder's with this "
+                                    "share of off-model actions (uniform over the actions' range), so "
+                                    "one badly predicted step cannot make the posterior jump; 0: the "
+                                    "decoder alone (the paper preset)")
     rescore_every: int = opt(1, "lga chain: an episode whose posterior has settled (the same argmax as "
                                 "when last scored, every real step's max lambda >= 0.999) is re-scored "
                                 "only every this many E-steps, keeping its argmax until then; 1: always")
@@ -348,7 +348,7 @@ def preset_config(method: MethodName, preset: PresetName = "default", **override
         # Appendix C: 200 EM steps, per-step mean-field E-step (7), M-step (8) with Adam at
         # 5e-4 repeated until the improvement drops below 1e-4.
         base = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
-                    one_goal_per_agent=False, update_prior=False)
+                    one_goal_per_agent=False, update_prior=False, outlier_rate=0.0)
     else:
         base = dict(EM_DEFAULTS) if method in EM_METHODS else {}
         if preset in ("episode", "step"):
