@@ -1394,8 +1394,13 @@ def test_ctrl_c_inside_torchs_writer_is_an_interrupt_and_drops_the_write(tmp_pat
         real_save(obj, Interrupted(), *args, **kwargs)
 
     monkeypatch.setattr(torch, "save", save)
-    with pytest.raises(KeyboardInterrupt):
-        save_checkpoint(path, {"x": torch.ones(1000)})
+    # Python's own Ctrl-C handler, whatever this process inherited (a background job ignores SIGINT)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            save_checkpoint(path, {"x": torch.ones(1000)})
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     assert path.read_bytes() == before and not temp_files(tmp_path)
 
 
