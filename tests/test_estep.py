@@ -6,6 +6,7 @@ import itertools
 import math
 from dataclasses import replace
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -115,8 +116,11 @@ def _tiny_data(m: int, h: int, n: int, k: int, actions: torch.Tensor, mask: torc
 
 def test_the_robust_emission_is_the_outlier_mixture_and_zero_on_padding():
     from lga.config import ModelConfig
-    from lga.methods.lga import robust_log_likelihood
+    from lga.methods.lga import robust_log_likelihood, uniform_action_log_density
     from lga.models import DecoderSpec, GaussianPolicy
+
+    def robust(log_lik, model, data, rate):
+        return robust_log_likelihood(log_lik, uniform_action_log_density(model, data), rate, data.mask)
 
     m, h, n, k = 2, 3, 2, 3
     gen = torch.Generator().manual_seed(0)
@@ -125,17 +129,16 @@ def test_the_robust_emission_is_the_outlier_mixture_and_zero_on_padding():
     mask = torch.tensor([True] * 3 + [True, False, False])
     data = _tiny_data(m, h, n, k, actions, mask)
     model = GaussianPolicy(DecoderSpec.lga_layout(8), ModelConfig(hidden=8))
-    assert robust_log_likelihood(log_lik, model, data, 0.0) is log_lik
+    assert robust(log_lik, model, data, 0.0) is log_lik
     rate = 0.05
     span = actions[mask].flatten(0, 1)
     u = 1 / float(((span.amax(0) - span.amin(0))).prod())
     want = torch.log((1 - rate) * log_lik.double().exp() + rate * u) * mask[:, None, None]
-    got = robust_log_likelihood(log_lik, model, data, rate)
+    got = robust(log_lik, model, data, rate)
     assert torch.allclose(got.double(), want, rtol=1e-5, atol=1e-5) and (got[~mask] == 0).all()
     spec = replace(DecoderSpec.lga_layout(8), action_dim=0, n_actions=5)
     discrete = GaussianPolicy(spec, ModelConfig(hidden=8))
-    floor = robust_log_likelihood(torch.full((m * h, n, k), -1e4), discrete, _tiny_data(m, h, n, k, actions),
-                                  rate)
+    floor = robust(torch.full((m * h, n, k), -1e4), discrete, _tiny_data(m, h, n, k, actions), rate)
     assert torch.allclose(floor, torch.full_like(floor, math.log(rate / 5)), atol=1e-6)
 
 
@@ -147,12 +150,14 @@ def test_one_badly_predicted_step_moves_the_chain_only_without_the_outlier_share
     log_lik[0, :, 0, 0] = log_lik[0, :, 1, 1] = 3.0  # the map (0, 1) all along ...
     log_lik[0, 6, 0, 0] = log_lik[0, 6, 1, 1] = -40.0  # ... but step 6 is off-model for it
     from lga.config import ModelConfig
-    from lga.methods.lga import robust_log_likelihood
+    from lga.methods.lga import robust_log_likelihood, uniform_action_log_density
     from lga.models import DecoderSpec, GaussianPolicy
 
     plain = chain_posterior(log_lik, 0.01).lam.argmax(-1)[0]  # [H, N]
     actions = torch.tensor([[-1.0, -1.0], [1.0, 1.0]]).repeat(h, 1).view(h, n, 2)  # spanning [-1, 1]^2
     model = GaussianPolicy(DecoderSpec.lga_layout(8), ModelConfig(hidden=8))
-    robust = robust_log_likelihood(log_lik[0].float(), model, _tiny_data(1, h, n, k, actions), 0.05)
+    log_u = uniform_action_log_density(model, _tiny_data(1, h, n, k, actions))
+    assert log_u == pytest.approx(-math.log(4.0))
+    robust = robust_log_likelihood(log_lik[0].float(), log_u, 0.05)
     held = chain_posterior(robust[None].double(), 0.01).lam.argmax(-1)[0]
     assert plain[6].tolist() == [1, 0] and (held == torch.tensor([0, 1])).all()

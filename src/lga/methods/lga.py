@@ -102,37 +102,47 @@ def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch
     return lam, chain.log_evidence, chain.expected_switches
 
 
-def robust_log_likelihood(log_lik: torch.Tensor, model: GaussianPolicy, data: TrainingData,
-                          rate: float) -> torch.Tensor:
+def uniform_action_log_density(model: GaussianPolicy, data: TrainingData) -> float:
+    """log u(a) of an action drawn uniformly over the actions' range: the box the data's
+    continuous actions span (each side at least 2 min_std, so a dimension the data holds
+    constant is as wide as the decoder's narrowest Gaussian), or 1 / n_actions.
+
+    Args:
+        model: the decoder (discrete or not, min_std).
+        data: the data whose real steps' actions set the range.
+
+    Returns:
+        log u, a float.
+    """
+    if model.spec.discrete:
+        return -math.log(model.spec.n_actions or 1)
+    actions = data.actions.flatten(0, 1) if data.mask is None else data.actions[data.mask].flatten(0, 1)
+    span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
+    return -float(span.log().sum())
+
+
+def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
+                          mask: torch.Tensor | None = None) -> torch.Tensor:
     """log((1 - rate) pi(a | o, g) + rate u(a)) for log_lik = log pi  [T, N, K]: the E-step's
-    emission with a share `rate` of off-model actions, u uniform over the actions' range (the box
-    the data's continuous actions span, each side at least 2 min_std, or the n_actions of discrete
-    ones).
+    emission with a share `rate` of off-model actions drawn with density u.
 
     One off-model step -- a collision the decoder has not learned -- then costs at most
     log(rate u) against any goal, instead of tens of nats against the true one, and no longer
-    makes the chain jump for a step. Padded steps stay 0.
+    makes the chain jump for a step.
 
     Args:
         log_lik: [T, N, K] log pi(a_i^t | o_i^t, g_k^t) (log_likelihood).
-        model: the decoder (for the number of discrete actions).
-        data: the data whose actions set u's range.
+        log_u: log u(a), uniform_action_log_density of the training data.
         rate: the share of off-model actions, in [0, 1); 0 returns log_lik unchanged.
+        mask: [T] bool, the real steps (None: all); padded steps stay 0.
 
     Returns:
         [T, N, K], log_lik's dtype.
     """
     if rate == 0.0:
         return log_lik
-    if model.spec.discrete:
-        log_u = -math.log(model.spec.n_actions or 1)
-    else:
-        actions = data.actions.flatten(0, 1) if data.mask is None else data.actions[data.mask].flatten(0, 1)
-        # a dimension the data holds constant counts as wide as the decoder's narrowest Gaussian
-        span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
-        log_u = -float(span.log().sum())
     robust = torch.logaddexp(math.log1p(-rate) + log_lik, torch.full_like(log_lik, math.log(rate) + log_u))
-    return robust if data.mask is None else robust * data.mask[:, None, None]
+    return robust if mask is None else robust * mask[:, None, None]
 
 
 SETTLED = 0.999  # rescore_every: an unchanged episode this sure of every step waits to be re-scored
@@ -229,7 +239,7 @@ class LatentGoalAllocation:
         full = record[0] is None or (iteration - 1) % self.cfg.rescore_every == 0
         index = torch.arange(m) if full or record[1] is None else torch.nonzero(~record[1]).squeeze(1)  # [E]
         sub = data if full else data.episodes(index.to(data.device))
-        log_lik = self.log_lik(model, sub).double().cpu().view(len(index), h, n, k)  # [E, H, N, K]
+        log_lik = self.log_lik(model, sub, data).double().cpu().view(len(index), h, n, k)  # [E, H, N, K]
         chain = chain_posterior(log_lik, self.eps)
         argmax = chain.lam.argmax(-1).to(torch.int16 if k < 2**15 else torch.int64)  # [E, H, N]
         confident = chain.lam.amax(-1)  # [E, H, N]
@@ -255,18 +265,25 @@ class LatentGoalAllocation:
         lam = lam.view(t, n, k).to(device=data.device, dtype=data.goals.dtype)
         return lam, float(evidence.sum()), float(switches.sum()), len(index) / m
 
-    def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
+    def log_lik(self, model: GaussianPolicy, data: TrainingData,
+                whole: TrainingData | None = None) -> torch.Tensor:
         """The E-step's emission log-likelihoods [T, N, K]: log pi, with cfg.outlier_rate's share
         of off-model actions (robust_log_likelihood).
 
         Args:
             model: the decoder.
-            data: the unlabelled data.
+            data: the unlabelled data to score.
+            whole: the data whose actions' range sets u when `data` is some of its episodes
+                (the lazy E-step); None: `data` itself.
 
         Returns:
             [T, N, K] float.
         """
-        return robust_log_likelihood(log_likelihood(model, data), model, data, self.cfg.outlier_rate)
+        log_lik = log_likelihood(model, data)
+        if self.cfg.outlier_rate == 0.0:
+            return log_lik
+        log_u = uniform_action_log_density(model, whole if whole is not None else data)
+        return robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
 
     def state_dict(self) -> dict[str, Any]:
         """What the next E-step uses beyond the decoder.
