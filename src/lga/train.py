@@ -410,22 +410,25 @@ def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: Train
     return row
 
 
-def _choose_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
+def _choose_start(first: _Start, demos: Demonstrations, cfg: TrainConfig, device: torch.device,
                   data: TrainingData, t0: float, monitor: Monitor | None
                   ) -> tuple[_Start, Assignment | None, int, list[float]]:
-    """EM restarts: each of cfg.restarts initialisations (seeds `restart_seed`) runs up to
-    restart_iterations EM steps, then one E-step scores it by its log evidence log p(a | o, G); the
-    best goes on (its scoring E-step is the next iteration's). Labels are never read. A method
-    whose E-step reports no evidence (a fixed assignment) keeps the first start.
+    """EM restarts: each of cfg.restarts initialisations (seeds `restart_seed`; restart 0 is
+    `first`, the run's own fresh start) runs up to restart_iterations EM steps, then one E-step
+    scores it by its log evidence log p(a | o, G); the best goes on (its scoring E-step is the
+    next iteration's). Labels are never read. A method whose E-step reports no evidence (a fixed
+    assignment) keeps the first start.
 
     Returns the chosen start, its pending assignment (None once settled), its index and every
     restart's log evidence.
     """
+    pristine = copy.deepcopy(first.method)  # each later restart's method starts from this
     warmup = min(cfg.restart_iterations, cfg.max_iterations or cfg.iterations)
     best: tuple[_Start, Assignment | None, int] | None = None
     evidence: list[float] = []
     for r in range(cfg.restarts):
-        s = _fresh_start(demos, replace(cfg, seed=restart_seed(cfg.seed, r)), device, copy.deepcopy(method))
+        s = first if r == 0 else \
+            _fresh_start(demos, replace(cfg, seed=restart_seed(cfg.seed, r)), device, copy.deepcopy(pristine))
         for it in range(warmup):
             row = _iteration(s, s.method.assign(s.model, data, it), data, cfg, it, r, t0, monitor)
             if settled(cfg, it, row["changed"]):
@@ -475,7 +478,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     t0 = time.perf_counter() - (s.metrics[-1]["seconds"] if s.metrics else 0.0)
     if cfg.restarts > 1 and start == 0:
         # No checkpoint is written until the choice is made: a run killed before it starts over.
-        s, pending, restart, evidence = _choose_start(demos, cfg, device, method, data, t0, monitor)
+        s, pending, restart, evidence = _choose_start(s, demos, cfg, device, data, t0, monitor)
         start = len(s.metrics)
     cap = cfg.max_iterations or cfg.iterations
     if s.metrics and settled(cfg, len(s.metrics) - 1, s.metrics[-1]["changed"]):
