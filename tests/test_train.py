@@ -280,3 +280,27 @@ def test_em_goes_on_until_the_assignment_settles(swap_demos, tmp_path: Path):
     assert len(resumed.metrics) == len(result.metrics)
     assert weights_bytes(resumed.model) == weights_bytes(result.model)
     assert (tmp_path / "cut" / "model.pt").exists()
+
+
+def test_final_fit_tops_capped_m_steps_up_to_the_oracles_budget_and_resumes_exactly(demos, tmp_path: Path):
+    # 7 passes over 20 demonstrations' 1 500 rows take 42 updates of 256: the cap binds
+    few = demos.subset(20)
+    cfg = tiny("lga", iterations=3, step_epochs=7.0)
+    assert cfg.final_fit  # the default preset's
+    full = train(few, cfg, run_dir=tmp_path / "full")
+    capped = train(few, dataclasses.replace(cfg, final_fit=False))
+    rows = full.metrics
+    assert [r["m_steps"] for r in rows] == [42, 42, 42, 3 * 80 - 3 * 42]
+    assert [r["objective"] for r in rows[:3]] == [r["objective"] for r in capped.metrics]
+    assert weights_bytes(full.model) != weights_bytes(capped.model)
+    # a kill during the final fit (after the last checkpoint, before model.pt) redoes it exactly
+    (tmp_path / "full" / "model.pt").unlink()
+    resumed = train(few, cfg, run_dir=tmp_path / "full", resume=True)
+    assert weights_bytes(resumed.model) == weights_bytes(full.model)
+    assert len((tmp_path / "full" / "metrics.csv").read_text().splitlines()) == 1 + 4
+
+
+def test_final_fit_changes_nothing_where_the_cap_did_not_bind(demos):
+    cfg = tiny("hard-em", iterations=2, step_epochs=7.0)  # 80 demos: 164 updates allowed, 80 made
+    a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))
+    assert len(a.metrics) == 2 and weights_bytes(a.model) == weights_bytes(b.model)

@@ -197,6 +197,9 @@ class TrainConfig:
     step_epochs: float | None = opt(None, "cap those updates at this many passes over the (step, agent) "
                                           "pairs: on little data a decoder fitted longer memorises each "
                                           "observation's action and stops telling goals apart")
+    final_fit: bool = opt(False, "after EM stops, one more E-step and an M-step that tops the run's "
+                                 "Adam updates up to iterations x steps_per_iteration, what bc and "
+                                 "oracle get (step_epochs guards EM, not the final decoder)")
     tol: float | None = opt(None, "paper: repeat M-step epochs until the loss improves by less")
     max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs")
     lr: float = opt(1e-3, "Adam learning rate")
@@ -324,8 +327,10 @@ EM_METHODS: tuple[MethodName, ...] = ("lga", "hard-em", "hard-em-viterbi")
 # What the default preset adds for the methods that infer the assignment (DESIGN.md, ablation):
 # M-steps capped at 7 passes over the data (little data: a decoder fitted longer memorises each
 # observation's action and stops telling goals apart), and EM that goes on past 10 steps while
-# more than 0.2 % of the assignment still changes, up to 30 (switching goals settle slowly).
-EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30)
+# more than 0.2 % of the assignment still changes, up to 30 (switching goals settle slowly);
+# once EM stops, a final fit gives the decoder the updates bc and oracle get (on 20
+# demonstrations the capped M-steps add up to an eighth of them).
+EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30, final_fit=True)
 
 
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:

@@ -445,6 +445,22 @@ def _choose_start(first: _Start, demos: Demonstrations, cfg: TrainConfig, device
     return best[0], best[1], best[2], evidence
 
 
+def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0: float,
+               monitor: Monitor | None) -> None:
+    """After EM stops: one more E-step under the final decoder, and an M-step of the Adam updates
+    the run still lacks to iterations x steps_per_iteration (bc's and oracle's budget), so capped
+    M-steps on little data do not leave the final decoder underfitted. Nothing happens when
+    the run already had that many (the cap did not bind) or M-steps run to a tolerance. It
+    starts from the last checkpoint's state, so a resume redoes it to the same bits; its row
+    is not checkpointed."""
+    remaining = cfg.iterations * cfg.steps_per_iteration - sum(int(r["m_steps"]) for r in s.metrics)
+    if cfg.tol is not None or remaining <= 0:
+        return
+    it = len(s.metrics)
+    top_up = replace(cfg, steps_per_iteration=remaining, step_epochs=None)
+    _iteration(s, s.method.assign(s.model, data, it), data, top_up, it, restart, t0, monitor)
+
+
 def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
            stop_after: int | None) -> TrainResult:
@@ -509,9 +525,12 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
         if settled(cfg, it, row["changed"]) or (stop_after is not None and it + 1 >= stop_after):
             break
     metrics = s.metrics
-    if run is not None and resumed_at == len(metrics):  # a resume that had nothing left to train:
-        write_metrics(run / METRICS, metrics)  # a kill may have left it a row behind the checkpoint
     done = bool(metrics) and (len(metrics) >= cap or settled(cfg, len(metrics) - 1, metrics[-1]["changed"]))
+    if done and cfg.final_fit:
+        _final_fit(s, data, cfg, restart, t0, monitor)
+    if run is not None and (done or resumed_at == len(metrics)):
+        # (a resume with nothing left to train: a kill may have left metrics a row behind)
+        write_metrics(run / METRICS, metrics)
     if run is not None and done:
         save_model(run, s.model, s.method.state_dict())
     return TrainResult(model=s.model, metrics=metrics, restart=restart, restart_evidence=evidence)
