@@ -109,7 +109,7 @@ def measure(ns: list[int], episodes: int, rounds: int, folder: Path) -> None:
     for n in ns:
         demos = Demonstrations.load(dataset(n, episodes, folder))
         full = TrainingData.from_demonstrations(demos)
-        pruned = TrainingData.from_demonstrations(demos, candidates=cfg.candidates)
+        pruned = TrainingData.from_demonstrations(demos, candidates=cfg.candidate_count(demos.n_goals))
         torch.manual_seed(0)
         model = GaussianPolicy(full.in_dim, cfg.model)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

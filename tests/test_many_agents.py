@@ -7,6 +7,7 @@ import dataclasses
 import itertools
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ from lga.methods import chain
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.methods.candidates import coverage, nearest_goals
 from lga.models import GaussianPolicy
-from lga.train import train
+from lga.train import fixed_updates, most_em_steps, train
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:
@@ -222,3 +223,41 @@ def test_more_goals_than_agents_train_and_evaluate_end_to_end(tmp_path):
                  "--iterations", "2", "--max-iterations", "2", "--steps-per-iteration", "5",
                  "--hidden", "8", "--candidates", "3"]) == 0
     assert main(["evaluate", str(run), "--episodes", "3"]) == 0
+
+
+def test_up_to_prune_above_goals_every_goal_is_scored_beyond_it_the_nearest_c(many):
+    cfg = preset_config("lga")
+    assert (cfg.candidate_count(8), cfg.candidate_count(9), cfg.candidates) == (None, 4, 4)
+    small = dict(iterations=2, max_iterations=2, steps_per_iteration=20, model=ModelConfig(hidden=16))
+    exact = train(many, preset_config("lga", prune_above=9, **small))  # K = 9: every goal
+    pruned = train(many, preset_config("lga", **small))  # K = 9 > 8: the 4 nearest
+    unpruned = train(many, preset_config("lga", candidates=None, **small))
+    assert weights_bytes(exact.model) == weights_bytes(unpruned.model) != weights_bytes(pruned.model)
+
+
+def test_m_step_balance_lengthens_m_steps_to_a_share_of_the_e_steps_rows(many):
+    data = TrainingData.from_demonstrations(many, candidates=4)
+    t, n, _ = data.shape
+    cfg = preset_config("lga", steps_per_iteration=1, batch_size=8, step_epochs=None)
+    assert cfg.m_step_balance == 0.125  # the default preset's
+    assert fixed_updates(cfg, data) == math.ceil(0.125 * t * n * 4 / 8)
+    assert fixed_updates(dataclasses.replace(cfg, m_step_balance=None), data) == 1
+    capped = dataclasses.replace(cfg, step_epochs=0.25)  # the little-data cap wins
+    assert fixed_updates(capped, data) == math.ceil(0.25 * t * n / 8)
+    # the paper's largest grid cell (N = K = 3, 3 500 demonstrations of 25 steps) keeps 200 updates
+    paper = SimpleNamespace(shape=(3500 * 25, 3, 3), candidates=None)
+    assert fixed_updates(preset_config("lga"), paper) == 200  # type: ignore[arg-type]
+    more = SimpleNamespace(shape=(4000 * 25, 3, 3), candidates=None)
+    assert fixed_updates(preset_config("lga"), more) > 200  # type: ignore[arg-type]
+
+
+def test_longer_m_steps_spend_the_same_update_budget_in_fewer_em_steps(many):
+    data = TrainingData.from_demonstrations(many, candidates=4)
+    cfg = preset_config("lga", iterations=2, max_iterations=30, steps_per_iteration=10, batch_size=64,
+                        model=ModelConfig(hidden=16))
+    updates = fixed_updates(cfg, data)  # 0.125 T N 4 / 64 > 10
+    assert updates > 10 and most_em_steps(cfg, data) == max(2, math.ceil(30 * 10 / updates)) < 30
+    assert most_em_steps(dataclasses.replace(cfg, m_step_balance=None), data) == 30
+    result = train(many, cfg)
+    assert len(result.metrics) == most_em_steps(cfg, data)
+    assert all(r["m_steps"] == updates for r in result.metrics)

@@ -208,8 +208,13 @@ class TrainConfig:
                                           "chain over steps with switch rate eps (needs one goal per agent)")
     one_goal_per_agent: bool = opt(True, "lga: posterior over injective agent -> goal maps")
     update_prior: bool = opt(False, "lga: M-step for the goal prior theta (else it stays uniform)")
-    candidates: int | None = opt(8, "goals scored per (episode, agent): the C an agent comes nearest to "
-                                    "(no labels read; all goals when K <= C, exact); unset: all K")
+    candidates: int | None = opt(4, "goals scored per (episode, agent) where K > prune_above: the C an "
+                                    "agent comes nearest to (no labels read); unset: all K")
+    prune_above: int = opt(8, "score every goal (exact) while K is at most this (runs from before "
+                              "this field: 0, pruning whenever candidates < K)")
+    m_step_balance: float | None = opt(None, "EM: each M-step makes at least this share of the E-step's "
+                                             "scored (step, agent, goal) rows in updates of batch_size, "
+                                             "so many agents' long E-steps get M-steps to match")
     outlier_rate: float = opt(0.05, "lga: the E-step scores each action as the decoder's with this "
                                     "share of off-model actions (uniform over the actions' range), so "
                                     "one badly predicted step cannot make the posterior jump; 0: the "
@@ -255,6 +260,10 @@ class TrainConfig:
                              "give a cap of at least iterations, or none")
         if self.candidates is not None and self.candidates < 1:
             raise ValueError(f"candidates={self.candidates}: must be at least 1 (or unset for all goals)")
+        if self.prune_above < 0:
+            raise ValueError(f"prune_above={self.prune_above}: must be >= 0")
+        if self.m_step_balance is not None and not self.m_step_balance > 0:
+            raise ValueError(f"m_step_balance={self.m_step_balance}: must be > 0 (or unset)")
         if self.step_epochs is not None and not self.step_epochs > 0:
             raise ValueError(f"step_epochs={self.step_epochs}: must be > 0 (or unset for no cap)")
         if not 0 <= self.settle_tol < 1:
@@ -265,6 +274,17 @@ class TrainConfig:
             raise ValueError(f"tol={self.tol}: must be > 0 (or unset for fixed-length M-steps)")
         if self.seed < 0:
             raise ValueError(f"seed={self.seed}: must be >= 0")
+
+    def candidate_count(self, n_goals: int) -> int | None:
+        """How many goals the E-step scores per (episode, agent) on data with K goals.
+
+        Args:
+            n_goals: K.
+
+        Returns:
+            `candidates`, or None (every goal: exact) when it is unset or K <= prune_above.
+        """
+        return None if self.candidates is None or n_goals <= self.prune_above else self.candidates
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as a JSON-able dict (dataset metadata, config.json).
@@ -330,7 +350,7 @@ EM_METHODS: tuple[MethodName, ...] = ("lga", "hard-em", "hard-em-viterbi")
 # more than 0.2 % of the assignment still changes, up to 30 (switching goals settle slowly);
 # once EM stops, a final fit gives the decoder the updates bc and oracle get (on 20
 # demonstrations the capped M-steps add up to an eighth of them).
-EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30, final_fit=True)
+EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30, final_fit=True, m_step_balance=0.125)
 
 
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:

@@ -339,7 +339,8 @@ class Run:
 LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "step_epochs": None,
                                 "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None,
                                 "restarts": 1, "restart_iterations": 5, "rescore_every": 1,
-                                "outlier_rate": 0.0, "final_fit": False}
+                                "outlier_rate": 0.0, "final_fit": False, "prune_above": 0,
+                                "m_step_balance": None}
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:

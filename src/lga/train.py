@@ -54,20 +54,28 @@ def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torc
 
 
 def fixed_updates(cfg: TrainConfig, data: TrainingData) -> int:
-    """Adam updates of a fixed-length M-step: steps_per_iteration, capped at step_epochs passes of
-    batch_size over the T N (step, agent) pairs (at least one update).
+    """Adam updates of a fixed-length M-step: steps_per_iteration, or with m_step_balance at least
+    that share of the E-step's T N C scored rows in batches (many agents: an E-step then costs
+    far more than a 200-update M-step, and EM needs fewer of them when each M-step goes further);
+    capped at step_epochs passes of batch_size over the T N (step, agent) pairs (at least one).
 
     Args:
-        cfg: steps_per_iteration, step_epochs (None: no cap) and batch_size.
-        data: the training data (T and N).
+        cfg: steps_per_iteration, m_step_balance (None: none), step_epochs (None: no cap) and
+            batch_size.
+        data: the training data (T, N, and the goals scored per agent-step).
 
     Returns:
-        max(1, min(steps_per_iteration, ceil(step_epochs T N / batch_size))).
+        max(1, min(max(steps_per_iteration, ceil(m_step_balance T N C / batch_size)),
+        ceil(step_epochs T N / batch_size))).
     """
+    t, n, k = data.shape
+    updates = cfg.steps_per_iteration
+    if cfg.m_step_balance is not None:
+        scored = t * n * (k if data.candidates is None else data.candidates.shape[-1])
+        updates = max(updates, math.ceil(cfg.m_step_balance * scored / cfg.batch_size))
     if cfg.step_epochs is None:
-        return cfg.steps_per_iteration
-    t, n, _ = data.shape
-    return max(1, min(cfg.steps_per_iteration, math.ceil(cfg.step_epochs * t * n / cfg.batch_size)))
+        return updates
+    return max(1, min(updates, math.ceil(cfg.step_epochs * t * n / cfg.batch_size)))
 
 
 def flat_adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
@@ -237,6 +245,27 @@ def config_difference(a: TrainConfig, b: TrainConfig) -> str:
         elif da[key] != db[key]:
             return f"{key} ({da[key]!r} there, {db[key]!r} now)"
     return ""
+
+
+def most_em_steps(cfg: TrainConfig, data: TrainingData) -> int | None:
+    """max_iterations read as a budget of M-step work: where m_step_balance lengthens M-steps
+    past steps_per_iteration, EM stops after the same max_iterations x steps_per_iteration Adam
+    updates, but not before `iterations` EM steps (many agents: the share of assignments that
+    changes between E-steps levels off near settle_tol, ~0.3 % at N = 50, so the cap is what ends EM).
+
+    Args:
+        cfg: iterations, max_iterations, steps_per_iteration, and fixed_updates' fields.
+        data: the training data (fixed_updates).
+
+    Returns:
+        The most EM steps (None: no cap, `iterations` exactly).
+    """
+    if cfg.max_iterations is None:
+        return None
+    updates = fixed_updates(cfg, data)
+    if cfg.tol is not None or updates <= cfg.steps_per_iteration:
+        return cfg.max_iterations
+    return max(cfg.iterations, math.ceil(cfg.max_iterations * cfg.steps_per_iteration / updates))
 
 
 def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
@@ -464,7 +493,8 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
 def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
            stop_after: int | None) -> TrainResult:
-    data = TrainingData.from_demonstrations(demos, device, cfg.candidates)
+    data = TrainingData.from_demonstrations(demos, device, cfg.candidate_count(demos.n_goals))
+    user_cfg, cfg = cfg, replace(cfg, max_iterations=most_em_steps(cfg, data))  # as written; as run
     s = _fresh_start(demos, cfg, device, method)
     restart, evidence = 0, []
     pending: Assignment | None = None  # the next iteration's E-step, when the restarts made it
@@ -473,7 +503,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
         sweep_temp(run)  # what killed writers left here; we hold the folder's lock
         if resume and (run / CHECKPOINT).is_file():
             info = read_run_info(run)
-            diff = config_difference(TrainConfig.from_dict(info["train"]), cfg)
+            diff = config_difference(TrainConfig.from_dict(info["train"]), user_cfg)
             if diff:
                 raise InputError(f"--resume {run}: the run was started with another {diff}; "
                                  "resume with the same settings or start a new run")
@@ -490,7 +520,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
             s.previous = state.get("argmax")
             restart, evidence = int(state.get("restart", 0)), list(state.get("restart_evidence", []))
         else:
-            start_run(run, cfg, demos)
+            start_run(run, user_cfg, demos)
     t0 = time.perf_counter() - (s.metrics[-1]["seconds"] if s.metrics else 0.0)
     if cfg.restarts > 1 and start == 0:
         # No checkpoint is written until the choice is made: a run killed before it starts over.

@@ -73,7 +73,8 @@ def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstr
     if cfg.method == "oracle" and demos.hidden_assignments is None:
         raise InputError("--data: oracle's assignment is the dataset's hidden labels, and this dataset "
                          "has none; use a generated dataset or a run of another method")
-    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device, cfg.candidates)
+    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device,
+                                          cfg.candidate_count(demos.n_goals))
     method = make_method(cfg, demos)
     if method_state:
         method.load_state_dict(method_state)

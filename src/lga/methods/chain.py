@@ -45,6 +45,10 @@ from lga.methods.posteriors import assignment_posterior, injective_maps
 EXACT_CHAIN_MAPS = 5040
 EPS_FLOOR = 1e-6  # the M-step keeps eps here or above: eps = 0 would be a fixed point of EM
 CHUNK_ELEMENTS = 2 ** 23  # episodes go in chunks whose largest tensor has at most this many entries
+# ... but the one-reset route takes at least this many episodes per chunk: its 2 H - 1 Sinkhorn
+# solves per chunk are small batched ops, so at N = K = 50 (8 episodes in 2^23 entries) their
+# fixed cost dominated (measured, 32 episodes, one thread: 4.6-5.4 s in chunks of 8, 3.3 s in one)
+MIN_ONE_RESET_EPISODES = 32
 SINKHORN_ITERS = 30  # at most this many Sinkhorn iterations per segment (warm-started) ...
 SINKHORN_TOL = 1e-6  # ... stopping once its log column sums are this close to zero
 # Past the enumeration limit, the segment route while an episode's H (H + 1) / 2 segment problems
@@ -618,14 +622,17 @@ def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     if not 0.0 <= eps <= cap:
         raise ValueError(f"eps={eps} outside [0, 1 - 1/P] = [0, {cap}]")
     log_lik = log_lik.double().cpu()
-    if not torch.isfinite(log_lik).all():
+    # min and max are finite exactly when every entry is (NaN propagates into both); two
+    # reductions, 20x faster than isfinite().all() on a many-agent E-step's tensor
+    if log_lik.numel() and not all(math.isfinite(float(v)) for v in (log_lik.amax(), log_lik.amin())):
         raise ValueError("log_lik must be finite")
     return log_lik
 
 
-def _chunks(m: int, per_episode: int) -> list[slice]:
-    """Episode slices whose largest working tensor stays under CHUNK_ELEMENTS entries."""
-    size = max(1, CHUNK_ELEMENTS // max(per_episode, 1))
+def _chunks(m: int, per_episode: int, least: int = 1) -> list[slice]:
+    """Episode slices whose largest working tensor stays under CHUNK_ELEMENTS entries (but
+    holding at least `least` episodes)."""
+    size = max(least, CHUNK_ELEMENTS // max(per_episode, 1))
     return [slice(a, min(a + size, m)) for a in range(0, m, size)]
 
 
@@ -690,7 +697,7 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
     episode_evidence = torch.empty(m, dtype=log_lik.dtype)  # [M]
     episode_switches = torch.empty(m, dtype=log_lik.dtype)  # [M]
     log_evidence = switches = 0.0
-    for c in _chunks(m, size):
+    for c in _chunks(m, size, MIN_ONE_RESET_EPISODES if route == "one-reset" else 1):
         lam[c], episode_evidence[c], episode_switches[c] = solve(log_lik[c], eps)
         log_evidence += float(episode_evidence[c].sum())
         switches += float(episode_switches[c].sum())

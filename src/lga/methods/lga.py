@@ -343,6 +343,7 @@ def posterior_of(model: GaussianPolicy, demos: Demonstrations, cfg: TrainConfig)
     Returns:
         [M, H, N, K] float numpy array, rows summing to one.
     """
-    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device, cfg.candidates)
+    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device,
+                                          cfg.candidate_count(demos.n_goals))
     lam, _ = LatentGoalAllocation(cfg).posterior(model, data)
     return lam.view(data.n_episodes, data.horizon, *lam.shape[1:]).cpu().numpy()
