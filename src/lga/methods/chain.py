@@ -612,7 +612,8 @@ def one_reset_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SI
 # --- the dispatch ---------------------------------------------------------------------------------
 
 def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
-    """log_lik as float64 on the CPU, after checking its shape, finiteness and eps's range."""
+    """log_lik on the CPU (its dtype kept: chain_posterior converts chunk by chunk), after
+    checking its shape, finiteness and eps's range."""
     if log_lik.dim() != 4:
         raise ValueError(f"log_lik must be [M, H, N, K], got shape {tuple(log_lik.shape)}")
     _, _, n, k = log_lik.shape
@@ -621,7 +622,7 @@ def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     cap = 1.0 - 1.0 / math.perm(k, n)
     if not 0.0 <= eps <= cap:
         raise ValueError(f"eps={eps} outside [0, 1 - 1/P] = [0, {cap}]")
-    log_lik = log_lik.double().cpu()
+    log_lik = log_lik.cpu()
     # min and max are finite exactly when every entry is (NaN propagates into both); two
     # reductions, 20x faster than isfinite().all() on a many-agent E-step's tensor
     if log_lik.numel() and not all(math.isfinite(float(v)) for v in (log_lik.amax(), log_lik.amin())):
@@ -663,14 +664,17 @@ def chain_route(h: int, n: int, k: int, max_exact_maps: int = EXACT_CHAIN_MAPS,
 
 
 def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXACT_CHAIN_MAPS,
-                    max_segment_entries: int = MAX_SEGMENT_ENTRIES) -> ChainPosterior:
+                    max_segment_entries: int = MAX_SEGMENT_ENTRIES,
+                    dtype: torch.dtype = torch.float64) -> ChainPosterior:
     """The chain's marginals, log evidence and expected switches for log_lik [M, H, N, K].
 
     Exact forward-backward over the maps when P = K!/(K-N)! <= max_exact_maps; otherwise the
     segment recursion with Sinkhorn segments, whose log evidence is then an estimate (a lower
     bound once Sinkhorn has converged: the Bethe permanent is one, Gurvits 2011); and where even
     that is too large (`chain_route`: many agents over long episodes), the chain with at most one
-    reset per episode (`one_reset_chain_posterior`). Requires 0 <= eps <= 1 - 1/P; returns float64.
+    reset per episode (`one_reset_chain_posterior`). Requires 0 <= eps <= 1 - 1/P. Each chunk
+    of episodes is computed in float64 (no whole float64 copy of log_lik is made, and lambda is
+    stored in `dtype`: at N = K = 20 and 500 episodes each whole copy is 104 MB).
 
     Args:
         log_lik: [M, H, N, K] emission log-likelihoods (any dtype or device; computed in float64
@@ -678,9 +682,10 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
         eps: the switch rate per step, in [0, 1 - 1/P].
         max_exact_maps: the most maps for the exact route.
         max_segment_entries: the most entries for the segment route (chain_route).
+        dtype: lambda's dtype (float64 unless asked; float32 is the float64 result rounded).
 
     Returns:
-        ChainPosterior: lambda [M, H, N, K] float64 on the CPU, the log evidence and the
+        ChainPosterior: lambda [M, H, N, K] in `dtype` on the CPU, the log evidence and the
         expected switches, each summed over episodes (floats) and per episode ([M] float64).
 
     Raises:
@@ -693,12 +698,12 @@ def chain_posterior(log_lik: torch.Tensor, eps: float, max_exact_maps: int = EXA
     solve = {"exact": exact_chain_posterior, "segment": segment_chain_posterior,
              "one-reset": one_reset_chain_posterior}[route]
     size = h * n * k * 4 if route == "one-reset" else _working_size(h, n, k, exact)
-    lam = torch.empty_like(log_lik)  # [M, H, N, K], filled chunk by chunk
-    episode_evidence = torch.empty(m, dtype=log_lik.dtype)  # [M]
-    episode_switches = torch.empty(m, dtype=log_lik.dtype)  # [M]
+    lam = torch.empty(log_lik.shape, dtype=dtype)  # [M, H, N, K], filled chunk by chunk
+    episode_evidence = torch.empty(m, dtype=torch.float64)  # [M]
+    episode_switches = torch.empty(m, dtype=torch.float64)  # [M]
     log_evidence = switches = 0.0
     for c in _chunks(m, size, MIN_ONE_RESET_EPISODES if route == "one-reset" else 1):
-        lam[c], episode_evidence[c], episode_switches[c] = solve(log_lik[c], eps)
+        lam[c], episode_evidence[c], episode_switches[c] = solve(log_lik[c].double(), eps)
         log_evidence += float(episode_evidence[c].sum())
         switches += float(episode_switches[c].sum())
     return ChainPosterior(lam, log_evidence, switches, episode_evidence, episode_switches)
@@ -725,4 +730,4 @@ def chain_viterbi(log_lik: torch.Tensor, eps: float,
     m, h, n, k = log_lik.shape
     exact = math.perm(k, n) <= max_exact_maps
     solve = exact_chain_viterbi if exact else segment_chain_viterbi
-    return torch.cat([solve(log_lik[c], eps) for c in _chunks(m, _working_size(h, n, k, exact))])
+    return torch.cat([solve(log_lik[c].double(), eps) for c in _chunks(m, _working_size(h, n, k, exact))])

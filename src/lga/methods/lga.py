@@ -97,8 +97,8 @@ def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch
         all M (H - 1) transitions, padded ones included).
     """
     t, n, k = log_lik.shape
-    chain = chain_posterior(log_lik.double().cpu().view(t // horizon, horizon, n, k), eps)
-    lam = chain.lam.view(t, n, k).to(device=log_lik.device, dtype=log_lik.dtype)
+    chain = chain_posterior(log_lik.cpu().view(t // horizon, horizon, n, k), eps, dtype=log_lik.dtype)
+    lam = chain.lam.view(t, n, k).to(device=log_lik.device)
     return lam, chain.log_evidence, chain.expected_switches
 
 
@@ -141,8 +141,12 @@ def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
     """
     if rate == 0.0:
         return log_lik
-    robust = torch.logaddexp(math.log1p(-rate) + log_lik, torch.full_like(log_lik, math.log(rate) + log_u))
-    return robust if mask is None else robust * mask[:, None, None]
+    # in place on one new tensor, the off-model term a broadcast scalar (many agents: [T, N, K] is
+    # 52 MB at N = K = 20, and three of them were the E-step's peak)
+    robust = log_lik + math.log1p(-rate)
+    torch.logaddexp(robust, torch.tensor(math.log(rate) + log_u, dtype=log_lik.dtype, device=log_lik.device),
+                    out=robust)
+    return robust if mask is None else robust.mul_(mask[:, None, None])
 
 
 SETTLED = 0.999  # rescore_every: an unchanged episode this sure of every step waits to be re-scored
@@ -239,7 +243,7 @@ class LatentGoalAllocation:
         full = record[0] is None or (iteration - 1) % self.cfg.rescore_every == 0
         index = torch.arange(m) if full or record[1] is None else torch.nonzero(~record[1]).squeeze(1)  # [E]
         sub = data if full else data.episodes(index.to(data.device))
-        log_lik = self.log_lik(model, sub, data).double().cpu().view(len(index), h, n, k)  # [E, H, N, K]
+        log_lik = self.log_lik(model, sub, data).cpu().view(len(index), h, n, k)  # [E, H, N, K]
         chain = chain_posterior(log_lik, self.eps)
         argmax = chain.lam.argmax(-1).to(torch.int16 if k < 2**15 else torch.int64)  # [E, H, N]
         confident = chain.lam.amax(-1)  # [E, H, N]
