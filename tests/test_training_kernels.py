@@ -1,13 +1,16 @@
-"""The M-step's fast paths change no bits: one flat Adam over every parameter, the fused decoder
-forward, and checkpoints written before the flat optimiser still resume exactly."""
+"""The training fast paths change no bits: one flat Adam over every parameter, the fused decoder
+forward, the E-step's chunk size, and checkpoints written before the flat optimiser still
+resume exactly."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
+import lga.methods.base as base
 from lga.config import ModelConfig, preset_config
 from lga.generate import generate_demonstrations
-from lga.methods.base import TrainingData, uniform_weights
+from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.models import GaussianPolicy
 from lga.runs import CHECKPOINT, load_checkpoint, save_checkpoint
 from lga.train import flat_adam, flat_optimizer_state, m_step, train
@@ -50,3 +53,17 @@ def test_a_checkpoint_with_per_parameter_adam_state_resumes_exactly(tmp_path):
     save_checkpoint(tmp_path / CHECKPOINT, {**state, "optimizer": old})  # as written before flat_adam
     resumed = train(demos, cfg, run_dir=tmp_path, resume=True)
     assert weights_bytes(resumed.model) == weights_bytes(whole.model)
+
+
+@pytest.mark.parametrize("candidates", [None, 2])
+def test_the_e_steps_chunk_size_changes_no_bit(monkeypatch, candidates):
+    demos = generate_demonstrations(12, seed=5)
+    data = TrainingData.from_demonstrations(demos, "cpu", candidates)
+    torch.manual_seed(0)
+    model = GaussianPolicy(data.in_dim, ModelConfig())  # the default width: MKL's real GEMM paths
+    scores = []
+    for rows in (base.SCORE_ROWS, 8192, 45):  # 45 rows: 5 or 7 steps, neither dividing T = 300
+        monkeypatch.setattr(base, "SCORE_ROWS", rows)
+        scores.append(log_likelihood(model, data))
+    assert scores[0].shape == (300, 3, 3) and bool(scores[0].isfinite().all())
+    assert all(torch.equal(scores[0], other) for other in scores[1:])

@@ -21,7 +21,12 @@ from lga.methods.candidates import nearest_goals
 from lga.models import GaussianPolicy, Inputs
 
 CHUNK = 65536  # (step, agent, goal) rows per forward pass in an M-step's full objective
-SCORE_ROWS = 8192  # (step, agent, candidate) rows per chunk of the E-step (benchmarks/train_speed.py)
+# (step, agent, candidate) rows per chunk of a vector decoder's E-step: each chunk's [rows, hidden]
+# buffers then stay near L2, and the results do not depend on it (the rows' GEMMs are the same
+# bits). Measured (one thread, log_likelihood on 1 500 demonstrations of N = 3): 0.59 s at
+# 2 048 against 0.80 s at 8 192 and 1.10 s at 16 384; N = 20 and 50: 1.13x and 1.11x.
+SCORE_ROWS = 2048
+IMAGE_SCORE_ROWS = 8192  # the same for image decoders, whose conv encoder wants larger batches
 IMAGE_ROWS_PER_STEP = 64  # images are encoded once per (step, agent): ~1000 per pass
 
 Loss = Literal["nll", "mse"]  # Gaussian negative log-likelihood (eq. 8), or behaviour cloning
@@ -198,7 +203,10 @@ def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
     """
     t, n, k = data.shape
     c = k if data.candidates is None else data.candidates.shape[-1]
-    steps = max(1, SCORE_ROWS // (n * (c if model.encoder is None else IMAGE_ROWS_PER_STEP)))
+    if model.encoder is None:
+        steps = max(1, SCORE_ROWS // (n * c))
+    else:
+        steps = max(1, IMAGE_SCORE_ROWS // (n * IMAGE_ROWS_PER_STEP))
     out = torch.empty(t, n, k, dtype=torch.float32 if data.obs.dtype == torch.uint8 else data.obs.dtype,
                       device=data.device)
     for s in range(0, t, steps):
