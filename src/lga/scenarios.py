@@ -239,7 +239,8 @@ class Dynamics:
         if scene.t >= self.config.horizon:
             return
         z_next = self._switch(scene) if self._plan is None else self._plan[scene.t].clone()
-        self._switched(scene.assignment != z_next)
+        if z_next is not scene.assignment:  # the same tensor: nobody turned (the static scenario)
+            self._switched(scene.assignment != z_next)
         scene.goals = self._move(scene.goals)
         scene.assignment = z_next
 
