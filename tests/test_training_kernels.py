@@ -67,3 +67,16 @@ def test_the_e_steps_chunk_size_changes_no_bit(monkeypatch, candidates):
         scores.append(log_likelihood(model, data))
     assert scores[0].shape == (300, 3, 3) and bool(scores[0].isfinite().all())
     assert all(torch.equal(scores[0], other) for other in scores[1:])
+
+
+def test_rows_gather_each_rows_observation_action_and_relative_goal():
+    demos = generate_demonstrations(4, seed=6)
+    data = TrainingData.from_demonstrations(demos)
+    t_count, n, k = data.shape
+    index = torch.tensor([0, 1, 5, n * k + 2, t_count * n * k - 1])  # flat t N K + i K + g
+    x, a = data.rows(index)
+    for r, flat in enumerate(index.tolist()):
+        t, i, g = flat // (n * k), flat // k % n, flat % k
+        assert torch.equal(x.obs[r], data.obs[t, i]) and torch.equal(a[r], data.actions[t, i])
+        assert data.positions is not None
+        assert torch.equal(x.goal[r], data.goals[t, g] - data.positions[t, i])

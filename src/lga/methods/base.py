@@ -126,10 +126,17 @@ class TrainingData:
             actions [R, A] or [R]).
         """
         _, n, k = self.shape
-        t, i, g = index // (n * k), index // k % n, index % k
-        pos = None if self.positions is None else self.positions[t, i]
-        feats = None if self.features is None else self.features[t, i]
-        return Inputs(self.obs[t, i], feats, self.goal_input(self.goals[t, g], pos)), self.actions[t, i]
+        agent_step = index // k  # [R] t N + i
+        t, g = agent_step // n, index % k
+
+        def per_agent_step(x: torch.Tensor) -> torch.Tensor:  # one index_select: cheaper than x[t, i]
+            return x.flatten(0, 1).index_select(0, agent_step)
+
+        pos = None if self.positions is None else per_agent_step(self.positions)
+        feats = None if self.features is None else per_agent_step(self.features)
+        goal = self.goals.flatten(0, 1).index_select(0, t * k + g)
+        x = Inputs(per_agent_step(self.obs), feats, self.goal_input(goal, pos))
+        return x, per_agent_step(self.actions)
 
 
     def episodes(self, index: torch.Tensor) -> TrainingData:
