@@ -292,6 +292,20 @@ def _numba_kernels() -> Any:
     return env_kernels
 
 
+HUGE_PAGE_BYTES = 4 << 20  # numpy advises the kernel to back allocations this large with huge pages
+
+
+def _empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | str = "cpu") -> torch.Tensor:
+    """torch.empty, with a large CPU buffer taken from numpy's allocator, which asks Linux for
+    transparent huge pages (madvise): a fresh [B, N, D] observation or a rollout's records are
+    written once, and at 4 KiB per page fault the faults cost as much as the writes (measured:
+    N = 20, B = 16 384, a step 62 -> 35 ms). The values are the same either way."""
+    item = torch.empty((), dtype=dtype)
+    if torch.device(device).type != "cpu" or math.prod(shape) * item.element_size() < HUGE_PAGE_BYTES:
+        return torch.empty(shape, dtype=dtype, device=device)
+    return torch.from_numpy(np.empty(shape, dtype=item.numpy().dtype))
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     """A numpy view of a CPU tensor (autograd does not record the kernels' use of it)."""
     return (t.detach() if t.requires_grad else t).numpy()
@@ -576,7 +590,7 @@ class NavEnv:
         self.dynamics.start(state, seed, options)  # scenario hook: its draws, a schedule's z^0
         self._state = state
         if self.backend == "numba" and not _tracks_grad(pos):
-            obs = torch.empty((b, n, cfg.obs_dim), dtype=self.dtype)
+            obs = _empty((b, n, cfg.obs_dim), self.dtype)
             if self._sqrt_address:
                 c = self._chunks[0]
                 self._kernels.small_reset_kernel(
@@ -778,7 +792,7 @@ class NavEnv:
             raise ValueError(f"action has shape {tuple(u.shape)}; expected {(b, n, 2)}")
         self._sync(s.pos, s.vel)
         pos, vel = torch.empty((b, n, 2), dtype=self.dtype), torch.empty((b, n, 2), dtype=self.dtype)
-        obs = torch.empty((b, n, cfg.obs_dim), dtype=self.dtype)
+        obs = _empty((b, n, cfg.obs_dim), self.dtype)
         reward = torch.empty((b, n), dtype=self.dtype)
         hits = torch.empty((b, n), dtype=torch.long)
         s.pos, s.vel, s.t = pos, vel, s.t + 1
@@ -936,10 +950,10 @@ class NavEnv:
         # One buffer for the float records: obs[t] = o^t (seen at step t), act, pos, rew (the
         # (x, y) ones first, so each starts at a whole (x, y) word).
         sizes = [h * b * n * d, h * b * n * 2, (h + 1) * b * n * 2, h * b * n]
-        obs, act, pos, rew = torch.empty(sum(sizes), dtype=dt, device=dev).split(sizes)
+        obs, act, pos, rew = _empty((sum(sizes),), dt, dev).split(sizes)
         obs, act = obs.view(h, b, n, d), act.view(h, b, n, 2)
         rew, pos = rew.view(h, b, n), pos.view(h + 1, b, n, 2)
-        col = torch.empty((h, b, n), dtype=torch.long, device=dev)
+        col = _empty((h, b, n), torch.long, dev)
         obs[0], pos[0] = obs0, s.pos
         goal = assigned_goal(goals, s.assignment)  # [B, N, 2]: G_{z_i}, fixed if static
         gen = noise_generator if noise_generator is not None else self.generator
