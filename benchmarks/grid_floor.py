@@ -36,9 +36,8 @@ from pathlib import Path
 
 import torch
 
+from lga.config import EM_METHODS, TrainConfig
 from lga.methods.base import SCORE_ROWS
-
-EM_METHODS = ("lga", "hard-em", "hard-em-viterbi")
 
 
 def matmul_rate(rows: int, hidden: int, rounds: int, dtype: torch.dtype = torch.float32) -> float:
@@ -77,8 +76,7 @@ def cell_macs(run: Path) -> dict[str, float]:
     updates = sum(int(r["m_steps"]) for r in rows)
     n, k, episodes = data["n_agents"], data["n_goals"], data["episodes"]
     steps = episodes * data["horizon"]
-    prune_above = train.get("prune_above", 8)
-    c = min(k, train.get("candidates", k)) if prune_above and k > prune_above else k
+    c = TrainConfig.from_dict(train).candidate_count(k) or k  # as training read the run's config
     goal_in = 2  # the goal's coordinates: the first layer's last inputs
     first_in, hidden = layers[0]
     per_estep = (steps * n * (first_in - goal_in) * hidden + steps * k * goal_in * hidden

@@ -300,10 +300,9 @@ def _empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | st
     transparent huge pages (madvise): a fresh [B, N, D] observation or a rollout's records are
     written once, and at 4 KiB per page fault the faults cost as much as the writes (measured:
     N = 20, B = 16 384, a step 62 -> 35 ms). The values are the same either way."""
-    item = torch.empty((), dtype=dtype)
-    if torch.device(device).type != "cpu" or math.prod(shape) * item.element_size() < HUGE_PAGE_BYTES:
+    if torch.device(device).type != "cpu" or math.prod(shape) * dtype.itemsize < HUGE_PAGE_BYTES:
         return torch.empty(shape, dtype=dtype, device=device)
-    return torch.from_numpy(np.empty(shape, dtype=item.numpy().dtype))
+    return torch.from_numpy(np.empty(shape, dtype=torch.empty((), dtype=dtype).numpy().dtype))
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
