@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -63,6 +64,26 @@ def minari_root(root: str | Path | None) -> Iterator[None]:
             os.environ.pop("MINARI_DATASETS_PATH", None)
         else:
             os.environ["MINARI_DATASETS_PATH"] = old
+
+
+DATASET_ID = re.compile(r"(?:[A-Za-z0-9_-]+/)*[A-Za-z0-9_-]+-v[0-9]+")
+
+
+def check_dataset_id(dataset_id: str, field: str = "--dataset-id") -> None:
+    """Refuse, before Minari creates anything, an id that is not `[namespace/]name-vN` made of
+    letters, digits, `_` and `-`: Minari makes the id's folders under its root, so `..`, an
+    absolute path or a space would put them elsewhere or leave them half made.
+
+    Args:
+        dataset_id: the id given.
+        field: the option or argument named in the message.
+
+    Raises:
+        InputError: naming the id and the form it must take.
+    """
+    if not DATASET_ID.fullmatch(dataset_id):
+        raise InputError(f"{field} {dataset_id[:80]!r}: give [namespace/]name-vN of letters, digits, "
+                         "_ and -, e.g. lga/nav/expert-v0")
 
 
 def agent_names(n: int) -> list[str]:
@@ -178,6 +199,7 @@ def to_minari(demos: Demonstrations, dataset_id: str, root: str | Path | None = 
         InputError: Minari missing, a format-1 dataset, an existing id without `force`, or an
             id Minari refuses.
     """
+    check_dataset_id(dataset_id)
     minari = _minari()
     if demos.version == 1:
         raise InputError("DATA: a format-1 dataset has no final observation or terminations, which a "
@@ -228,6 +250,7 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
         InputError: Minari missing, no such dataset, spaces that are not Dicts, episodes
             without infos["goals"], or arrays Demonstrations.from_arrays refuses.
     """
+    check_dataset_id(dataset_id, "DATASET")
     minari = _minari()
     with minari_root(root), warnings.catch_warnings():
         warnings.simplefilter("ignore")

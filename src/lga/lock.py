@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import stat
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,6 +34,25 @@ def _key(folder: Path) -> str:
     return str(folder.resolve())
 
 
+def _open_lock(folder: Path, flags: int) -> int:
+    """Open FOLDER/.lock without following a symbolic link there: a link planted in a run folder
+    must not make lga truncate or write the file it points to."""
+    path = folder / LOCK
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except OSError as e:
+        if path.is_symlink():
+            raise InputError(f"{path}: is a symbolic link; lga never follows links in a folder it "
+                             "writes: remove it") from None
+        raise e
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:  # a FIFO, a device, a hard link elsewhere
+        os.close(fd)
+        raise InputError(f"{path}: is not a plain file of lga's own (a hard link, a device or a pipe); "
+                         "remove it")
+    return fd
+
+
 def owner(folder: str | Path) -> tuple[int | None, str]:
     """(PID, what it does) recorded in FOLDER/.lock by its last exclusive owner, if any.
 
@@ -44,9 +64,15 @@ def owner(folder: str | Path) -> tuple[int | None, str]:
         clean end truncates it); what "" when nothing is recorded.
     """
     try:
-        text = (Path(folder) / LOCK).read_text(errors="replace")[:400]
+        fd = _open_lock(Path(folder), os.O_RDONLY)
+    except (OSError, InputError):
+        return None, ""
+    try:
+        text = os.read(fd, 400).decode(errors="replace")
     except OSError:
         return None, ""
+    finally:
+        os.close(fd)
     pid, _, what = text.strip().partition(" ")
     return (int(pid) if pid.isdigit() else None), what.strip()
 
@@ -82,8 +108,8 @@ def is_locked(folder: str | Path) -> bool:
     if folder.exists() and _key(folder) in _held:
         return False  # this process owns it
     try:
-        fd = os.open(folder / LOCK, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
-    except OSError:
+        fd = _open_lock(folder, os.O_RDONLY)
+    except (OSError, InputError):
         return False  # no lock file: nobody has ever owned it, or it cannot be opened
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
@@ -128,13 +154,13 @@ def hold(folder: str | Path, what: str, shared: bool = False, wait: bool = False
         return
     if shared:
         try:
-            fd = os.open(folder / LOCK, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+            fd = _open_lock(folder, os.O_RDONLY)
         except FileNotFoundError:
             yield
             return
     else:
         folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+        fd = _open_lock(folder, os.O_RDWR | os.O_CREAT)
     try:
         _acquire(fd, folder, shared, wait)
         if not shared:
