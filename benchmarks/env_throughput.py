@@ -5,11 +5,11 @@ One env-step is one step of one episode in which every agent acts once, so one b
 B episodes counts as B env-steps. For each number of agents N (``--agents``, default 3, 10, 20)
 and batch size B, measured side by side:
 
-1. ``lga.env.NavEnv`` (float32, CPU, its default fused numba backend), through ``step``
+1. ``lga.env.navenv.NavEnv`` (float32, CPU, its default fused numba backend), through ``step``
    (reset + 25 steps per episode, random actions drawn before timing). At B = 1 also through
    the whole-episode entry point ``NavEnv.rollout_episode`` with a policy that replays the same
    pre-drawn actions ("rollout_episode").
-2. The previous NavEnv (``src/lga/env.py`` of main at cf7270c, before the fused kernels, read
+2. The previous NavEnv (``src/lga/env/navenv.py`` of main at cf7270c, before the fused kernels, read
    from git with ``git show`` and imported beside today's), the same way.
 3. Farama ``mpe2.simple_spread_v3.parallel_env(N, continuous_actions=True, max_cycles=25)``,
    one PettingZoo parallel env (B = 1), with pre-drawn actions.
@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig
-from lga.env import NavEnv
+from lga.env.navenv import NavEnv
 
 HORIZON = 25
 OURS = "lga NavEnv"
@@ -244,7 +244,7 @@ def previous_navenv() -> type | None:
     the module `navenv_previous` (it needs only lga.config.EnvConfig, whose fields it reads are
     unchanged); None where git or the history is missing (an sdist, a shallow clone)."""
     repo = Path(__file__).resolve().parent.parent
-    shown = subprocess.run(["git", "-C", str(repo), "show", f"{PREVIOUS_REF}:src/lga/env.py"],
+    shown = subprocess.run(["git", "-C", str(repo), "show", f"{PREVIOUS_REF}:src/lga/env/navenv.py"],
                            capture_output=True, text=True)
     if shown.returncode != 0:
         return None

@@ -5,7 +5,7 @@ landmark, collisions per episode (steps with any contact, and colliding agent pa
 steps), success rate (agents within 0.1 of their landmark at the last step), and how often two
 landmarks lie closer than two agent radii (where some contact cannot be avoided).
 
-With --scenario (lga.scenarios; the scenario's default K and H unless --goals / --horizon) it
+With --scenario (lga.env.scenarios; the scenario's default K and H unless --goals / --horizon) it
 adds what a dynamic goal needs: z switches per agent and episode (for relay: arrivals), the
 share of agent-steps whose goal differs from the one held at step 0; for swap, "settled
 success": success among agents whose goal did not change in the last 10 steps (a goal taken
@@ -15,7 +15,7 @@ agent that arrives turns to its next landmark, so only an arrival in the very la
 
 With --vs-agents: success and collisions of the expert (noise 0.1) against N = K in three
 settings of the static task: the paper's fixed arena [-1, 1]^2 with 25 steps; the arena scaled
-as sqrt(N / 3) with 25 steps; and `lga.env.scaled_env_config` (arena and horizon scaled).
+as sqrt(N / 3) with 25 steps; and `lga.env.navenv.scaled_env_config` (arena and horizon scaled).
 Colliding pairs are summed over an episode's steps; per agent-step they compare across horizons.
 
     .venv/bin/python benchmarks/expert_quality.py [--episodes 20000] [--noise 0.1] [--scenario swap]
@@ -32,10 +32,10 @@ from dataclasses import replace
 import torch
 
 from lga.config import SCENARIOS, EnvConfig, ModelConfig, scenario_config
-from lga.env import NavEnv, scaled_env_config
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv, scaled_env_config
+from lga.env.rollout import Policy, rollout
 from lga.evaluate import random_network
-from lga.expert import PDExpert
-from lga.rollout import Policy, rollout
 
 SETTLE_STEPS = 10
 

@@ -15,11 +15,11 @@ import torch
 
 from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data import Demonstrations, checksum
-from lga.env import NavEnv, observe
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv, observe
+from lga.env.rollout import rollout_stepwise
 from lga.errors import InputError
-from lga.expert import PDExpert
 from lga.generate import CHUNK, chunk_seeds, generate_demonstrations
-from lga.rollout import rollout_stepwise
 from lga.train import train
 
 DATA = Path(__file__).parent / "data"

@@ -13,7 +13,7 @@ import torch
 from lga.api import infer
 from lga.config import ModelConfig, preset_config
 from lga.data import Demonstrations
-from lga.env import all_goal_inputs
+from lga.env.navenv import all_goal_inputs
 from lga.evaluate import assignment_accuracy
 from lga.generate import generate_demonstrations
 from lga.methods import inferred_assignment

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lga.config import EnvConfig
-from lga.env import NavEnv, all_goal_inputs, assigned_goal, observe, policy_input
+from lga.env.navenv import NavEnv, all_goal_inputs, assigned_goal, observe, policy_input
 
 
 def test_same_seed_same_scene_and_different_seed_differs():
@@ -196,8 +196,8 @@ def test_an_unknown_backend_is_refused():
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 @pytest.mark.parametrize("n,k,dtype", [(3, 3, torch.float32), (5, 7, torch.float64)])
 def test_whole_episode_rollout_equals_the_step_by_step_one(backend, n, k, dtype):
-    from lga.expert import PDExpert
-    from lga.rollout import rollout, rollout_stepwise
+    from lga.env.expert import PDExpert
+    from lga.env.rollout import rollout, rollout_stepwise
 
     cfg = EnvConfig(n_agents=n, n_goals=k)
     fast_env = NavEnv(cfg, batch_size=33, dtype=dtype, backend=backend)
@@ -214,7 +214,7 @@ def test_whole_episode_rollout_equals_the_step_by_step_one(backend, n, k, dtype)
 
 
 def test_scaled_config_keeps_the_papers_density_and_crossing_time():
-    from lga.env import scaled_env_config
+    from lga.env.navenv import scaled_env_config
 
     assert scaled_env_config(3) == EnvConfig() and scaled_env_config(2).arena == 1.0
     cfg = scaled_env_config(12, n_goals=14, collision_penalty=0.5)
@@ -240,7 +240,7 @@ def test_small_batch_one_call_step_equals_the_torch_formulation(n, batch, dtype)
 
 
 def test_scene_kernel_refuses_tied_keys():
-    from lga.env_kernels import scene_kernel
+    from lga.env.kernels import scene_kernel
 
     draws = np.concatenate([np.full(2 * (3 + 3), 0.5), [0.3, 0.7, 0.3]])  # keys 0 and 2 tie
     pos, goals = np.empty((1, 3, 2), np.float32), np.empty((1, 3, 2), np.float32)
@@ -255,8 +255,8 @@ def test_scene_kernel_refuses_tied_keys():
                                               ("static", {"schedule": [(0, [0, 1, 2]), (9, [2, 0, 1])]})])
 def test_rollout_with_moving_goals_equals_the_step_by_step_one(backend, scenario, options):
     from lga.config import scenario_config
-    from lga.expert import PDExpert
-    from lga.rollout import rollout, rollout_stepwise
+    from lga.env.expert import PDExpert
+    from lga.env.rollout import rollout, rollout_stepwise
 
     cfg = scenario_config(scenario)
     fast = rollout(NavEnv(cfg, batch_size=20, backend=backend), PDExpert(), seed=3, options=options,

@@ -12,7 +12,7 @@ import torch
 from mpe2 import simple_spread_v3
 
 from lga.config import EnvConfig
-from lga.env import NavEnv, to_mpe2_action
+from lga.env.navenv import NavEnv, to_mpe2_action
 
 HORIZON = 25
 EPISODES = {2: 80, 3: 100, 5: 40}  # per N; crowded halves make every N collide often

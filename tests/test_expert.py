@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from lga.env import NavEnv, scaled_env_config
-from lga.expert import PDExpert
-from lga.rollout import rollout
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv, scaled_env_config
+from lga.env.rollout import rollout
 
 
 def test_expert_reaches_assigned_landmarks():

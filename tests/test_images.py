@@ -11,8 +11,8 @@ import torch
 from lga.cli import main
 from lga.config import ModelConfig
 from lga.data import Demonstrations
+from lga.env.images import ImageView, render_observations
 from lga.generate import generate_demonstrations
-from lga.images import ImageView, render_observations
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
 
 

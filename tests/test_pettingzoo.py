@@ -11,8 +11,8 @@ import torch
 from pettingzoo.test import parallel_api_test
 
 from lga.config import EnvConfig
-from lga.env import NavEnv
-from lga.pettingzoo_env import NavParallelEnv
+from lga.env.navenv import NavEnv
+from lga.env.pettingzoo import NavParallelEnv
 
 HORIZON = EnvConfig().horizon
 

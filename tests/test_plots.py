@@ -19,9 +19,9 @@ import torch
 from PIL import Image, ImageSequence
 
 from lga.config import EnvConfig, ModelConfig
+from lga.env.expert import PDExpert
 from lga.errors import InputError
 from lga.experiments import GridConfig, reproduce
-from lga.expert import PDExpert
 from lga.plots import (
     FIG3_SCENE,
     build_fig2,

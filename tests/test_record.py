@@ -12,12 +12,12 @@ from pettingzoo import ParallelEnv
 
 from lga.config import EnvConfig
 from lga.data import Demonstrations, checksum
-from lga.env import NavEnv
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv
+from lga.env.pettingzoo import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
+from lga.env.rollout import rollout_stepwise
 from lga.errors import InputError
-from lga.expert import PDExpert
-from lga.pettingzoo_env import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
 from lga.record import episode_seeds, record
-from lga.rollout import rollout_stepwise
 from lga.spread import SpreadController, agent_positions, landmarks, make_env
 
 

@@ -1,4 +1,4 @@
-"""Goal dynamics (lga.scenarios): static stays the paper's task; swap, moving and
+"""Goal dynamics (lga.env.scenarios): static stays the paper's task; swap, moving and
 relay follow their documented processes; the assignment is injective at every step; the expert
 follows the goal it holds; schedules re-task at the given steps; bad input is refused."""
 
@@ -14,10 +14,10 @@ import torch
 
 from lga.config import SCENARIOS, EnvConfig, scenario_config
 from lga.data import Demonstrations, checksum
-from lga.env import NavEnv, assigned_goal
-from lga.expert import PDExpert
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv, assigned_goal
+from lga.env.rollout import Trajectories, rollout
 from lga.generate import generate_demonstrations
-from lga.rollout import Trajectories, rollout
 
 
 def expert_rollout(config: EnvConfig, episodes: int, seed: int = 0, **kwargs) -> Trajectories:

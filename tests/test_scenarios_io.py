@@ -14,11 +14,11 @@ from pettingzoo.test import parallel_api_test
 from lga.cli import build_parser, main
 from lga.config import SCENARIOS, EnvConfig, scenario_config
 from lga.data import Demonstrations
-from lga.env import NavEnv
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv
+from lga.env.pettingzoo import NavParallelEnv, landmark_color
+from lga.env.rollout import rollout
 from lga.evaluate import evaluate
-from lga.expert import PDExpert
-from lga.pettingzoo_env import NavParallelEnv, landmark_color
-from lga.rollout import rollout
 from lga.runs import load_run
 
 TINY = ["--iterations", "2", "--steps-per-iteration", "20", "--batch-size", "128", "--hidden", "16",

@@ -35,8 +35,8 @@ from lga.config import (
     preset_config,
     scenario_defaults,
 )
+from lga.env.images import ImageView
 from lga.errors import InputError
-from lga.images import ImageView
 from lga.options import SEED_MAX, add_fields, apply, given, in_range
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
@@ -210,8 +210,8 @@ def cmd_record(args: argparse.Namespace) -> None:
     out = Path(args.out)
     check_new_file(out, args.force)
     if args.env == "lga":
-        from lga.expert import PDExpert
-        from lga.pettingzoo_env import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
+        from lga.env.expert import PDExpert
+        from lga.env.pettingzoo import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
 
         changes = given(args, EnvConfig)
         env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
@@ -297,7 +297,7 @@ def cmd_import(args: argparse.Namespace) -> None:
 
 def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     """The EnvConfig fields the user gave; with --scaled-arena, the scaled arena's half-side and
-    horizon for the given N (lga.env.scaled_arena) where --arena / --horizon are not given.
+    horizon for the given N (lga.env.navenv.scaled_arena) where --arena / --horizon are not given.
 
     Args:
         args: parsed options with EnvConfig's fields and --scaled-arena.
@@ -306,7 +306,7 @@ def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[st
     Returns:
         {field: value} for lga.options.apply.
     """
-    from lga.env import scaled_arena
+    from lga.env.navenv import scaled_arena
 
     changes = given(args, EnvConfig, skip=skip)
     if args.scaled_arena:
@@ -469,7 +469,7 @@ def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[An
     Raises:
         InputError: both given, or either invalid.
     """
-    from lga.scenarios import parse_schedule
+    from lga.env.scenarios import parse_schedule
 
     if args.assignment is not None and args.schedule is not None:
         raise InputError("--assignment and --schedule: give one (a schedule's first entry is the "

@@ -57,7 +57,7 @@ class EnvConfig:
     arena: float = opt(1.0, "starts and landmarks are uniform in [-arena, arena]^2")
     collision_penalty: float = opt(1.0, "reward lost per other agent in contact")
     success_radius: float = opt(0.1, "'reached' means within this distance at the last step")
-    # Goal dynamics (lga.scenarios). Each scenario reads only its own parameters below.
+    # Goal dynamics (lga.env.scenarios). Each scenario reads only its own parameters below.
     scenario: Scenario = opt("static", "goal dynamics: static (the paper's), swap, moving or relay "
                                        "(relay: --goals 2N and --horizon 50 unless given)")
     swap_rate: float = opt(0.05, "swap: chance per step that two agents, chosen uniformly, "

@@ -15,11 +15,11 @@ import torch
 
 from lga.config import EnvConfig, ExpertConfig, ModelConfig
 from lga.data import Demonstrations
-from lga.env import NavEnv
-from lga.expert import PDExpert
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv
+from lga.env.rollout import Policy, Trajectories, rollout
 from lga.methods.base import Monitor
 from lga.models import DecoderSpec, GaussianPolicy
-from lga.rollout import Policy, Trajectories, rollout
 from lga.surface import callable_module
 
 N_RANDOM_NETS = 5

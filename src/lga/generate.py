@@ -11,11 +11,11 @@ from tqdm import tqdm
 from lga import __version__
 from lga.config import EnvConfig, ExpertConfig
 from lga.data import Demonstrations
-from lga.env import NavEnv, observe
-from lga.expert import PDExpert
-from lga.images import ImageView, render_dataset
+from lga.env.expert import PDExpert
+from lga.env.images import ImageView, render_dataset
+from lga.env.navenv import NavEnv, observe
+from lga.env.rollout import rollout
 from lga.models import EGOCENTRIC
-from lga.rollout import rollout
 
 # Episodes per batched rollout. Every chunk is simulated whole, and the last one cut to size,
 # so the first M episodes of a seed are the same whatever M: a dataset of M episodes is the
@@ -52,7 +52,7 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
         expert_config: the expert's gains and action noise.
         noise: overrides `expert_config.noise`.
         progress: show a progress bar.
-        obs: "vector" (lga's observation) or "image": each agent's egocentric view (lga.images;
+        obs: "vector" (lga's observation) or "image": each agent's egocentric view (lga.env.images;
             other agents and the arena edge, never the landmarks) with its velocity as features.
 
     Returns:

@@ -27,7 +27,7 @@ from torch.distributions import MultivariateNormal
 
 from lga.config import ModelConfig
 from lga.data import Demonstrations
-from lga.env import policy_input
+from lga.env.navenv import policy_input
 
 ACT_DIM = 2
 IMAGE_FEATURES = 64  # width of the convolutional encoder's output
@@ -53,7 +53,7 @@ class DecoderSpec:
     feature_dim: int = 0
     action_dim: int = ACT_DIM  # continuous actions (ignored when n_actions is set)
     n_actions: int | None = None  # discrete actions: a categorical head over this many
-    # lga's egocentric images (lga.images.ImageView's fields), rendered from the vector env's
+    # lga's egocentric images (lga.env.images.ImageView's fields), rendered from the vector env's
     # observation when the decoder is rolled out there; None for any other data
     render: dict[str, Any] | None = None
 
@@ -407,7 +407,7 @@ class GaussianPolicy(nn.Module):
         p = next(self.parameters())
         obs, goal = obs.to(device=p.device, dtype=p.dtype), goal.to(device=p.device, dtype=p.dtype)
         if self.spec.render is not None:
-            from lga.images import ImageView, render_observations
+            from lga.env.images import ImageView, render_observations
 
             images = render_observations(obs, ImageView(**self.spec.render))
             return self.mean_action(Inputs(images, obs[..., 0:2], goal - obs[..., 2:4]))

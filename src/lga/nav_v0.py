@@ -13,7 +13,7 @@ from pettingzoo import AECEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from lga.config import EnvConfig
-from lga.pettingzoo_env import NavParallelEnv
+from lga.env.pettingzoo import NavParallelEnv
 
 ENV_ID = "lga/Nav-v0"
 

@@ -31,17 +31,17 @@ from matplotlib.patches import Circle, Patch, Rectangle
 
 from lga.config import EnvConfig
 from lga.data import Demonstrations
-from lga.env import NavEnv
+from lga.env.expert import PDExpert
+from lga.env.navenv import NavEnv
+from lga.env.pettingzoo import landmark_color
+from lga.env.rollout import Policy, Trajectories, rollout
 from lga.errors import InputError
 from lga.evaluate import episode_scores
 from lga.experiments import check_record, dataset_path, summarise
-from lga.expert import PDExpert
 from lga.io import atomic_write
 from lga.methods.base import TrainingData, log_likelihood, uniform_log_prior
 from lga.methods.lga import assignment_posterior, e_step
 from lga.models import GaussianPolicy
-from lga.pettingzoo_env import landmark_color
-from lga.rollout import Policy, Trajectories, rollout
 from lga.runs import Run, is_finished, load_run, run_env
 from lga.schema import parse_json
 

@@ -16,12 +16,12 @@ import torch
 from PIL import Image, ImageDraw
 
 from lga.config import EnvConfig
+from lga.env.pettingzoo import NavParallelEnv
 from lga.errors import InputError
 from lga.io import atomic_write
 from lga.models import GaussianPolicy
-from lga.pettingzoo_env import NavParallelEnv
 
-# pi(a | o, g): obs [B, N, D], goal [B, N, 2] (absolute) -> action [B, N, 2]; as lga.rollout.Policy
+# pi(a | o, g): obs [B, N, D], goal [B, N, 2] (absolute) -> action [B, N, 2]; as lga.env.rollout.Policy
 PolicyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 TEXT_COLOR = (60, 60, 60)
 CONTACT_COLOR = (220, 0, 0)

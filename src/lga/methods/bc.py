@@ -12,7 +12,7 @@ import torch
 
 from lga.config import TrainConfig
 from lga.data import Demonstrations
-from lga.env import random_assignment
+from lga.env.navenv import random_assignment
 from lga.methods.base import Assignment, Loss, TrainingData
 from lga.models import GaussianPolicy
 

@@ -10,13 +10,13 @@ u corresponds exactly to a = [0, max(-u_x, 0), max(u_x, 0), max(-u_y, 0), max(u_
 
 Two implementations of one step, with bit-identical results (tests/test_env.py):
 
-- "numba" (CPU, float32 / float64; the default there): `lga.env_kernels` fuses a step into two
+- "numba" (CPU, float32 / float64; the default there): `lga.env.kernels` fuses a step into two
   compiled passes (forces and integration; contacts, reward and observation) around torch's
   sqrt and softplus, which stay in torch because their results are not correctly rounded
   (see there); small batches run the whole step in one call. Large batches go through in
   chunks that stay in cache. `NavEnv.rollout_episode` runs a whole episode with a policy,
   writing straight into the recorded trajectories, which removes the per-step overhead at
-  small B (and `lga.rollout.rollout` goes through it).
+  small B (and `lga.env.rollout.rollout` goes through it).
 - "torch" (any device, and whenever autograd records the inputs): torch ops on a batch-last
   scratch copy of the positions, [N, 2, B], where every pair quantity is a row of length B, over
   the N (N-1) / 2 unordered pairs i < j. Moves of whole (x, y) pairs in the public layout (the
@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig
-from lga.scenarios import SCENARIO_OPTIONS, Dynamics, make_dynamics
+from lga.env.scenarios import SCENARIO_OPTIONS, Dynamics, make_dynamics
 
 
 @dataclass
@@ -286,10 +286,10 @@ def _tracks_grad(*tensors: torch.Tensor) -> bool:
 def _numba_kernels() -> Any:
     """The compiled step kernels, or None where numba cannot be imported."""
     try:
-        from lga import env_kernels
+        from lga.env import kernels
     except ImportError:  # pragma: no cover - numba is a dependency; this keeps the torch path usable
         return None
-    return env_kernels
+    return kernels
 
 
 HUGE_PAGE_BYTES = 4 << 20  # numpy advises the kernel to back allocations this large with huge pages
@@ -320,7 +320,7 @@ def _words(t: torch.Tensor) -> np.ndarray:
 
 @functools.cache
 def _small_batch_sqrt(n_agents: int, dtype: str) -> int:
-    """MKL's sqrt address for `env_kernels.small_step_kernel` at N agents in `dtype`, once its
+    """MKL's sqrt address for `kernels.small_step_kernel` at N agents in `dtype`, once its
     one-call step (and reset) proved bit-identical to the four-pass step on a crowded probe
     scene; 0 where it is not available or not identical (then the four-pass step is used)."""
     k = _numba_kernels()
@@ -409,7 +409,7 @@ class _Chunk:
     def softplus(self, kernels: Any, zero: torch.Tensor, vector: int) -> None:
         """x -> softplus(x) = logaddexp(0, x) in the softplus buffer (in place), bit for bit as
         one torch call over it on one thread. Where the buffer is long, torch sees only the
-        elements whose softplus is not exactly 0 (`env_kernels.compact_kernel`), gathered into
+        elements whose softplus is not exactly 0 (`kernels.compact_kernel`), gathered into
         whole SIMD vectors (`vector` elements; 0 where unknown), and, apart, the buffer's last
         numel % vector elements, which torch's loop computes one by one."""
         x = self.pairs["softplus"]
@@ -480,12 +480,12 @@ class NavEnv:
         # torch backend: (pos, its version, delta, dist), the pair geometry of the last positions
         # this env produced, reused while the state still holds exactly that tensor, unmodified.
         self._geometry: tuple[torch.Tensor, int, torch.Tensor, torch.Tensor] | None = None
-        # Scenario hook (lga.scenarios): how G^t and z^t evolve within an episode.
+        # Scenario hook (lga.env.scenarios): how G^t and z^t evolve within an episode.
         self.dynamics = make_dynamics(self.config, batch_size, self.device, dtype)
         # Only some scenarios add to the reward (and need the goal distance for it).
         self._has_bonus = type(self.dynamics).reward_bonus is not Dynamics.reward_bonus
         if kernels is not None:
-            self._params = np.array(  # the kernels' constants, in the state's dtype (env_kernels)
+            self._params = np.array(  # the kernels' constants, in the state's dtype (lga.env.kernels)
                 [cfg.sensitivity, cfg.contact_margin, cfg.contact_force, cfg.dt, 1 - cfg.damping,
                  cfg.mass, 2 * cfg.agent_radius, cfg.collision_penalty],
                 dtype=torch.empty((), dtype=dtype).numpy().dtype)
@@ -498,7 +498,7 @@ class NavEnv:
             self._action_scratch = np.empty((batch_size, n), dtype=word)
             self._reward_scratch = np.empty((batch_size, n), dtype=self._params.dtype)
             self._hits_scratch = np.empty((batch_size, n), dtype=np.int64)
-            # Small batches: a whole step in one call (env_kernels.small_step_kernel), where that
+            # Small batches: a whole step in one call (kernels.small_step_kernel), where that
             # gives torch's results: one chunk, softplus in torch's scalar loop, MKL found, and
             # the check against the four-pass step passed.
             p_count = max(n * (n - 1) // 2, 1)
@@ -533,7 +533,7 @@ class NavEnv:
 
         options may fix "agent_pos" [N, 2] or [B, N, 2], "landmark_pos" [K, 2] or [B, K, 2],
         and "assignment" [N] or [B, N]; anything not given is drawn from the seeded generator.
-        The scenario's options (lga.scenarios) are "schedule" [(step, assignment), ...], which
+        The scenario's options (lga.env.scenarios) are "schedule" [(step, assignment), ...], which
         re-tasks the agents at given steps, and "landmark_vel" (moving scenario).
         The returned goals are a copy: changing them does not change the environment.
 
@@ -659,7 +659,7 @@ class NavEnv:
 
     def _load(self, pos: torch.Tensor, vel: torch.Tensor) -> None:
         """Fill each chunk's current rows and pair distances from pos, vel [B, N, 2]; the
-        sqrt is torch's (see `lga.env_kernels`)."""
+        sqrt is torch's (see `lga.env.kernels`)."""
         pos_w, vel_w = _words(pos.contiguous()), _words(vel.contiguous())
         for c in self._chunks:
             self._kernels.load_state_kernel(pos_w[c.lo:c.hi], vel_w[c.lo:c.hi], c.rows[0])
@@ -683,7 +683,7 @@ class NavEnv:
         """softplus(x) = logaddexp(0, x) of every chunk's x buffer, bit for bit as one torch
         call over the [P, B] buffer of the torch formulation gives it: torch's value depends
         on where an element falls in its loop (vectorised part or tail, per thread). With one
-        thread and chunks a multiple of 64 wide (`env_kernels.chunks`) every element is in the
+        thread and chunks a multiple of 64 wide (`kernels.chunks`) every element is in the
         vectorised part either way, so each chunk may go alone (per_chunk); otherwise the
         chunks' x are laid out as [P, B] for one call."""
         one_thread = torch.get_num_threads() == 1
@@ -726,7 +726,7 @@ class NavEnv:
         clipped action and what the new state shows (all [B, ...] numpy views, xy words where
         pairs), and makes the new state current. A large batch goes through chunk by chunk, all
         passes per chunk, so that a chunk's data stays in cache between them
-        (`env_kernels.chunks`). Everything it needs is bound once: at small B a step is mostly
+        (`kernels.chunks`). Everything it needs is bound once: at small B a step is mostly
         call overhead.
         """
         kernels, vector = self._kernels, self._vector
@@ -804,7 +804,7 @@ class NavEnv:
                           done=s.t >= cfg.horizon)
 
     def _scenario_end_of_step(self, s: NavState, reward: torch.Tensor) -> torch.Tensor:
-        """The scenario's hooks at the end of a step (lga.scenarios): its reward bonus, from the
+        """The scenario's hooks at the end of a step (lga.env.scenarios): its reward bonus, from the
         distance after the move to the landmark acted on, then z^{t+1} and G^{t+1}."""
         if self._has_bonus:
             bonus = self.dynamics.reward_bonus(self._goal_distance(s))
@@ -889,7 +889,7 @@ class NavEnv:
         bonus = self.dynamics.reward_bonus(goal_distance)  # scenario hook: relay's arrivals
         if bonus is not None:
             reward = reward + bonus
-        self.dynamics.advance(s)  # scenario hook: z^{t+1}, then G^{t+1} (lga.scenarios)
+        self.dynamics.advance(s)  # scenario hook: z^{t+1}, then G^{t+1} (lga.env.scenarios)
         return StepResult(obs=self._observe(pos, vel, delta), goals=s.goals.clone(), reward=reward,
                           collisions=hits, done=s.t >= cfg.horizon)
 
@@ -922,7 +922,7 @@ class NavEnv:
         Per step: a = clip(policy(o, G_z) + noise * eps, -1, 1), eps ~ N(0, I) drawn in float64
         from `noise_generator` (default: the env's generator), then a step. With the numba
         backend each step writes straight into the recorded (time-major) trajectories, one
-        kernel call per step; the results equal those of `lga.rollout.rollout_stepwise`, which
+        kernel call per step; the results equal those of `lga.env.rollout.rollout_stepwise`, which
         calls `step`, bit for bit. Actions are recorded in the environment's dtype. Where the
         goals or the assignment move within the episode (a scenario other than static, or a
         schedule), the episode goes through `step`, recording G^t and z^t at every step.

@@ -9,7 +9,7 @@ written once per step (read only when the state was replaced from outside). Publ
 are moved as single complex words (`xy_words`): pure data movement, bit exact.
 
 Bit-exactness. Every value is computed with the very float operations, in the same order and
-precision, as the torch formulation in `lga.env` (+ - * / are IEEE-exact, no fast-math, no
+precision, as the torch formulation in `lga.env.navenv` (+ - * / are IEEE-exact, no fast-math, no
 contraction); the distance to the goal uses the fused multiply-add that torch's
 `linalg.vector_norm` applies over a last dimension of size 2. The two operations whose torch
 results are not correctly rounded stay in torch, on [P, B] buffers laid out as the torch
@@ -161,7 +161,7 @@ def contact_kernel(dist: np.ndarray, params: np.ndarray, x_out: np.ndarray,
 def _force(state: np.ndarray, action: np.ndarray, dist: np.ndarray, softplus: np.ndarray,
            params: np.ndarray, tile: int, state_out: np.ndarray, pos_out: np.ndarray,
            vel_out: np.ndarray, act_out: np.ndarray, sq_out: np.ndarray) -> None:
-    """The physics of one mpe2 step of B episodes (the torch formulation in `lga.env`).
+    """The physics of one mpe2 step of B episodes (the torch formulation in `lga.env.navenv`).
 
     state [4, N, B]; action [B, N, 2]; dist [P, B] pair distances and softplus [P, B] =
     softplus of (2 r - dist) / margin, both of the state's positions. Writes the new state into

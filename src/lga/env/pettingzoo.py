@@ -8,7 +8,7 @@ What each agent receives:
 - observation: the paper observation o_i = (own velocity, own position, other agents'
   positions relative to i), `Box(-inf, inf, (obs_dim,))`. It never contains the assignment.
 - ``infos[agent]["goals"]``: the goal set G^t, all landmark positions ``[K, 2]``, at the step
-  the infos belong to (landmarks move in the ``moving`` scenario, see lga.scenarios).
+  the infos belong to (landmarks move in the ``moving`` scenario, see lga.env.scenarios).
 - ``infos[agent]["goal"]``: the position ``[2]`` of the agent's own landmark at that step (it
   changes when the scenario or a ``schedule`` re-tasks the agent). This is
   the re-tasking input a deployed goal-conditioned policy pi(a | o, g) must be given (the
@@ -40,8 +40,8 @@ from pettingzoo import ParallelEnv
 from PIL import Image, ImageDraw
 
 from lga.config import EnvConfig
-from lga.env import NavEnv, StepResult, assigned_goal
-from lga.scenarios import SCENARIO_OPTIONS
+from lga.env.navenv import NavEnv, StepResult, assigned_goal
+from lga.env.scenarios import SCENARIO_OPTIONS
 
 RESET_OPTIONS = ("agent_pos", "landmark_pos", "assignment", *SCENARIO_OPTIONS)
 VIEW_HALF_EXTENT = 1.5  # the rendered arena is at least [-1.5, 1.5]^2

@@ -62,7 +62,7 @@ Schedule = Sequence[tuple[int, Any]]
 
 
 class Scene(Protocol):
-    """What the dynamics read and replace of the env's state (lga.env.NavState)."""
+    """What the dynamics read and replace of the env's state (lga.env.navenv.NavState)."""
 
     pos: torch.Tensor  # [B, N, 2]
     goals: torch.Tensor  # [B, K, 2] G^t
