@@ -1,5 +1,5 @@
 """Assignment accuracy of lga on data the decoder is chosen for (issue 9): mpe2 simple_spread_v3
-with discrete actions recorded through lga.record (categorical head), and lga's image scenario
+with discrete actions recorded through lga.data.record (categorical head), and lga's image scenario
 (conv encoder). Measurement only (run on demand):
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/decoders.py spread --episodes 200 --seeds 0
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig, preset_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.evaluate import assignment_accuracy, evaluate
 from lga.methods import inferred_assignment
 from lga.models import Inputs
@@ -32,8 +32,8 @@ from lga.train import train
 
 
 def spread_data(episodes: int, seed: int) -> Demonstrations:
-    from lga.record import record
-    from lga.spread import SpreadController, agent_positions, landmarks, make_env
+    from lga.data.record import record
+    from lga.data.spread import SpreadController, agent_positions, landmarks, make_env
 
     env = make_env()
     controller = SpreadController(env)
@@ -44,8 +44,8 @@ def spread_data(episodes: int, seed: int) -> Demonstrations:
 def spread_reward(policy: Callable[[Any, dict[str, Any]], dict[str, int]], episodes: int, seed: int) -> float:
     """Mean team reward (the agents' rewards summed over the episode) of a policy in mpe2's
     simple_spread_v3 on held-out seeds; the policy gets the controller (its episode assignment)."""
-    from lga.record import episode_seeds
-    from lga.spread import SpreadController, make_env
+    from lga.data.record import episode_seeds
+    from lga.data.spread import SpreadController, make_env
 
     env = make_env()
     ctl = SpreadController(env, noise=0.0)
@@ -63,7 +63,7 @@ def spread_reward(policy: Callable[[Any, dict[str, Any]], dict[str, int]], episo
 
 def spread_scores(models: dict[str, Any], episodes: int, seed: int) -> dict[str, float]:
     """Normalised reward (random 0, the noiseless controller 1) of trained discrete decoders."""
-    from lga.spread import agent_positions, landmarks
+    from lga.data.spread import agent_positions, landmarks
 
     rng = np.random.default_rng(seed)
 
@@ -115,7 +115,7 @@ def main() -> None:
         if args.data == "spread":
             demos = spread_data(args.episodes, seed)
         else:
-            from lga.generate import generate_demonstrations
+            from lga.data.generate import generate_demonstrations
             demos = generate_demonstrations(args.episodes, seed=seed,
                                             **({"obs": "image"} if args.data == "image" else {}))
         models = {}

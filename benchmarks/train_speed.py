@@ -54,9 +54,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import decoder_previous  # noqa: E402
 
 from lga.config import EnvConfig, preset_config  # noqa: E402
-from lga.data import Demonstrations  # noqa: E402
+from lga.data.dataset import Demonstrations  # noqa: E402
+from lga.data.generate import generate_demonstrations  # noqa: E402
 from lga.env.navenv import scaled_env_config  # noqa: E402
-from lga.generate import generate_demonstrations  # noqa: E402
 from lga.methods.base import SCORE_ROWS, TrainingData, log_likelihood, uniform_weights  # noqa: E402
 from lga.methods.chain import chain_route  # noqa: E402
 from lga.methods.lga import chain_e_step, e_step, uniform_log_prior  # noqa: E402
@@ -179,7 +179,7 @@ import torch
 torch.set_num_threads(1)
 tracemalloc.start()
 from lga.config import preset_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 import lga.train as T
 demos = Demonstrations.load(sys.argv[1])
 cfg = preset_config("lga", iterations=int(sys.argv[2]), max_iterations=None)

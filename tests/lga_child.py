@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-PRELOAD = ["lga.cli", "lga.train", "lga.experiments", "lga.evaluate", "lga.generate", "lga.plots",
+PRELOAD = ["lga.cli", "lga.train", "lga.experiments", "lga.evaluate", "lga.data.generate", "lga.plots",
            "lga_child"]
 _context: Any = None
 
@@ -34,8 +34,8 @@ def _warm_up() -> None:
     import torch
 
     from lga.config import EnvConfig, ModelConfig, preset_config
+    from lga.data.generate import generate_demonstrations
     from lga.evaluate import evaluate
-    from lga.generate import generate_demonstrations
     from lga.train import train
 
     torch.set_num_threads(1)

@@ -12,8 +12,8 @@ import pytest
 import lga.experiments
 from lga.cli import build_parser, main
 from lga.config import EnvConfig
-from lga.data import Demonstrations
-from lga.generate import generate_demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.runs import load_run
 
 TINY = ["--iterations", "2", "--max-iterations", "none", "--steps-per-iteration", "20", "--batch-size",

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from lga.cli import main
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
-from lga.generate import generate_demonstrations
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,12 @@ import pytest
 import torch
 
 from lga.config import EnvConfig, ModelConfig, preset_config
-from lga.data import Demonstrations, checksum
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.generate import CHUNK, chunk_seeds, generate_demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv, observe
 from lga.env.rollout import rollout_stepwise
 from lga.errors import InputError
-from lga.generate import CHUNK, chunk_seeds, generate_demonstrations
 from lga.train import train
 
 DATA = Path(__file__).parent / "data"

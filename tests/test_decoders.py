@@ -12,10 +12,10 @@ import torch
 
 from lga.api import infer
 from lga.config import ModelConfig, preset_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.env.navenv import all_goal_inputs
 from lga.evaluate import assignment_accuracy
-from lga.generate import generate_demonstrations
 from lga.methods import inferred_assignment
 from lga.methods.base import TrainingData, log_likelihood
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
@@ -131,8 +131,8 @@ def test_a_run_on_vectors_of_any_width_reopens_and_infers_the_same(positions: bo
 
 
 def test_lga_recovers_the_assignment_of_mpe2_discrete_spread(tmp_path: Path):
-    from lga.record import record
-    from lga.spread import SpreadController, agent_positions, landmarks, make_env
+    from lga.data.record import record
+    from lga.data.spread import SpreadController, agent_positions, landmarks, make_env
 
     env = make_env()
     ctl = SpreadController(env)

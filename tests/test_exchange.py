@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from lga.cli import main
-from lga.data import Demonstrations, checksum
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.exchange import from_minari, per_agent_trajectories, save_flat, to_minari
+from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
-from lga.exchange import from_minari, per_agent_trajectories, save_flat, to_minari
-from lga.generate import generate_demonstrations
 
 minari = pytest.importorskip("minari")  # the optional extra: make venv installs it, CI tests it
 

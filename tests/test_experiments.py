@@ -16,10 +16,10 @@ import torch
 
 from lga.cli import main
 from lga.config import ModelConfig
-from lga.data import checksum
+from lga.data.dataset import checksum
+from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.experiments import DATA_SEED_OFFSET, GridConfig, done_cells, markdown_table, reproduce, summarise
-from lga.generate import generate_demonstrations
 
 TINY = GridConfig(methods=("bc", "lga"), demos=(20, 30), seeds=(0, 1), eval_episodes=10,
                   overrides=dict(iterations=2, max_iterations=None, steps_per_iteration=20, batch_size=256,

@@ -56,10 +56,10 @@ from hostile import (
 
 from lga.cli import json_safe, main
 from lga.config import ModelConfig, preset_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.experiments import die_with_parent  # noqa: F401 - the watchdog child imports it
-from lga.generate import generate_demonstrations
 from lga.io import temp_files
 from lga.lock import owner
 from lga.runs import (
@@ -985,9 +985,9 @@ def test_debug_shows_the_traceback_and_json_has_no_nan(tmp_path: Path, capsys, m
 
 
 def test_an_unexpected_error_is_one_line_exit_1(tmp_path: Path, capsys, monkeypatch):
-    import lga.data
+    import lga.data.dataset
 
-    monkeypatch.setattr(lga.data.Demonstrations, "summary", lambda self: 1 / 0)
+    monkeypatch.setattr(lga.data.dataset.Demonstrations, "summary", lambda self: 1 / 0)
     path = generate_demonstrations(2, seed=0).save(tmp_path / "d.npz")
     assert main(["inspect", str(path)]) == 1
     err = capsys.readouterr().err.strip()

@@ -10,9 +10,9 @@ import torch
 
 from lga.cli import main
 from lga.config import ModelConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.env.images import ImageView, render_observations
-from lga.generate import generate_demonstrations
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
 
 

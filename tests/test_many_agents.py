@@ -16,9 +16,9 @@ from torch import nn
 
 from lga.cli import build_parser, grid_configs, main
 from lga.config import EnvConfig, ModelConfig, preset_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.env.navenv import all_goal_inputs, scaled_arena, scaled_env_config
-from lga.generate import generate_demonstrations
 from lga.methods import chain
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.methods.candidates import coverage, nearest_goals

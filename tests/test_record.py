@@ -1,4 +1,4 @@
-"""lga.record: demonstrations from any PettingZoo ParallelEnv."""
+"""lga.data.record: demonstrations from any PettingZoo ParallelEnv."""
 
 from __future__ import annotations
 
@@ -11,14 +11,14 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from lga.config import EnvConfig
-from lga.data import Demonstrations, checksum
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.record import episode_seeds, record
+from lga.data.spread import SpreadController, agent_positions, landmarks, make_env
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv
 from lga.env.pettingzoo import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
 from lga.env.rollout import rollout_stepwise
 from lga.errors import InputError
-from lga.record import episode_seeds, record
-from lga.spread import SpreadController, agent_positions, landmarks, make_env
 
 
 def test_recording_the_builtin_env_equals_the_batched_rollout():

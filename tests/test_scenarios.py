@@ -13,11 +13,11 @@ import pytest
 import torch
 
 from lga.config import SCENARIOS, EnvConfig, scenario_config
-from lga.data import Demonstrations, checksum
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.generate import generate_demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv, assigned_goal
 from lga.env.rollout import Trajectories, rollout
-from lga.generate import generate_demonstrations
 
 
 def expert_rollout(config: EnvConfig, episodes: int, seed: int = 0, **kwargs) -> Trajectories:

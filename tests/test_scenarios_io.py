@@ -13,7 +13,7 @@ from pettingzoo.test import parallel_api_test
 
 from lga.cli import build_parser, main
 from lga.config import SCENARIOS, EnvConfig, scenario_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv
 from lga.env.pettingzoo import NavParallelEnv, landmark_color

@@ -12,8 +12,8 @@ from typing import Any
 import torch
 
 from lga.config import METHODS, MethodName, ModelConfig, preset_config
+from lga.data.generate import generate_demonstrations
 from lga.experiments import git_commit
-from lga.generate import generate_demonstrations
 from lga.methods import REGISTRY
 from lga.methods.base import Assignment, Loss, TrainingData, uniform_weights
 from lga.models import GaussianPolicy

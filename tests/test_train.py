@@ -12,10 +12,10 @@ import torch
 
 from lga.cli import main
 from lga.config import EnvConfig, ModelConfig, preset_config
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.evaluate import assignment_accuracy, evaluate, score_policy
-from lga.generate import generate_demonstrations
 from lga.methods.lga import posterior_of
 from lga.train import restart_seed, train
 

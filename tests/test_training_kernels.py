@@ -9,7 +9,7 @@ import torch
 
 import lga.methods.base as base
 from lga.config import ModelConfig, preset_config
-from lga.generate import generate_demonstrations
+from lga.data.generate import generate_demonstrations
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.models import GaussianPolicy
 from lga.runs import CHECKPOINT, load_checkpoint, save_checkpoint

@@ -14,25 +14,25 @@ __version__ = "0.1.0"
 
 # name -> the module that defines it
 _SURFACE = {
-    "Demonstrations": "lga.data", "train": "lga.train", "evaluate": "lga.evaluate",
-    "infer": "lga.api", "record": "lga.record", "generate_demonstrations": "lga.generate",
+    "Demonstrations": "lga.data.dataset", "train": "lga.train", "evaluate": "lga.evaluate",
+    "infer": "lga.api", "record": "lga.data.record", "generate_demonstrations": "lga.data.generate",
     "TrainConfig": "lga.config", "EnvConfig": "lga.config", "preset_config": "lga.config",
     "load_run": "lga.runs", "InputError": "lga.errors",
 }
-# lga.train, lga.evaluate and lga.record are modules that call as their own function
+# lga.train and lga.evaluate are modules that call as their own function
 # (lga.surface), so `from lga import train` and `lga.train.m_step` both work.
-_CALLABLE_MODULES = ("train", "evaluate", "record")
+_CALLABLE_MODULES = ("train", "evaluate")
 __all__ = ["Demonstrations", "EnvConfig", "InputError", "TrainConfig", "__version__", "evaluate",
            "generate_demonstrations", "infer", "load_run", "preset_config", "record", "train"]
 
 if TYPE_CHECKING:
     from lga.api import infer
     from lga.config import EnvConfig, TrainConfig, preset_config
-    from lga.data import Demonstrations
+    from lga.data.dataset import Demonstrations
+    from lga.data.generate import generate_demonstrations
+    from lga.data.record import record
     from lga.errors import InputError
     from lga.evaluate import evaluate
-    from lga.generate import generate_demonstrations
-    from lga.record import record
     from lga.runs import load_run
     from lga.train import train
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from lga.config import Posterior
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.methods import inferred_assignment
 from lga.options import apply

@@ -45,7 +45,7 @@ SCHEDULE_HELP = ("re-task mid-episode: STEP:GOALS;STEP:GOALS, e.g. 0:2,0,1;12:0,
                  "step 0, 0,2,1 from step 12); overrides the scenario's own switching")
 
 
-MAX_GENERATE = 1_000_000  # episodes one `lga generate` writes (and the size cap of lga.data)
+MAX_GENERATE = 1_000_000  # episodes one `lga generate` writes (and the size cap of lga.data.dataset)
 MAX_IMAGE_EPISODES = 20_000  # with --obs image: 6 KiB per step of 3 agents, ~3 GiB in all
 MAX_EVALUATE = 100_000  # episodes one evaluation rolls out at once
 MAX_WORKERS = 256
@@ -124,9 +124,9 @@ def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
         field: the option named in the message ("--episodes").
 
     Raises:
-        InputError: dataset_bytes over lga.data.MAX_DATA_BYTES.
+        InputError: dataset_bytes over lga.data.dataset.MAX_DATA_BYTES.
     """
-    from lga.data import MAX_DATA_BYTES, gib
+    from lga.data.dataset import MAX_DATA_BYTES, gib
 
     need = dataset_bytes(episodes, env)
     if need > MAX_DATA_BYTES:
@@ -166,7 +166,7 @@ def cmd_generate(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.generate import generate_demonstrations
+    from lga.data.generate import generate_demonstrations
 
     _threads(args)
     out = Path(args.out)
@@ -194,8 +194,8 @@ RECORD_ENVS = ("lga", "simple_spread_v3")
 
 
 def cmd_record(args: argparse.Namespace) -> None:
-    """Record demonstrations from a PettingZoo env through `lga.record`: lga's own env with the
-    PD expert, or mpe2's simple_spread_v3 (discrete actions) with lga.spread's controller.
+    """Record demonstrations from a PettingZoo env through `lga.data.record`: lga's own env with the
+    PD expert, or mpe2's simple_spread_v3 (discrete actions) with lga.data.spread's controller.
 
     Args:
         args: the parsed options of `lga record`.
@@ -204,7 +204,7 @@ def cmd_record(args: argparse.Namespace) -> None:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga import __version__
-    from lga.record import record
+    from lga.data.record import record
 
     _threads(args)
     out = Path(args.out)
@@ -226,7 +226,7 @@ def cmd_record(args: argparse.Namespace) -> None:
         meta = {"env": env_config.to_dict(), "expert": {"name": "PDExpert", **expert_config.to_dict()},
                 "noise": expert_config.noise}
     else:
-        from lga.spread import SpreadController, agent_positions, landmarks, make_env
+        from lga.data.spread import SpreadController, agent_positions, landmarks, make_env
 
         n = args.n_agents if args.n_agents is not None else 3
         horizon = args.horizon if args.horizon is not None else 25
@@ -249,7 +249,7 @@ def cmd_record(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
-    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.exchange).
+    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.data.exchange).
 
     Args:
         args: the parsed options of `lga export`.
@@ -257,8 +257,8 @@ def cmd_export(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.data import Demonstrations
-    from lga.exchange import save_flat, to_minari
+    from lga.data.dataset import Demonstrations
+    from lga.data.exchange import save_flat, to_minari
 
     demos = Demonstrations.load(args.data, field="DATA")
     if args.to == "minari":
@@ -285,7 +285,7 @@ def cmd_import(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.exchange import from_minari
+    from lga.data.exchange import from_minari
 
     out = Path(args.out)
     check_new_file(out, args.force)
@@ -323,7 +323,7 @@ def cmd_inspect(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.data import Demonstrations
+    from lga.data.dataset import Demonstrations
 
     path = Path(args.file)
     if path.is_dir():
@@ -393,7 +393,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.data import Demonstrations
+    from lga.data.dataset import Demonstrations
     from lga.evaluate import label_monitor
     from lga.io import check_target
     from lga.lock import hold
@@ -529,7 +529,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
     """
     import numpy as np
 
-    from lga.data import Demonstrations
+    from lga.data.dataset import Demonstrations
     from lga.evaluate import assignment_accuracy
     from lga.io import atomic_write
     from lga.methods import inferred_assignment
@@ -769,10 +769,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_fields(g.add_argument_group("expert"), ExpertConfig)
     g.set_defaults(func=cmd_generate)
 
-    rc = sub.add_parser("record", help="record demonstrations from a PettingZoo env (lga.record)")
+    rc = sub.add_parser("record", help="record demonstrations from a PettingZoo env (lga.data.record)")
     rc.add_argument("--env", required=True, choices=RECORD_ENVS,
                     help="lga: lga's env (PettingZoo adapter) with the PD expert; simple_spread_v3: mpe2's, "
-                         "discrete actions, lga.spread's scripted controller (needs mpe2)")
+                         "discrete actions, lga.data.spread's scripted controller (needs mpe2)")
     rc.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
                     help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
     rc.add_argument("--seed", type=_seed(), default=0, help="recording seed (default: 0)")

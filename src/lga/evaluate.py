@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig, ExpertConfig, ModelConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv
 from lga.env.rollout import Policy, Trajectories, rollout

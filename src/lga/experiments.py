@@ -56,10 +56,10 @@ from lga.config import (
     preset_config,
     scenario_config,
 )
-from lga.data import Demonstrations, checksum
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.evaluate import evaluate, label_monitor
-from lga.generate import generate_demonstrations
 from lga.io import atomic_write, check_target, sweep_temp
 from lga.lock import InUse, hold
 from lga.runs import CHECKPOINT, is_finished, load_run, read_metrics, run_env

@@ -26,7 +26,7 @@ from torch import nn
 from torch.distributions import MultivariateNormal
 
 from lga.config import ModelConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.env.navenv import policy_input
 
 ACT_DIM = 2

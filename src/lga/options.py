@@ -25,7 +25,7 @@ SEED_MAX = 2**32 - 1
 MAX_LIST = 1000  # values of one comma-separated option
 # Accepted ranges of numeric fields, by field name: (low, high, low excluded). Checked when the
 # command line is parsed, so a value that would crash or exhaust memory later never starts a
-# run; the sizes bound what one dataset may hold (lga.data.MAX_DATA_BYTES). Fields the config
+# run; the sizes bound what one dataset may hold (lga.data.dataset.MAX_DATA_BYTES). Fields the config
 # classes check themselves (probabilities, the scenarios' constants) are not repeated here.
 RANGES: dict[str, tuple[float, float, bool]] = {
     # EnvConfig

@@ -30,7 +30,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Rectangle
 
 from lga.config import EnvConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv
 from lga.env.pettingzoo import landmark_color

@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from lga.config import Device, TrainConfig
-from lga.data import Demonstrations, checksum
+from lga.data.dataset import Demonstrations, checksum
 from lga.errors import InputError
 from lga.io import sweep_temp
 from lga.lock import hold

@@ -12,8 +12,8 @@ from dataclasses import replace
 import torch
 
 from lga.config import ModelConfig, preset_config
-from lga.data import Demonstrations, checksum
-from lga.generate import generate_demonstrations
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.generate import generate_demonstrations
 from lga.train import train
 
 torch.set_num_threads(1)

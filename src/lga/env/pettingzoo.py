@@ -281,11 +281,11 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
         """Nothing to release: rendering is offscreen."""
 
 
-# ------------------------------------------------------------------ recording (lga.record)
+# ------------------------------------------------------------------ recording (lga.data.record)
 
 
 def nav_goals(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.record`).
+    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.data.record`).
 
     Args:
         env: the adapter being recorded.
@@ -299,7 +299,7 @@ def nav_goals(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str
 
 
 def nav_positions(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.record`).
+    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.data.record`).
 
     Args:
         env: the adapter being recorded.

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from lga.config import TrainConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.methods.base import Method, TrainingData
 from lga.methods.bc import BehaviourCloning

@@ -16,7 +16,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.methods.candidates import nearest_goals
 from lga.models import GaussianPolicy, Inputs
 

@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from lga.config import TrainConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.env.navenv import random_assignment
 from lga.methods.base import Assignment, Loss, TrainingData
 from lga.models import GaussianPolicy

@@ -14,7 +14,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from lga.config import TrainConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.methods.base import Assignment, Loss, TrainingData, log_likelihood, uniform_weights
 from lga.methods.chain import chain_log_joint, chain_viterbi, switch_rate_m_step
 from lga.models import GaussianPolicy

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from lga.config import Posterior, TrainConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.methods.base import (
     Assignment,
     Loss,

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from lga.config import TrainConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.methods.base import Assignment, Loss, TrainingData
 from lga.models import GaussianPolicy

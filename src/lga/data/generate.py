@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 from lga import __version__
 from lga.config import EnvConfig, ExpertConfig
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.images import ImageView, render_dataset
 from lga.env.navenv import NavEnv, observe

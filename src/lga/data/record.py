@@ -22,9 +22,8 @@ import numpy as np
 from gymnasium import spaces
 from tqdm import tqdm
 
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.errors import InputError
-from lga.surface import callable_module
 
 Reader = Callable[[Any, dict[str, Any], dict[str, Any]], Any]  # (env, observations, infos) -> array
 ObservationFn = Callable[[Any], Any]  # one agent's observation -> an array
@@ -208,7 +207,7 @@ def _demonstrations(recorded: list[_Episode], n_actions: int | None, act_shape: 
         act = act.reshape(*act.shape[:3], int(np.prod(act_shape))).astype(np.float32)
     else:
         act = act.astype(np.int64)
-    source = {"recorded_with": "lga.record", "env": str((getattr(env, "metadata", None) or {}).get(
+    source = {"recorded_with": "lga.data.record", "env": str((getattr(env, "metadata", None) or {}).get(
         "name", type(env).__name__)), "seed": seed}
     meta = {"source": source, **(metadata or {})}
     return Demonstrations.from_arrays(
@@ -219,6 +218,3 @@ def _demonstrations(recorded: list[_Episode], n_actions: int | None, act_shape: 
         terminations=_pad([ep.term for ep in recorded], h),
         truncations=_pad([ep.trunc for ep in recorded], h),
         lengths=lengths if (lengths != h).any() else None, n_actions=n_actions, metadata=meta)
-
-
-callable_module(__name__)  # `from lga import record` calls record() (lga.surface)

@@ -3,7 +3,7 @@
 mpe2's agents cover landmarks with no assignment of their own; `SpreadController` gives each
 episode one (a uniformly random injective map agents -> landmarks, drawn from the episode's
 seed) and drives agent i to landmark z_i with the discrete action closest to a braking
-controller's wish, so a dataset recorded through `lga.record` is goal-conditioned with a hidden
+controller's wish, so a dataset recorded through `lga.data.record` is goal-conditioned with a hidden
 assignment, and lga must recover it. mpe2 is an optional dependency (the `test` extra): it is
 imported only when an env is made.
 """
@@ -121,7 +121,7 @@ class SpreadController:
         return {a: int(u) for a, u in zip(self.agents, actions, strict=True)}
 
     def assignments(self, env: Any, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-        """z^t for `lga.record`: the episode's assignment (fixed within it).
+        """z^t for `lga.data.record`: the episode's assignment (fixed within it).
 
         Args:
             env: not read.

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from lga.data import Demonstrations
+from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.io import atomic_write
 
@@ -217,7 +217,7 @@ def to_minari(demos: Demonstrations, dataset_id: str, root: str | Path | None = 
                 dataset_id, _episode_buffers(demos), observation_space=obs_space, action_space=act_space,
                 algorithm_name=str(demos.metadata.get("expert", {}).get("name", "lga")), author="lga",
                 description=description or "lga demonstrations: Dict spaces of the agents, goals / "
-                "positions / per-agent rewards in infos (lga.exchange)", jpeg_encoding=False)
+                "positions / per-agent rewards in infos (lga.data.exchange)", jpeg_encoding=False)
         except ValueError as e:
             raise InputError(f"--dataset-id {dataset_id}: Minari refused it ({e})") from None
         dataset.storage.update_metadata({LGA_KEY: json.dumps(lga_metadata(demos), sort_keys=True)})
