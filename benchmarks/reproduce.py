@@ -24,7 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from lga.experiments import GridConfig, reproduce
+from lga.experiments.grid import GridConfig
+from lga.experiments.runner import reproduce
 
 
 def timed(out: Path, grid: GridConfig, workers: int) -> tuple[float, list[dict]]:

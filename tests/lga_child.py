@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-PRELOAD = ["lga.cli", "lga.train", "lga.experiments", "lga.evaluate", "lga.data.generate", "lga.plots",
+PRELOAD = ["lga.cli", "lga.train", "lga.experiments.runner", "lga.evaluate", "lga.data.generate", "lga.plots",
            "lga_child"]
 _context: Any = None
 
@@ -147,7 +147,7 @@ def _pause(pause_at: tuple[int, float]) -> None:
 
 def _count_trainings(log: str) -> None:
     """Append the run folder of every train() the grid calls to `log` (one line each)."""
-    import lga.experiments as ex
+    import lga.experiments.runner as ex
 
     real = ex.train
 
@@ -193,7 +193,7 @@ def _fork_and_watch(pid_file: str) -> None:
     parent = os.getpid()
     child = os.fork()
     if child == 0:
-        from lga.experiments import die_with_parent
+        from lga.experiments.runner import die_with_parent
 
         die_with_parent(parent, use_prctl=False)
         time.sleep(60)

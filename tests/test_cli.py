@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import lga.experiments
+import lga.experiments.grid
+import lga.experiments.runner
 from lga.cli import build_parser, main
 from lga.config import EnvConfig
 from lga.data.dataset import Demonstrations
@@ -124,10 +125,10 @@ def test_demo_runs_the_quick_grid(tmp_path: Path, monkeypatch, capsys):
         seen.update(out=out, grid=grid, **kwargs)
         return []
 
-    monkeypatch.setattr(lga.experiments, "reproduce", fake_reproduce)
+    monkeypatch.setattr(lga.experiments.runner, "reproduce", fake_reproduce)
     monkeypatch.setattr("lga.plots.plot_all", lambda out: [])
     assert main(["demo", "--out", str(tmp_path / "demo"), "--workers", "1"]) == 0
-    assert seen["grid"] == lga.experiments.QUICK and seen["out"] == str(tmp_path / "demo")
+    assert seen["grid"] == lga.experiments.grid.QUICK and seen["out"] == str(tmp_path / "demo")
     assert seen["workers"] == 1
 
 

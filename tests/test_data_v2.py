@@ -218,7 +218,7 @@ def test_unknown_format_version_is_refused(tmp_path: Path):
 
 
 def test_a_format1_grid_dataset_is_extended_in_format1(tmp_path: Path):
-    from lga.experiments import DATA_SEED_OFFSET, GridConfig, dataset_path, seed_dataset
+    from lga.experiments.grid import DATA_SEED_OFFSET, GridConfig, dataset_path, seed_dataset
 
     grid = GridConfig()
     path = dataset_path(tmp_path, 0, grid)

@@ -19,7 +19,10 @@ from lga.config import ModelConfig
 from lga.data.dataset import checksum
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
-from lga.experiments import DATA_SEED_OFFSET, GridConfig, done_cells, markdown_table, reproduce, summarise
+from lga.experiments.grid import DATA_SEED_OFFSET, GridConfig
+from lga.experiments.records import done_cells
+from lga.experiments.runner import reproduce
+from lga.experiments.tables import markdown_table, summarise
 
 TINY = GridConfig(methods=("bc", "lga"), demos=(20, 30), seeds=(0, 1), eval_episodes=10,
                   overrides=dict(iterations=2, max_iterations=None, steps_per_iteration=20, batch_size=256,
@@ -56,7 +59,7 @@ def test_grid_writes_one_record_per_cell(local_records):
 
 
 def test_interrupted_sweep_resumes_and_skips_finished_cells(local_records, tmp_path: Path, monkeypatch):
-    import lga.experiments as ex
+    import lga.experiments.runner as ex
 
     calls = []
     real = ex.run_cell
@@ -176,7 +179,7 @@ def test_tables_hold_records_from_an_older_lga_that_lack_a_newer_field(local_rec
     import csv
     import shutil
 
-    from lga.experiments import write_tables
+    from lga.experiments.records import write_tables
 
     out, records = local_records
     copy = tmp_path / "R"

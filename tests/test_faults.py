@@ -59,7 +59,6 @@ from lga.config import ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
-from lga.experiments import die_with_parent  # noqa: F401 - the watchdog child imports it
 from lga.io import temp_files
 from lga.lock import owner
 from lga.runs import (

@@ -21,7 +21,8 @@ from PIL import Image, ImageSequence
 from lga.config import EnvConfig, ModelConfig
 from lga.env.expert import PDExpert
 from lga.errors import InputError
-from lga.experiments import GridConfig, reproduce
+from lga.experiments.grid import GridConfig
+from lga.experiments.runner import reproduce
 from lga.plots import (
     FIG3_SCENE,
     build_fig2,

@@ -13,7 +13,7 @@ import torch
 
 from lga.config import METHODS, MethodName, ModelConfig, preset_config
 from lga.data.generate import generate_demonstrations
-from lga.experiments import git_commit
+from lga.experiments.records import git_commit
 from lga.methods import REGISTRY
 from lga.methods.base import Assignment, Loss, TrainingData, uniform_weights
 from lga.models import GaussianPolicy

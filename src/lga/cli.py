@@ -575,7 +575,7 @@ def grid_configs(args: argparse.Namespace) -> list[Any]:
     Returns:
         The GridConfigs, in order.
     """
-    from lga.experiments import QUICK, SUITES, GridConfig
+    from lga.experiments.grid import QUICK, SUITES, GridConfig
 
     if args.suite is not None:
         return [grid_config(args, base) for base in SUITES[args.suite]]
@@ -595,7 +595,7 @@ def grid_config(args: argparse.Namespace, base: Any) -> Any:
     Raises:
         InputError: a value a config refuses (checked before anything is written).
     """
-    from lga.experiments import GridConfig
+    from lga.experiments.grid import GridConfig
 
     changes = given(args, GridConfig, skip=("overrides", "env"))
     env = env_changes(args, skip=("scenario",))
@@ -621,7 +621,8 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.experiments import markdown_table, reproduce, summarise
+    from lga.experiments.runner import reproduce
+    from lga.experiments.tables import markdown_table, summarise
 
     grids = grid_configs(args)
     for grid in grids:
@@ -850,7 +851,7 @@ def build_parser() -> argparse.ArgumentParser:
     _threads_option(f)
     f.set_defaults(func=cmd_infer)
 
-    from lga.experiments import GridConfig
+    from lga.experiments.grid import GridConfig
 
     r = sub.add_parser("reproduce", help="run the paper's grid (Fig. 2) and write results and figures")
     r.add_argument("--out", required=True, help="results folder; finished cells there are skipped")

@@ -1,7 +1,7 @@
 """Configuration dataclasses: every default of the environment, the expert, the decoder and
 training, each field documented where it is declared (the CLI's --help is built from these).
 
-Grid-level settings live with the grid (`lga.experiments.GridConfig`); the named training
+Grid-level settings live with the grid (`lga.experiments.grid.GridConfig`); the named training
 presets are `preset_config`.
 """
 

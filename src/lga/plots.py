@@ -37,7 +37,9 @@ from lga.env.pettingzoo import landmark_color
 from lga.env.rollout import Policy, Trajectories, rollout
 from lga.errors import InputError
 from lga.evaluate import episode_scores
-from lga.experiments import check_record, dataset_path, summarise
+from lga.experiments.grid import dataset_path
+from lga.experiments.records import check_record
+from lga.experiments.tables import summarise
 from lga.io import atomic_write
 from lga.methods.base import TrainingData, log_likelihood, uniform_log_prior
 from lga.methods.lga import assignment_posterior, e_step
