@@ -126,7 +126,7 @@ def test_demo_runs_the_quick_grid(tmp_path: Path, monkeypatch, capsys):
         return []
 
     monkeypatch.setattr(lga.experiments.runner, "reproduce", fake_reproduce)
-    monkeypatch.setattr("lga.plots.plot_all", lambda out: [])
+    monkeypatch.setattr("lga.plots.figures.plot_all", lambda out: [])
     assert main(["demo", "--out", str(tmp_path / "demo"), "--workers", "1"]) == 0
     assert seen["grid"] == lga.experiments.grid.QUICK and seen["out"] == str(tmp_path / "demo")
     assert seen["workers"] == 1

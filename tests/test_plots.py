@@ -1,4 +1,4 @@
-"""Figures (lga.plots) and GIFs (lga.render) from a tiny reproduce results folder.
+"""Figures (lga.plots) and GIFs (lga.plots.render) from a tiny reproduce results folder.
 
 One module-scoped grid of tiny models (a few seconds on a CPU) stands in for a real sweep: the
 tests check that every figure is written as a valid PNG and PDF, shows what it should (one
@@ -23,20 +23,10 @@ from lga.env.expert import PDExpert
 from lga.errors import InputError
 from lga.experiments.grid import GridConfig
 from lga.experiments.runner import reproduce
-from lga.plots import (
-    FIG3_SCENE,
-    build_fig2,
-    build_fig3,
-    cell_runs,
-    fig2,
-    fig3,
-    fig_assignment,
-    load_cell_run,
-    plot_all,
-    steps_from_switch,
-    switch_accuracy,
-)
-from lga.render import render_gif
+from lga.plots.analysis import cell_runs, load_cell_run, steps_from_switch, switch_accuracy
+from lga.plots.figures import plot_all
+from lga.plots.paper import FIG3_SCENE, build_fig2, build_fig3, fig2, fig3, fig_assignment
+from lga.plots.render import render_gif
 
 GRID = GridConfig(methods=("bc", "lga", "oracle"), demos=(20, 40), seeds=(0, 1), eval_episodes=10,
                   overrides=dict(iterations=2, max_iterations=None, steps_per_iteration=20, batch_size=256,

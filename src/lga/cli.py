@@ -636,14 +636,14 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     print(markdown_table(summarise(records)))
     print(f"{len(records)} cells in {args.out}/results.csv ({time.perf_counter() - t0:.0f} s this run)")
     if not args.no_plot:
-        from lga.plots import plot_all
+        from lga.plots.figures import plot_all
 
         for path in plot_all(args.out):
             print(f"wrote {path}")
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
-    """`lga plot RESULTS`: the figures of a results folder (lga.plots.plot_all).
+    """`lga plot RESULTS`: the figures of a results folder (lga.plots.figures.plot_all).
 
     Args:
         args: the parsed options of `lga plot`.
@@ -651,7 +651,7 @@ def cmd_plot(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.plots import plot_all
+    from lga.plots.figures import plot_all
 
     for path in plot_all(args.results, args.out):
         print(f"wrote {path}")
@@ -666,7 +666,7 @@ def cmd_render(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.render import render_gif
+    from lga.plots.render import render_gif
     from lga.runs import load_run, run_env
 
     _threads(args)
