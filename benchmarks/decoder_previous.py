@@ -29,7 +29,8 @@ def _log_prob(model: GaussianPolicy, x: torch.Tensor, action: torch.Tensor) -> t
 def log_likelihood(model: GaussianPolicy, obs: torch.Tensor, goals: torch.Tensor,
                    actions: torch.Tensor) -> torch.Tensor:
     """log N(a_i^t; mu_ik^t, Sigma_ik^t): obs [T, N, D], goals [T, K, 2], actions [T, N, 2]
-    -> [T, N, K] (diagonal covariance)."""
+    -> [T, N, K] (diagonal covariance).
+    """
     t, n, _ = obs.shape
     k = goals.shape[1]
     steps = max(1, CHUNK // (n * k))

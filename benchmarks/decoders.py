@@ -43,7 +43,8 @@ def spread_data(episodes: int, seed: int) -> Demonstrations:
 
 def spread_reward(policy: Callable[[Any, dict[str, Any]], dict[str, int]], episodes: int, seed: int) -> float:
     """Mean team reward (the agents' rewards summed over the episode) of a policy in mpe2's
-    simple_spread_v3 on held-out seeds; the policy gets the controller (its episode assignment)."""
+    simple_spread_v3 on held-out seeds; the policy gets the controller (its episode assignment).
+    """
     from lga.data.record import episode_seeds
     from lga.data.spread import SpreadController, make_env
 

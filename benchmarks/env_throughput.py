@@ -76,6 +76,8 @@ Runner = Callable[[int], float]
 
 @dataclass
 class Row:
+    """One measured row of the table."""
+
     implementation: str
     n_agents: int
     batch_size: int
@@ -199,7 +201,8 @@ def jaxmarl_runner(n: int, batch: int, seed: int) -> Runner:
 def step_bytes(n: int, batch: int, itemsize: int = 4) -> int:
     """The least bytes one fused step touches at N = K agents: read pos, vel, action [B, N, 2],
     goals [B, K, 2] and the assignment [B, N] (int64); write pos, vel, the observation
-    [B, N, D], the reward [B, N], the contact counts [B, N] (int64) and the goals' copy."""
+    [B, N, D], the reward [B, N], the contact counts [B, N] (int64) and the goals' copy.
+    """
     d = EnvConfig(n_agents=n, n_goals=n).obs_dim
     xy = batch * n * 2 * itemsize
     read = 3 * xy + xy + batch * n * 8
@@ -242,7 +245,8 @@ def jaxmarl_available() -> bool:
 def previous_navenv() -> type | None:
     """The NavEnv of main at PREVIOUS_REF, read from this repository's git history and imported as
     the module `navenv_previous` (it needs only lga.config.EnvConfig, whose fields it reads are
-    unchanged); None where git or the history is missing (an sdist, a shallow clone)."""
+    unchanged); None where git or the history is missing (an sdist, a shallow clone).
+    """
     repo = Path(__file__).resolve().parent.parent
     shown = subprocess.run(["git", "-C", str(repo), "show", f"{PREVIOUS_REF}:src/lga/env/navenv.py"],
                            capture_output=True, text=True)

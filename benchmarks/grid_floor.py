@@ -42,7 +42,8 @@ from lga.methods.base import SCORE_ROWS
 
 def matmul_rate(rows: int, hidden: int, rounds: int, dtype: torch.dtype = torch.float32) -> float:
     """FLOP/s of [rows, h] @ [h, h] on the current thread count, the best of rounds (a floor must
-    not be raised by a round that another process slowed)."""
+    not be raised by a round that another process slowed).
+    """
     a, b = torch.randn(rows, hidden, dtype=dtype), torch.randn(hidden, hidden, dtype=dtype)
     out = torch.empty(rows, hidden, dtype=dtype)
     repeats = max(1, int(2e9 / (2 * rows * hidden * hidden)))  # ~2 GFLOP per round

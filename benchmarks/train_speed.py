@@ -1,4 +1,4 @@
-"""Training cost: E-step and M-step time per EM iteration against the previous implementation
+r"""Training cost: E-step and M-step time per EM iteration against the previous implementation
 and a matmul rate, and time per iteration and peak memory against N, all in one run.
 
 For each number of agents N (``--agents``, default 3, 10, 20; N > 3 in the scaled arena,
@@ -28,7 +28,7 @@ ref REF's source (exported with ``git archive``, on PYTHONPATH) and the ratios R
 
     .venv/bin/python benchmarks/train_speed.py --agents 3 --rounds 3
     .venv/bin/python benchmarks/train_speed.py --agents 3,10,20 --memory
-    .venv/bin/python benchmarks/train_speed.py --agents 10,20,50 --rounds 0 --memory --against main \\
+    .venv/bin/python benchmarks/train_speed.py --agents 10,20,50 --rounds 0 --memory --against main \
         --memory-episodes 500,500,50     # peak memory and s/iteration against main's code
     .venv/bin/python benchmarks/train_speed.py --coverage --agents 10,20,50   # pruning's reach
 """
@@ -212,7 +212,8 @@ print(json.dumps({"maxrss_mb": peak_rss_mb(),
 
 def source_of(ref: str, folder: Path) -> Path:
     """The package source of git ref `ref` of this repository, exported under folder (for
-    PYTHONPATH): the baseline a --memory row is measured against."""
+    PYTHONPATH): the baseline a --memory row is measured against.
+    """
     out = folder / f"src-{ref.replace('/', '_')}"
     if not out.is_dir():
         out.mkdir(parents=True)

@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-PRELOAD = ["lga.cli", "lga.train", "lga.experiments.runner", "lga.evaluate", "lga.data.generate", "lga.plots",
-           "lga_child"]
+PRELOAD = ["lga.cli.main", "lga.train", "lga.experiments.runner", "lga.evaluate", "lga.data.generate",
+           "lga.plots.figures", "lga_child"]
 _context: Any = None
 
 
@@ -178,7 +178,7 @@ def _run(argv: list[str], out: str, err: str, kill_at: tuple[str, int, int] | No
         _count_trainings(count_log)
     if pause_at is not None:
         _pause(pause_at)
-    from lga.cli import main
+    from lga.cli.main import main
 
     code = main(argv)
     sys.stdout.flush()

@@ -11,7 +11,7 @@ import pytest
 
 import lga.experiments.grid
 import lga.experiments.runner
-from lga.cli import build_parser, main
+from lga.cli.main import build_parser, main
 from lga.config import EnvConfig
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
@@ -38,7 +38,7 @@ def test_every_config_field_is_an_option_with_help_and_default():
     assert "(paper preset: 0.0005) (default: 0.001)" in " ".join(text.split())
     args = parser.parse_args(["train", "--method", "lga", "--data", "d", "--out", "o", "--lr", "0.01",
                               "--hidden", "8", "--posterior", "step", "--no-one-goal-per-agent"])
-    from lga.cli import train_config
+    from lga.cli.run_verbs import train_config
 
     cfg = train_config(args)
     assert (cfg.lr, cfg.model.hidden, cfg.one_goal_per_agent, cfg.iterations) == (0.01, 8, False, 10)
@@ -186,7 +186,7 @@ def test_a_run_written_before_later_config_fields_still_evaluates(tmp_path: Path
                                  EnvConfig(scenario="relay", n_agents=2, n_goals=4, horizon=9)],
                          ids=["paper", "k-above-n", "relay"])
 def test_the_size_check_counts_every_array_a_generated_dataset_holds(env: EnvConfig):
-    from lga.cli import dataset_bytes
+    from lga.cli.common import dataset_bytes
 
     demos = generate_demonstrations(3, seed=0, env_config=env)
     assert dataset_bytes(3, env) == sum(a.nbytes for a in demos.arrays().values())

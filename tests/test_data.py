@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lga.cli import main
+from lga.cli.main import main
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lga.cli import main
+from lga.cli.main import main
 from lga.data.dataset import Demonstrations, checksum
 from lga.data.exchange import from_minari, per_agent_trajectories, save_flat, to_minari
 from lga.data.generate import generate_demonstrations

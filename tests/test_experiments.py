@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lga.cli import main
+from lga.cli.main import main
 from lga.config import ModelConfig
 from lga.data.dataset import checksum
 from lga.data.generate import generate_demonstrations

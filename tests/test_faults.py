@@ -54,7 +54,8 @@ from hostile import (
     snapshot,
 )
 
-from lga.cli import json_safe, main
+from lga.cli.common import json_safe
+from lga.cli.main import main
 from lga.config import ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations

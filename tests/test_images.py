@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lga.cli import main
+from lga.cli.main import main
 from lga.config import ModelConfig
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations

@@ -14,7 +14,8 @@ import pytest
 import torch
 from torch import nn
 
-from lga.cli import build_parser, grid_configs, main
+from lga.cli.grid_verbs import grid_configs
+from lga.cli.main import build_parser, main
 from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations

@@ -164,7 +164,7 @@ def test_torch_is_not_needed_by_readers():
 
 
 def test_cli_record(tmp_path, capsys):
-    from lga.cli import main
+    from lga.cli.main import main
 
     out = tmp_path / "spread.npz"
     assert main(["record", "--env", "simple_spread_v3", "--episodes", "3", "--out", str(out), "--quiet"]) == 0

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from lga.cli import main
+from lga.cli.main import main
 from lga.data.generate import generate_demonstrations
 
 TINY = ["--iterations", "1", "--steps-per-iteration", "2", "--hidden", "8", "--quiet"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from lga.cli import build_parser, main
+from lga.cli.main import build_parser, main
 from lga.config import SCENARIOS, EnvConfig, scenario_config
 from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert

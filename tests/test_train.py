@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lga.cli import main
+from lga.cli.main import main
 from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations

@@ -130,7 +130,8 @@ class EnvConfig:
 @dataclass(frozen=True)
 class ExpertConfig:
     """Scripted PD expert with short-range repulsion; gains chosen by a grid search on
-    success rate and collisions (see DESIGN.md)."""
+    success rate and collisions (see DESIGN.md).
+    """
 
     kp: float = opt(8.0, "expert: gain on the offset to the landmark")
     kd: float = opt(2.0, "expert: gain on the velocity")
@@ -184,7 +185,8 @@ def default_threads() -> int:
 @dataclass(frozen=True)
 class TrainConfig:
     """How one method is trained. `iterations` are EM steps for lga and hard-em, and rounds of
-    the same fixed-length M-step for bc and oracle."""
+    the same fixed-length M-step for bc and oracle.
+    """
 
     method: MethodName = opt("lga", "learning method")
     preset: PresetName = opt("default", "named defaults: default, or paper (Appendix C verbatim)")

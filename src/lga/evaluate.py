@@ -27,6 +27,8 @@ N_RANDOM_NETS = 5
 
 @dataclass
 class PolicyScore:
+    """A policy's scores over the evaluation episodes."""
+
     team_reward: float  # mean over episodes of the summed reward of all agents and steps
     success: float  # share of agents within success_radius of their landmark at the end
     final_distance: float  # mean distance to the assigned landmark at the end

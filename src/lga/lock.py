@@ -36,7 +36,8 @@ def _key(folder: Path) -> str:
 
 def _open_lock(folder: Path, flags: int) -> int:
     """Open FOLDER/.lock without following a symbolic link there: a link planted in a run folder
-    must not make lga truncate or write the file it points to."""
+    must not make lga truncate or write the file it points to.
+    """
     path = folder / LOCK
     try:
         fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0), 0o666)
@@ -181,7 +182,8 @@ def hold(folder: str | Path, what: str, shared: bool = False, wait: bool = False
 
 def _forget_in_child() -> None:
     """A forked child does not own its parent's folders: close its copies of the lock files
-    (the parent's locks stay: a flock lives until every copy of its file is closed)."""
+    (the parent's locks stay: a flock lives until every copy of its file is closed).
+    """
     for fd, _, _ in _held.values():
         with contextlib.suppress(OSError):
             os.close(fd)

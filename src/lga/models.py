@@ -37,7 +37,8 @@ EGOCENTRIC = "egocentric-image"  # metadata["observation"]["kind"] of `lga gener
 
 class Inputs(NamedTuple):
     """What the decoder reads for R rows: obs [R, *obs_shape], features [R, F] or None, and the
-    goal input [R, G] (relative to the agent where positions are known)."""
+    goal input [R, G] (relative to the agent where positions are known).
+    """
 
     obs: torch.Tensor
     features: torch.Tensor | None
@@ -122,7 +123,8 @@ class DecoderSpec:
 
 class ConvEncoder(nn.Module):
     """A small conv net for image observations: [..., C, H, W] (uint8 0..255 or float) ->
-    [..., IMAGE_FEATURES]; two stride-2 convolutions, then a linear layer."""
+    [..., IMAGE_FEATURES]; two stride-2 convolutions, then a linear layer.
+    """
 
     def __init__(self, shape: tuple[int, ...]) -> None:
         super().__init__()

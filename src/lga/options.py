@@ -121,7 +121,8 @@ def _listed(parse: Callable[[str], Any], choices: tuple[Any, ...] | None, flag: 
 
 def _scalar(kind: Any, flag: str, name: str = "") -> tuple[Callable[[str], Any], tuple[Any, ...] | None]:
     """(parser, choices) of a scalar annotation: int, float, str or a Literal of them; numbers
-    are range-checked by RANGES[name]."""
+    are range-checked by RANGES[name].
+    """
     if typing.get_origin(kind) is Literal:
         return str, typing.get_args(kind)
     if kind in (int, float):

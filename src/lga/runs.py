@@ -192,7 +192,8 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 def _load_torch_file(path: Path, what: str) -> dict[str, Any]:
     """torch.load(weights_only=True) of a file whose zip directory was checked first: at most
     MAX_CHECKPOINT_BYTES, stored entries only (torch writes no compressed ones), so what it
-    holds can be no larger than the file."""
+    holds can be no larger than the file.
+    """
     fix = RETRAIN
     if not path.exists():
         raise InputError(f"{path}: {what} not found; train the run first (lga train --out ...)")

@@ -1,5 +1,6 @@
 """Modules that are also their own main function, so `from lga import train` gives a callable
-while `lga.train.m_step` (and `import lga.train`) keep working."""
+while `lga.train.m_step` (and `import lga.train`) keep working.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from typing import Any
 
 class CallableModule(types.ModuleType):
     """A module called as the function of its own name (looked up at call time, so patching
-    the function patches the call)."""
+    the function patches the call).
+    """
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         return getattr(self, self.__name__.rsplit(".", 1)[-1])(*args, **kwargs)

@@ -45,7 +45,8 @@ MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of 
 
 def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted mean loss of rows: -log pi(a | o, g) (eq. 8), or behaviour cloning's squared
-    error of the mean action (its cross-entropy, -log pi, for discrete actions)."""
+    error of the mean action (its cross-entropy, -log pi, for discrete actions).
+    """
     if kind == "nll" or model.spec.discrete:
         per_row = -model.log_prob(x, a)
     else:
@@ -201,6 +202,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
 
 @dataclass
 class TrainResult:
+    """The trained decoder and what training recorded."""
+
     model: GaussianPolicy
     metrics: list[dict[str, float]]
     restart: int = 0  # which EM restart training went on from (TrainConfig.restarts)
@@ -481,7 +484,8 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
     M-steps on little data do not leave the final decoder underfitted. Nothing happens when
     the run already had that many (the cap did not bind) or M-steps run to a tolerance. It
     starts from the last checkpoint's state, so a resume redoes it to the same bits; its row
-    is not checkpointed."""
+    is not checkpointed.
+    """
     remaining = cfg.iterations * cfg.steps_per_iteration - sum(int(r["m_steps"]) for r in s.metrics)
     if cfg.tol is not None or remaining <= 0:
         return

@@ -787,7 +787,8 @@ def check_zip_directory(fp: IO[bytes], size: int, where: str, fix: str = FIX_FIL
 
 def _entries(zf: zipfile.ZipFile, size: int, where: str) -> dict[str, zipfile.ZipInfo]:
     """The entries lga reads, each checked: plain deflate or stored, not encrypted, within the
-    limits, and all together not out of proportion to the file's size (a zip bomb)."""
+    limits, and all together not out of proportion to the file's size (a zip bomb).
+    """
     wanted = {"metadata.json", *(f"{n}.npy" for n in ARRAY_NAMES)}
     found: dict[str, zipfile.ZipInfo] = {}
     for info in zf.infolist():
@@ -818,7 +819,8 @@ def _entries(zf: zipfile.ZipFile, size: int, where: str) -> dict[str, zipfile.Zi
 
 def _read_npy(f: IO[bytes], info: zipfile.ZipInfo, where: str) -> np.ndarray:
     """One .npy entry: its header checked against the entry's size, then read in chunks into
-    an array of exactly that size (never more than the header promised and the entry holds)."""
+    an array of exactly that size (never more than the header promised and the entry holds).
+    """
     name = f"{where}: {info.filename}"
     version = np.lib.format.read_magic(f)
     if version == (1, 0):

@@ -121,6 +121,8 @@ class Trajectories:
 
 @dataclass
 class StepResult:
+    """What one step of B episodes returns."""
+
     obs: torch.Tensor  # [B, N, obs_dim]
     goals: torch.Tensor  # [B, K, 2]
     reward: torch.Tensor  # [B, N]
@@ -299,7 +301,8 @@ def _empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | st
     """torch.empty, with a large CPU buffer taken from numpy's allocator, which asks Linux for
     transparent huge pages (madvise): a fresh [B, N, D] observation or a rollout's records are
     written once, and at 4 KiB per page fault the faults cost as much as the writes (measured:
-    N = 20, B = 16 384, a step 62 -> 35 ms). The values are the same either way."""
+    N = 20, B = 16 384, a step 62 -> 35 ms). The values are the same either way.
+    """
     if torch.device(device).type != "cpu" or math.prod(shape) * dtype.itemsize < HUGE_PAGE_BYTES:
         return torch.empty(shape, dtype=dtype, device=device)
     return torch.from_numpy(np.empty(shape, dtype=torch.empty((), dtype=dtype).numpy().dtype))
@@ -312,7 +315,8 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 def _words(t: torch.Tensor) -> np.ndarray:
     """A contiguous CPU float tensor [..., 2m] as a numpy view of m complex (x, y) words
-    [..., m], or [...] where m = 1."""
+    [..., m], or [...] where m = 1.
+    """
     a = _np(t)
     words = a.view(np.complex64 if a.dtype == np.float32 else np.complex128)
     return words.reshape(words.shape[:-1]) if a.shape[-1] == 2 else words
@@ -322,7 +326,8 @@ def _words(t: torch.Tensor) -> np.ndarray:
 def _small_batch_sqrt(n_agents: int, dtype: str) -> int:
     """MKL's sqrt address for `kernels.small_step_kernel` at N agents in `dtype`, once its
     one-call step (and reset) proved bit-identical to the four-pass step on a crowded probe
-    scene; 0 where it is not available or not identical (then the four-pass step is used)."""
+    scene; 0 where it is not available or not identical (then the four-pass step is used).
+    """
     k = _numba_kernels()
     np_dtype = np.dtype(dtype)
     address = k.mkl_sqrt_address(np_dtype) if k is not None else 0
@@ -391,7 +396,8 @@ class _Chunk:
     """The fused step's buffers for the episodes lo .. hi - 1 (W = hi - lo of them): two pair
     buffers [P, W], "dist" (the squared distances until torch's sqrt turns them, in place, into
     distances) and "softplus" (x = (2 r - d) / margin until torch turns it into softplus(x)),
-    and two batch-last state rows [4, N, W] of (x, y, v_x, v_y), the current one first."""
+    and two batch-last state rows [4, N, W] of (x, y, v_x, v_y), the current one first.
+    """
 
     def __init__(self, lo: int, hi: int, n_agents: int, dtype: torch.dtype) -> None:
         self.lo, self.hi = lo, hi
@@ -407,11 +413,12 @@ class _Chunk:
         torch.sqrt(self.pairs["dist"], out=self.pairs["dist"])
 
     def softplus(self, kernels: Any, zero: torch.Tensor, vector: int) -> None:
-        """x -> softplus(x) = logaddexp(0, x) in the softplus buffer (in place), bit for bit as
+        """Softplus(x) = logaddexp(0, x) in the softplus buffer (in place), bit for bit as
         one torch call over it on one thread. Where the buffer is long, torch sees only the
         elements whose softplus is not exactly 0 (`kernels.compact_kernel`), gathered into
         whole SIMD vectors (`vector` elements; 0 where unknown), and, apart, the buffer's last
-        numel % vector elements, which torch's loop computes one by one."""
+        numel % vector elements, which torch's loop computes one by one.
+        """
         x = self.pairs["softplus"]
         numel = x.numel()
         if vector == 0 or numel < 4096:
@@ -659,7 +666,8 @@ class NavEnv:
 
     def _load(self, pos: torch.Tensor, vel: torch.Tensor) -> None:
         """Fill each chunk's current rows and pair distances from pos, vel [B, N, 2]; the
-        sqrt is torch's (see `lga.env.kernels`)."""
+        sqrt is torch's (see `lga.env.kernels`).
+        """
         pos_w, vel_w = _words(pos.contiguous()), _words(vel.contiguous())
         for c in self._chunks:
             self._kernels.load_state_kernel(pos_w[c.lo:c.hi], vel_w[c.lo:c.hi], c.rows[0])
@@ -669,7 +677,8 @@ class NavEnv:
     def _show(self, obs: np.ndarray, reward: np.ndarray, hits: np.ndarray,
               with_reward: bool) -> None:
         """Observation, contacts (and reward) of the current rows, whose pair distances are in
-        the dist buffers; then softplus(x) of those pairs for the next step's forces."""
+        the dist buffers; then softplus(x) of those pairs for the next step's forces.
+        """
         s = self.state
         goals_w, z = _words(s.goals.contiguous()), _np(s.assignment.contiguous())
         for c in self._chunks:
@@ -685,7 +694,8 @@ class NavEnv:
         on where an element falls in its loop (vectorised part or tail, per thread). With one
         thread and chunks a multiple of 64 wide (`kernels.chunks`) every element is in the
         vectorised part either way, so each chunk may go alone (per_chunk); otherwise the
-        chunks' x are laid out as [P, B] for one call."""
+        chunks' x are laid out as [P, B] for one call.
+        """
         one_thread = torch.get_num_threads() == 1
         if len(self._chunks) == 1 or (per_chunk and one_thread):
             for c in self._chunks:
@@ -698,7 +708,8 @@ class NavEnv:
 
     def _mark_synced(self, pos: torch.Tensor, vel: torch.Tensor) -> None:
         """Record that the rows and pair buffers hold the state (pos, vel). Not for inference
-        tensors, which have no version counter to detect a later change."""
+        tensors, which have no version counter to detect a later change.
+        """
         if pos.is_inference() or vel.is_inference():
             self._synced_with = None
         else:
@@ -805,7 +816,8 @@ class NavEnv:
 
     def _scenario_end_of_step(self, s: NavState, reward: torch.Tensor) -> torch.Tensor:
         """The scenario's hooks at the end of a step (lga.env.scenarios): its reward bonus, from the
-        distance after the move to the landmark acted on, then z^{t+1} and G^{t+1}."""
+        distance after the move to the landmark acted on, then z^{t+1} and G^{t+1}.
+        """
         if self._has_bonus:
             bonus = self.dynamics.reward_bonus(self._goal_distance(s))
             if bonus is not None:
@@ -837,7 +849,8 @@ class NavEnv:
 
     def _per_agent(self, pair_values: torch.Tensor, sign: int) -> torch.Tensor:
         """Per-pair values v_p [P, 2, B] -> [N, N-1, 2, B]: for agent i and its m-th other agent
-        j, sign * v_p if i is the pair's first agent, -sign * v_p if its second (exact)."""
+        j, sign * v_p if i is the pair's first agent, -sign * v_p if its second (exact).
+        """
         n = self.config.n_agents
         signed = pair_values.index_select(0, self._partner) * self._side[sign]
         return signed.view(n, n - 1, *pair_values.shape[1:])
@@ -851,7 +864,8 @@ class NavEnv:
 
     def _observe(self, pos: torch.Tensor, vel: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """`observe(pos, vel)` [B, N, D], with the relative positions p_j - p_i taken from the
-        pair offsets delta = p_i - p_j [P, 2, B] (the negation is exact)."""
+        pair offsets delta = p_i - p_j [P, 2, B] (the negation is exact).
+        """
         if _tracks_grad(pos, vel):
             return observe(pos, vel)
         b, n = pos.shape[:2]

@@ -154,7 +154,8 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
 
     def _observations(self, obs: torch.Tensor) -> dict[str, np.ndarray]:
         """Split the core's [1, N, D] observation into one array per agent (with goal_in_obs,
-        each agent's own goal relative to it appended: [D + 2])."""
+        each agent's own goal relative to it appended: [D + 2]).
+        """
         if self.goal_in_obs:
             s = self.core.state
             own = assigned_goal(s.goals, s.assignment) - s.pos  # [1, N, 2]
@@ -328,7 +329,8 @@ def nav_assignment(env: NavParallelEnv, observations: dict[str, Any], infos: dic
 
 class ExpertPolicy:
     """The PD expert in PettingZoo's parallel signature: each agent heads for its own landmark,
-    `infos[agent]["goal"]`, with Gaussian action noise drawn from the episode's seed."""
+    `infos[agent]["goal"]`, with Gaussian action noise drawn from the episode's seed.
+    """
 
     def __init__(self, env: NavParallelEnv, expert: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
                  noise: float = 0.0) -> None:

@@ -192,7 +192,8 @@ def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> li
 
 class Dynamics:
     """The static scenario (the paper's), and what every scenario shares: seeding, the
-    schedule, and the order of `advance` (switch, then move)."""
+    schedule, and the order of `advance` (switch, then move).
+    """
 
     def __init__(self, config: EnvConfig, batch_size: int, device: torch.device,
                  dtype: torch.dtype) -> None:
@@ -360,7 +361,8 @@ class Relay(Dynamics):
 
     def _separated(self, goals: torch.Tensor) -> torch.Tensor:
         """The landmarks G^0 [B, K, 2], each episode with a pair closer than relay_separation
-        redrawn whole (uniform, by rejection) until none is: conditionally uniform landmarks."""
+        redrawn whole (uniform, by rejection) until none is: conditionally uniform landmarks.
+        """
         c, b = self.config, self.batch_size
         pos = goals.cpu().double()
         eye = torch.eye(c.n_goals, dtype=torch.bool)

@@ -43,6 +43,8 @@ EVAL_SEED = 2024  # every cell is evaluated on the same 100 episodes
 
 @dataclass(frozen=True)
 class Cell:
+    """One cell of the grid: a method trained on one dataset size and seed."""
+
     method: MethodName
     preset: PresetName
     n_demos: int
@@ -53,7 +55,8 @@ class Cell:
     @property
     def id(self) -> str:
         """The cell's name, its run folder's and record's: [scenario-]method-preset-n<count>-s<seed>
-        [-variant], the scenario only where not static."""
+        [-variant], the scenario only where not static.
+        """
         base = f"{self.method}-{self.preset}-n{self.n_demos}-s{self.seed}"
         if self.scenario != "static":
             base = f"{self.scenario}-{base}"
@@ -95,7 +98,8 @@ class GridConfig:
     @property
     def variant(self) -> str:
         """'' for the paper's settings; otherwise a short hash of the settings that differ, so a
-        cell id names every override and two grids never share a cell by accident."""
+        cell id names every override and two grids never share a cell by accident.
+        """
         changed: dict[str, Any] = {}
         if self.overrides:
             changed["overrides"] = self.overrides

@@ -160,7 +160,8 @@ def _watch_parent(parent: int, interval: float = 0.5) -> None:
 
 def _init_worker(threads: int, parent: int | None) -> None:
     """A pool worker: fixed torch threads, Ctrl-C left to the parent (which ends the pool), and
-    no life beyond its parent's."""
+    no life beyond its parent's.
+    """
     torch.set_num_threads(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     die_with_parent(parent if parent is not None else os.getppid())

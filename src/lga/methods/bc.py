@@ -18,6 +18,8 @@ from lga.models import GaussianPolicy
 
 
 class BehaviourCloning:
+    """The paper's baseline: each episode's goals given to its agents in a random fixed order."""
+
     loss: Loss = "mse"
 
     def __init__(self, seed: int) -> None:

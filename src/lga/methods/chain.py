@@ -60,6 +60,8 @@ MAX_SEGMENT_ENTRIES = 2 ** 16
 
 
 class ChainPosterior(NamedTuple):
+    """The chain E-step's result."""
+
     lam: torch.Tensor  # [M, H, N, K] marginals p(sigma_t(i) = k | a, o, G)
     log_evidence: float  # sum over episodes of log p(a | o, G)
     expected_switches: float  # sum over episodes and t >= 2 of p(sigma_t != sigma_{t-1} | data)
@@ -535,7 +537,8 @@ def _prefix_suffix_segments(log_lik: torch.Tensor, iters: int, tol: float, exact
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Static posteriors of every prefix [0, b] and suffix [a, H - 1]: (log Z of prefixes
     [M, H] (index b), of suffixes [M, H] (index a), gamma of prefixes [M, H, N, K], of suffixes
-    [M, H, N, K]); log Z as in segment_chain_posterior (the mean over the P maps)."""
+    [M, H, N, K]); log Z as in segment_chain_posterior (the mean over the P maps).
+    """
     m, h, n, k = log_lik.shape
     p = math.perm(k, n)
     free = torch.zeros(m, k - n, k, dtype=log_lik.dtype)
@@ -613,7 +616,8 @@ def one_reset_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SI
 
 def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
     """log_lik on the CPU (its dtype kept: chain_posterior converts chunk by chunk), after
-    checking its shape, finiteness and eps's range."""
+    checking its shape, finiteness and eps's range.
+    """
     if log_lik.dim() != 4:
         raise ValueError(f"log_lik must be [M, H, N, K], got shape {tuple(log_lik.shape)}")
     _, _, n, k = log_lik.shape
@@ -632,7 +636,8 @@ def _checked(log_lik: torch.Tensor, eps: float) -> torch.Tensor:
 
 def _chunks(m: int, per_episode: int, least: int = 1) -> list[slice]:
     """Episode slices whose largest working tensor stays under CHUNK_ELEMENTS entries (but
-    holding at least `least` episodes)."""
+    holding at least `least` episodes).
+    """
     size = max(least, CHUNK_ELEMENTS // max(per_episode, 1))
     return [slice(a, min(a + size, m)) for a in range(0, m, size)]
 

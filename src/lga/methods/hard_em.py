@@ -40,6 +40,8 @@ def hard_assignment(log_lik: torch.Tensor) -> torch.Tensor:
 
 
 class HardEM:
+    """Hard EM (Le et al. 2017): each agent-step trained on its most likely goal."""
+
     loss: Loss = "nll"
 
     @classmethod
@@ -95,7 +97,8 @@ class HardEMViterbi:
     """Hard EM with a temporal prior: the most probable path of one-goal-per-agent maps per
     episode under the chain's stay-or-jump prior (Viterbi, lga.methods.chain), the matching
     baseline of lga's chain posterior; Le et al. (2017) combine such an HMM with per-frame
-    assignment. eps is refitted from the path's own switch count (hard EM)."""
+    assignment. eps is refitted from the path's own switch count (hard EM).
+    """
 
     loss: Loss = "nll"
 

@@ -18,6 +18,8 @@ from lga.models import GaussianPolicy
 
 
 class OracleBC:
+    """The upper reference: trained on the hidden labels, the one method that reads them."""
+
     loss: Loss = "mse"
 
     def __init__(self, hidden_assignments: np.ndarray) -> None:

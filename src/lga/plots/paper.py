@@ -314,7 +314,8 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
 def _draw_assignment(step: np.ndarray, solid: np.ndarray, truth: np.ndarray, solid_name: str,
                      title: str) -> Figure:
     """One subplot per agent: the per-step posterior (dotted) and another posterior (solid)
-    over goals  [H, N, K] each, on the true goal [H, N] as shading."""
+    over goals  [H, N, K] each, on the true goal [H, N] as shading.
+    """
     h, n, k = step.shape
     t = np.arange(1, h + 1)
     with matplotlib.rc_context(STYLE):
