@@ -25,10 +25,10 @@ import torch
 
 from lga.config import EnvConfig, preset_config
 from lga.data.dataset import Demonstrations
-from lga.evaluate import assignment_accuracy, evaluate
+from lga.evaluation import assignment_accuracy, evaluate
 from lga.methods import inferred_assignment
 from lga.models import Inputs
-from lga.train import train
+from lga.trainer import train
 
 
 def spread_data(episodes: int, seed: int) -> Demonstrations:

@@ -35,7 +35,7 @@ from lga.config import SCENARIOS, EnvConfig, ModelConfig, scenario_config
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv, scaled_env_config
 from lga.env.rollout import Policy, rollout
-from lga.evaluate import random_network
+from lga.evaluation import random_network
 
 SETTLE_STEPS = 10
 

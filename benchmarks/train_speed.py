@@ -11,7 +11,7 @@ in ``--rounds`` interleaved rounds (medians reported, every ratio between rows o
    torch.distributions) on the same weights, and against a **matmul** of the decoder's hidden
    layer, [R, h] @ [h, h] for the same R = T N K rows in chunks of the same size: the one GEMM
    no implementation can avoid, so "vs matmul" is the share of that rate the whole E-step reaches.
-2. **M-step**: ``lga.train.m_step`` (the default 200 Adam updates of 512 rows) with today's
+2. **M-step**: ``lga.trainer.m_step`` (the default 200 Adam updates of 512 rows) with today's
    decoder against the same loop on the previous decoder's forward (``PreviousDecoder``), each on
    its own copy of the same weights.
 3. **posterior**: the default preset's E-step posterior on those log-likelihoods (lga's chain:
@@ -61,7 +61,7 @@ from lga.methods.base import SCORE_ROWS, TrainingData, log_likelihood, uniform_w
 from lga.methods.chain import chain_route  # noqa: E402
 from lga.methods.lga import chain_e_step, e_step, uniform_log_prior  # noqa: E402
 from lga.models import GaussianPolicy  # noqa: E402
-from lga.train import m_step  # noqa: E402
+from lga.trainer import m_step  # noqa: E402
 
 
 class PreviousDecoder(GaussianPolicy):
@@ -180,7 +180,7 @@ torch.set_num_threads(1)
 tracemalloc.start()
 from lga.config import preset_config
 from lga.data.dataset import Demonstrations
-import lga.train as T
+import lga.trainer as T
 demos = Demonstrations.load(sys.argv[1])
 cfg = preset_config("lga", iterations=int(sys.argv[2]), max_iterations=None)
 times = {"e": [], "m": []}

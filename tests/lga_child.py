@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-PRELOAD = ["lga.cli.main", "lga.train", "lga.experiments.runner", "lga.evaluate", "lga.data.generate",
+PRELOAD = ["lga.cli.main", "lga.trainer", "lga.experiments.runner", "lga.evaluation", "lga.data.generate",
            "lga.plots.figures", "lga_child"]
 _context: Any = None
 
@@ -35,8 +35,8 @@ def _warm_up() -> None:
 
     from lga.config import EnvConfig, ModelConfig, preset_config
     from lga.data.generate import generate_demonstrations
-    from lga.evaluate import evaluate
-    from lga.train import train
+    from lga.evaluation import evaluate
+    from lga.trainer import train
 
     torch.set_num_threads(1)
     demos = generate_demonstrations(2, seed=0)

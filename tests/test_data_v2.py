@@ -20,7 +20,7 @@ from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv, observe
 from lga.env.rollout import rollout_stepwise
 from lga.errors import InputError
-from lga.train import train
+from lga.trainer import train
 
 DATA = Path(__file__).parent / "data"
 

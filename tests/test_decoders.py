@@ -15,12 +15,12 @@ from lga.config import ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.env.navenv import all_goal_inputs
-from lga.evaluate import assignment_accuracy
+from lga.evaluation import assignment_accuracy
 from lga.methods import inferred_assignment
 from lga.methods.base import TrainingData, log_likelihood
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
 from lga.runs import load_run
-from lga.train import train
+from lga.trainer import train
 
 
 def small(method: str = "lga", iterations: int = 8, seed: int = 0):

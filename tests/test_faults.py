@@ -72,7 +72,7 @@ from lga.runs import (
     read_run_info,
     run_state,
 )
-from lga.train import train
+from lga.trainer import train
 
 TINY = ["--iterations", "2", "--steps-per-iteration", "10", "--hidden", "16", "--batch-size", "128",
         "--quiet"]
@@ -995,16 +995,16 @@ def test_an_unexpected_error_is_one_line_exit_1(tmp_path: Path, capsys, monkeypa
 
 
 def test_evaluate_json_prints_null_for_nan(base: Base, capsys, monkeypatch):
-    import lga.evaluate
+    import lga.evaluation
 
-    real = lga.evaluate.evaluate
+    real = lga.evaluation.evaluate
 
     def degenerate(*args, **kwargs):
         out = real(*args, **kwargs)
         out["normalised_reward"] = math.nan  # what expert == random would give
         return out
 
-    monkeypatch.setattr(lga.evaluate, "evaluate", degenerate)
+    monkeypatch.setattr(lga.evaluation, "evaluate", degenerate)
     assert main(["evaluate", str(base.run), "--episodes", "2", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["normalised_reward"] is None
 

@@ -24,7 +24,7 @@ from lga.methods import chain
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.methods.candidates import coverage, nearest_goals
 from lga.models import GaussianPolicy
-from lga.train import fixed_updates, most_em_steps, train
+from lga.trainer import fixed_updates, most_em_steps, train
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:

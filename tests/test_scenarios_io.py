@@ -18,7 +18,7 @@ from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv
 from lga.env.pettingzoo import NavParallelEnv, landmark_color
 from lga.env.rollout import rollout
-from lga.evaluate import evaluate
+from lga.evaluation import evaluate
 from lga.runs import load_run
 
 TINY = ["--iterations", "2", "--steps-per-iteration", "20", "--batch-size", "128", "--hidden", "16",

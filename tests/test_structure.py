@@ -17,7 +17,7 @@ from lga.experiments.records import git_commit
 from lga.methods import REGISTRY
 from lga.methods.base import Assignment, Loss, TrainingData, uniform_weights
 from lga.models import GaussianPolicy
-from lga.train import train
+from lga.trainer import train
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -72,7 +72,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str]:
 
 def test_no_import_cycle_among_the_package_modules():
     graph = import_graph(SRC)
-    assert "lga.train" in graph and "lga.methods.base" in graph["lga.methods.lga"]
+    assert "lga.trainer" in graph and "lga.methods.base" in graph["lga.methods.lga"]
     assert find_cycle(graph) == [], " -> ".join(find_cycle(graph))
 
 

@@ -15,9 +15,9 @@ from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
-from lga.evaluate import assignment_accuracy, evaluate, score_policy
+from lga.evaluation import assignment_accuracy, evaluate, score_policy
 from lga.methods.lga import posterior_of
-from lga.train import restart_seed, train
+from lga.trainer import restart_seed, train
 
 M = 80
 TINY = dict(iterations=6, steps_per_iteration=80, batch_size=256, lr=2e-3, model=ModelConfig(hidden=64),

@@ -13,7 +13,7 @@ from lga.data.generate import generate_demonstrations
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.models import GaussianPolicy
 from lga.runs import CHECKPOINT, load_checkpoint, save_checkpoint
-from lga.train import flat_adam, flat_optimizer_state, m_step, train
+from lga.trainer import flat_adam, flat_optimizer_state, m_step, train
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:

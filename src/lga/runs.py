@@ -334,6 +334,17 @@ class Run:
     info: dict[str, Any]  # config.json: training config, the data it saw, versions
     method_state: dict[str, Any] = field(default_factory=dict)  # e.g. lga's learned switch rate
 
+    @property
+    def env(self) -> EnvConfig | None:
+        """The environment the run's data came from; None for data from elsewhere."""
+        env = self.info["data"].get("env") or {}
+        return EnvConfig(**_known(EnvConfig, env)) if env else None
+
+    @property
+    def expert(self) -> ExpertConfig:
+        """The expert that made the run's data (its gains; the default where none is recorded)."""
+        return ExpertConfig(**_known(ExpertConfig, self.info["data"].get("expert") or {}))
+
 
 # TrainConfig fields added after run folders were first written, each with the value that gives
 # an older run's behaviour: no EM past `iterations`, no M-step pass cap, every goal scored.
@@ -509,16 +520,12 @@ def run_env(run: Run, builtin: bool = False, what: str = "evaluate") -> tuple[En
     Raises:
         InputError: no environment and not `builtin`, or invalid recorded values.
     """
-    data = run.info["data"]
-    env, expert = data.get("env") or {}, data.get("expert") or {}
-    if not env:
+    env = run.env
+    if env is None:
         if not builtin:
             raise InputError(f"{what} {run.path}: the run's data did not come from lga's environment "
                              "(no env in its metadata); pass --builtin-env to use the built-in "
                              "navigation env with the run's N and K")
-        env = {"n_agents": data["n_agents"], "n_goals": data["n_goals"]}
-    try:
-        return EnvConfig(**_known(EnvConfig, env)), ExpertConfig(**_known(ExpertConfig, expert))
-    except (TypeError, ValueError) as e:
-        raise InputError(f"RUN {run.path}: config.json holds an invalid environment ({e}); "
-                         "retrain the run") from None
+        data = run.info["data"]
+        env = EnvConfig(n_agents=data["n_agents"], n_goals=data["n_goals"])
+    return env, run.expert

@@ -14,7 +14,7 @@ import torch
 from lga.config import ModelConfig, preset_config
 from lga.data.dataset import Demonstrations, checksum
 from lga.data.generate import generate_demonstrations
-from lga.train import train
+from lga.trainer import train
 
 torch.set_num_threads(1)
 generate_demonstrations(24, seed=7).save(sys.argv[1])

@@ -46,11 +46,11 @@ def cmd_train(args: argparse.Namespace) -> None:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.data.dataset import Demonstrations
-    from lga.evaluate import label_monitor
+    from lga.evaluation import label_monitor
     from lga.io import check_target
     from lga.lock import hold
     from lga.runs import check_data_fits, plan_run, read_run_info
-    from lga.train import check_trainable, resolve_device, train
+    from lga.trainer import check_trainable, resolve_device, train
 
     cfg = train_config(args)
     resolve_device(cfg.device)
@@ -90,7 +90,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
-    from lga.evaluate import evaluate
+    from lga.evaluation import evaluate
     from lga.runs import load_run, run_env
 
     _threads(args)
@@ -130,24 +130,22 @@ def cmd_infer(args: argparse.Namespace) -> None:
     """
     import numpy as np
 
+    from lga.api import infer
     from lga.data.dataset import Demonstrations
-    from lga.evaluate import assignment_accuracy
+    from lga.evaluation import assignment_accuracy
     from lga.io import atomic_write
-    from lga.methods import inferred_assignment
     from lga.runs import check_data_fits, load_run
 
     _threads(args)
     run = load_run(args.run)
-    cfg = run.config
-    if args.posterior is not None:
-        if cfg.method != "lga":
-            raise InputError(f"--posterior: only lga has a posterior; this run is {cfg.method}")
-        cfg = apply(cfg, {"posterior": args.posterior})
+    if args.posterior is not None and run.config.method != "lga":
+        raise InputError(f"--posterior: only lga has a posterior; this run is {run.config.method}")
     demos = Demonstrations.load(args.data)
     check_data_fits(run.info, demos)
     out = Path(args.out)
     check_new_file(out, args.force)
-    lam = inferred_assignment(run.model, cfg, demos, run.method_state)  # [M, H, N, K]
+    lam = infer(run, demos, args.posterior)  # [M, H, N, K]
+    cfg = run.config if args.posterior is None else apply(run.config, {"posterior": args.posterior})
     with atomic_write(out) as f:
         np.savez(f, posterior=lam.astype(np.float32))
     report: dict[str, Any] = {"out": str(out), "shape": list(lam.shape), "method": cfg.method}

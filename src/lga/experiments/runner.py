@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from lga import __version__
 from lga.errors import InputError
-from lga.evaluate import evaluate, label_monitor
+from lga.evaluation import evaluate, label_monitor
 from lga.experiments.grid import (
     EVAL_SEED,
     Cell,
@@ -54,7 +54,7 @@ from lga.experiments.records import (
 from lga.io import atomic_write, check_target
 from lga.lock import InUse, hold
 from lga.runs import CHECKPOINT, is_finished, load_run, read_metrics, run_env
-from lga.train import train
+from lga.trainer import train
 
 Backend = Literal["local", "ray"]
 

@@ -2,7 +2,7 @@
 log-likelihood of every candidate goal, and the method protocol.
 
 A method only says which goal each (step, agent) pair is trained on, as weights over the K
-candidate goals (`Assignment`); the trainer (lga.train) then fits the shared decoder on those
+candidate goals (`Assignment`); the trainer (lga.trainer) then fits the shared decoder on those
 weighted pairs, the M-step of eq. (8).
 """
 

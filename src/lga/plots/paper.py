@@ -23,7 +23,7 @@ from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.rollout import Policy, Trajectories
 from lga.errors import InputError
-from lga.evaluate import episode_scores
+from lga.evaluation import episode_scores
 from lga.experiments.grid import dataset_path
 from lga.experiments.tables import summarise
 from lga.plots.analysis import _largest_count, assignment_over_time, load_cell_run, scene_rollout

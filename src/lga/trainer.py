@@ -38,7 +38,6 @@ from lga.runs import (
     start_run,
     write_metrics,
 )
-from lga.surface import callable_module
 
 MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of an M-step
 
@@ -568,6 +567,3 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     if run is not None and done:
         save_model(run, s.model, s.method.state_dict())
     return TrainResult(model=s.model, metrics=metrics, restart=restart, restart_evidence=evidence)
-
-
-callable_module(__name__)  # `from lga import train` calls train() (lga.surface)

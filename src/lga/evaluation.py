@@ -20,7 +20,6 @@ from lga.env.navenv import NavEnv
 from lga.env.rollout import Policy, Trajectories, rollout
 from lga.methods.base import Monitor
 from lga.models import DecoderSpec, GaussianPolicy
-from lga.surface import callable_module
 
 N_RANDOM_NETS = 5
 
@@ -222,6 +221,3 @@ def label_monitor(demos: Demonstrations) -> Monitor | None:
         return assignment_accuracy(weights.view(m, h, n, -1).cpu().numpy(), labels, mask)
 
     return monitor
-
-
-callable_module(__name__)  # `from lga import evaluate` calls evaluate() (lga.surface)
