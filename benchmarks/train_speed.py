@@ -54,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import decoder_previous  # noqa: E402
 
 from lga.config import EnvConfig, preset_config  # noqa: E402
-from lga.data.dataset import Demonstrations  # noqa: E402
+from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations  # noqa: E402
 from lga.env.navenv import scaled_env_config  # noqa: E402
 from lga.methods.base import SCORE_ROWS, TrainingData, log_likelihood, uniform_weights  # noqa: E402

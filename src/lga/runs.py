@@ -30,7 +30,8 @@ import torch
 
 from lga import __version__
 from lga.config import EnvConfig, ExpertConfig, ModelConfig, TrainConfig
-from lga.data.dataset import Demonstrations, check_zip_directory, checksum, gib
+from lga.data.dataset import Demonstrations, checksum
+from lga.data.reader import check_zip_directory, gib
 from lga.errors import InputError
 from lga.io import atomic_write, interrupts_deferred, temp_files
 from lga.lock import LOCK, InUse, hold, in_use_message, is_locked

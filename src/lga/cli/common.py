@@ -114,7 +114,7 @@ def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
     Raises:
         InputError: dataset_bytes over lga.data.dataset.MAX_DATA_BYTES.
     """
-    from lga.data.dataset import MAX_DATA_BYTES, gib
+    from lga.data.reader import MAX_DATA_BYTES, gib
 
     need = dataset_bytes(episodes, env)
     if need > MAX_DATA_BYTES:

@@ -1,4 +1,5 @@
-"""Demonstration datasets: validation, the on-disk format (docs/dataset-format.md), loading.
+"""The demonstration dataset: `Demonstrations`, its format (docs/dataset-format.md), its
+checksum, saving and loading.
 
 A dataset holds M episodes of horizon H with N agents and K goals. Format 2 takes any
 observation shape, continuous or discrete actions, goals of any dimension, optional agent
@@ -13,158 +14,53 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
-import struct
 import zipfile
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
-from lga.config import EnvConfig, ExpertConfig
+from lga.data.reader import read_archive
+from lga.data.validation import (
+    MAX_ACTIONS,
+    check_actions,
+    check_array,
+    check_ends,
+    check_env,
+    check_flags,
+    check_floats,
+    check_indices,
+    check_metadata,
+    check_observations,
+    check_shape,
+    default_ends,
+    zero_padding,
+)
 from lga.errors import InputError
 from lga.io import atomic_write
-from lga.schema import of_dataclass, parse_json, validate
 
 FORMAT_VERSION = 2  # what `save` writes for new data; a format-1 dataset is saved as format 1
+
+
 READABLE_VERSIONS = (1, 2)
-# The arrays a file may hold, by entry name. Float arrays are cast to float32 and then checked
-# finite; observations may instead be uint8 (images) and actions int64 (discrete indices).
-ARRAY_NAMES = ("observations", "actions", "goals", "positions", "features", "rewards", "assignments",
-               "terminations", "truncations", "lengths")
+
+
 V1_ARRAYS = ("observations", "actions", "goals", "rewards", "assignments")
+
+
 REQUIRED = ("observations", "actions", "goals")
+
+
 EVALUATION_ONLY = ("assignments",)
+
+
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same data gives the same bytes
-LAYOUT = "see docs/dataset-format.md for the layout"
 
-# Limits of what `load` reads (docs/dataset-format.md), all checked from the zip directory and
-# the .npy headers before any array is allocated.
-MAX_DATA_BYTES = 2 * 1024**3  # all arrays together, uncompressed
-MAX_FILE_BYTES = MAX_DATA_BYTES + 64 * 1024**2  # the file itself
-MAX_RATIO = 100  # uncompressed / file size, beyond FREE_BYTES: a real dataset is about 2:1
-FREE_BYTES = 64 * 1024**2  # a file may expand to this much whatever its ratio
-MAX_METADATA_BYTES = 1024**2
-MAX_ENTRIES = 64
-MAX_DIRECTORY_BYTES = 1024**2  # the zip's central directory
-READ_CHUNK = 16 * 1024**2  # arrays are read into place in chunks of this many bytes
-MAX_ACTIONS = 1_000_000  # discrete actions: the size of the action space, at most
-FIX_FILE = "regenerate it with `lga generate`, or save your arrays with Demonstrations.save"
 
-METADATA_SCHEMA: dict[str, Any] = {
-    "format_version": int, "sha256": str, "episodes": int, "seed": int, "noise": float,
-    "n_actions": int, "arrays": {"*": {"shape": [int], "dtype": str}}, "evaluation_only": [str],
-    "env": of_dataclass(EnvConfig), "expert": {**of_dataclass(ExpertConfig), "name": str},
-    "versions": {"*": str},
-}
 # What a format-1 dataset lacks, for the note `lga inspect`, `train` and `export` print.
 V1_LACKS = ("the final observation", "terminations and truncations", "agent positions (read from "
             "observations[..., 2:4], lga's layout)", "episode lengths")
-
-
-def check_metadata(meta: Any, where: str = "metadata") -> dict[str, Any]:
-    """Metadata of known fields with the right types (METADATA_SCHEMA) and at least one episode.
-
-    Args:
-        meta: the parsed metadata.json (or a user's metadata dict).
-        where: its name in the error message.
-
-    Returns:
-        `meta` itself, unchanged, once it fits.
-
-    Raises:
-        InputError: a field of the wrong type, or episodes < 1.
-    """
-    fix = "fix the metadata (docs/dataset-format.md) or regenerate the dataset"
-    validate(meta, METADATA_SCHEMA, where, fix)
-    if "episodes" in meta and meta["episodes"] < 1:
-        raise InputError(f"{where}: episodes={meta['episodes']} must be at least 1; {fix}")
-    return meta
-
-
-def check_env(meta: dict[str, Any]) -> None:
-    """The metadata's env, where given, must be an environment lga can build (for evaluation).
-
-    Args:
-        meta: dataset metadata; its "env" entry, if any, is read as EnvConfig fields (fields
-            EnvConfig does not know are ignored).
-
-    Raises:
-        InputError: EnvConfig refuses the values.
-    """
-    env = meta.get("env")
-    if env:
-        names = {f.name for f in fields(EnvConfig)}
-        try:
-            EnvConfig(**{k: v for k, v in env.items() if k in names})
-        except (TypeError, ValueError) as e:
-            raise InputError(f"metadata: env is not a valid environment ({e}); fix the metadata "
-                             "or regenerate the dataset") from None
-
-
-# ------------------------------------------------------------------------- array validation
-
-
-def _array(name: str, value: Any, ndim: int | None = None) -> np.ndarray:
-    arr = np.asarray(value)
-    if ndim is not None and arr.ndim != ndim:
-        raise InputError(f"{name}: expected {ndim} dimensions, got shape {arr.shape}; {LAYOUT}")
-    return arr
-
-
-def _floats(name: str, arr: np.ndarray) -> np.ndarray:
-    """float32, C-ordered, every value finite after the cast."""
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise InputError(f"{name}: expected floating-point values, got dtype {arr.dtype}")
-    with np.errstate(over="ignore", invalid="ignore"):
-        out = np.ascontiguousarray(arr.astype(np.float32, copy=False))
-    if not np.all(np.isfinite(out)):  # after the cast: 1e300 in float64 is inf in float32
-        raise InputError(f"{name}: contains NaN or infinite values (or values beyond float32's "
-                         f"range, {np.finfo(np.float32).max:.2e}); drop or repair those steps")
-    return out
-
-
-def _indices(name: str, arr: np.ndarray, what: str = "integer goal indices") -> np.ndarray:
-    if not np.issubdtype(arr.dtype, np.integer):
-        raise InputError(f"{name}: expected {what}, got dtype {arr.dtype}")
-    return np.ascontiguousarray(arr.astype(np.int64, copy=False))
-
-
-def _flags(name: str, arr: np.ndarray) -> np.ndarray:
-    if arr.dtype != np.bool_:
-        raise InputError(f"{name}: expected booleans (one flag per step and agent), got dtype {arr.dtype}")
-    return np.ascontiguousarray(arr)
-
-
-def _observations(value: Any) -> np.ndarray:
-    """Per-agent observations: floats (as float32) or uint8 images, kept as uint8."""
-    arr = _array("observations", value)
-    if arr.ndim < 4:
-        raise InputError(f"observations: expected [M, H+1, N, *obs_shape] (4 or more dimensions), "
-                         f"got shape {arr.shape}; {LAYOUT}")
-    if arr.dtype == np.uint8:
-        return np.ascontiguousarray(arr)
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise InputError(f"observations: expected floating-point values or uint8 images, got dtype "
-                         f"{arr.dtype}")
-    return _floats("observations", arr)
-
-
-def _actions(value: Any) -> np.ndarray:
-    """Continuous actions [M, H, N, A] as float32, or discrete action indices [M, H, N] as int64."""
-    arr = _array("actions", value)
-    if arr.ndim == 3 and np.issubdtype(arr.dtype, np.integer):
-        return _indices("actions", arr, "integer action indices")
-    if arr.ndim == 4:
-        return _floats("actions", arr)
-    raise InputError(f"actions: expected continuous [M, H, N, A] floats or discrete [M, H, N] integer "
-                     f"indices, got shape {arr.shape} of dtype {arr.dtype}; {LAYOUT}")
-
-
-def _shaped(name: str, arr: np.ndarray | None, want: tuple[int, ...], meaning: str) -> None:
-    if arr is not None and arr.shape != want:
-        raise InputError(f"{name}: shape {arr.shape}, expected {want} ({meaning})")
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
@@ -186,75 +82,6 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
             raw = a.tobytes()
         h.update(raw)
     return h.hexdigest()
-
-
-def default_ends(m: int, h: int, n: int, lengths: np.ndarray | None,
-                 terminations: np.ndarray | None) -> np.ndarray:
-    """Truncations where none are given: every agent not terminated is truncated at its
-    episode's last step  [M, H, N] bool.
-
-    Args:
-        m: episodes M.
-        h: the horizon H.
-        n: agents N.
-        lengths: [M] steps of each episode; None: every episode has H.
-        terminations: [M, H, N] bool; agents that terminate at their last step are not also
-            truncated. None: none terminates.
-
-    Returns:
-        [M, H, N] bool, True at step lengths[m] - 1 (H - 1) for every agent not terminated.
-    """
-    last = np.full(m, h - 1) if lengths is None else lengths - 1
-    trunc = np.zeros((m, h, n), dtype=bool)
-    trunc[np.arange(m), last] = True
-    if terminations is not None:
-        trunc &= ~terminations
-    return trunc
-
-
-def zero_padding(arr: np.ndarray, lengths: np.ndarray, extra: int) -> np.ndarray:
-    """`arr` [M, T, ...] with the steps from `lengths + extra` on set to zero (a copy, if any
-    of them was not zero already); extra is 1 for arrays holding the final step.
-
-    Args:
-        arr: [M, T, ...] per-step array (T = H or H + 1).
-        lengths: [M] steps of each episode.
-        extra: steps kept past each length: 1 where arr holds the final observation (T = H + 1),
-            0 otherwise.
-
-    Returns:
-        `arr` itself when its padding is already zero, else a zeroed copy.
-    """
-    pad = np.arange(arr.shape[1])[None, :] >= (lengths + extra)[:, None]  # [M, T]
-    if not arr[pad].any():
-        return arr
-    out = arr.copy()
-    out[pad] = 0
-    return out
-
-
-def _check_ends(term: np.ndarray, trunc: np.ndarray, lengths: np.ndarray | None) -> None:
-    """Every agent lives for its whole episode: none ends before the last step, all end there."""
-    m, h, n = term.shape
-    length = np.full(m, h) if lengths is None else lengths
-    step = np.arange(h)[None, :, None]  # [1, H, 1]
-    ended = term | trunc  # [M, H, N]
-    early = ended & (step < length[:, None, None] - 1)
-    if early.any():
-        e, t, i = (int(x[0]) for x in np.nonzero(early))
-        raise InputError(f"terminations/truncations: agent {i} of episode {e} ends at step {t}, before "
-                         f"the episode's last step {length[e] - 1}; lga needs every agent live for its "
-                         "whole episode: end the episode there (lengths) or drop the agent")
-    late = ended & (step >= length[:, None, None])
-    if late.any():
-        e, t, _ = (int(x[0]) for x in np.nonzero(late))
-        raise InputError(f"terminations/truncations: set at step {t} of episode {e}, past its length "
-                         f"{length[e]} (padding steps carry no flags)")
-    at_end = ended[np.arange(m), length - 1]  # [M, N]
-    if not at_end.all():
-        e, i = (int(x[0]) for x in np.nonzero(~at_end))
-        raise InputError(f"terminations/truncations: agent {i} of episode {e} neither terminates nor is "
-                         f"truncated at the episode's last step {length[e] - 1}; mark how it ended")
 
 
 @dataclass(frozen=True)
@@ -310,14 +137,14 @@ class Demonstrations:
         Returns:
             The validated dataset; a bad array is an InputError naming it.
         """
-        act = _actions(actions)
+        act = check_actions(actions)
         m, h, n = act.shape[:3]
         if m < 1 or h < 1:
             raise InputError(f"actions: need at least one episode and one step, got shape {act.shape}")
         if n < 2:
             raise InputError(f"observations: N={n} agents; a multi-agent dataset needs N >= 2")
-        obs = _observations(observations)
-        gl = _floats("goals", _array("goals", goals, 4))
+        obs = check_observations(observations)
+        gl = check_floats("goals", check_array("goals", goals, 4))
         k = gl.shape[2]
         if k < 1:
             raise InputError(f"goals: K={k}; need at least one goal per step")
@@ -340,24 +167,26 @@ class Demonstrations:
         g = gl.shape[3]
         if gl.shape[:2] not in ((m, h), (m, h + 1)) or g < 1:
             raise InputError(f"goals: shape {gl.shape}, expected [{m}, {h} or {h + 1}, K, G] with G >= 1")
-        pos = None if positions is None else _floats("positions", _array("positions", positions, 4))
-        _shaped("positions", pos, (m, h + 1, n, g), "[M, H+1, N, G], in the goals' coordinates")
-        feat = None if features is None else _floats("features", _array("features", features, 4))
+        pos = None if positions is None else check_floats("positions", check_array("positions", positions, 4))
+        check_shape("positions", pos, (m, h + 1, n, g), "[M, H+1, N, G], in the goals' coordinates")
+        feat = None if features is None else check_floats("features", check_array("features", features, 4))
         if feat is not None and feat.shape[:3] != (m, h + 1, n):
             raise InputError(f"features: shape {feat.shape}, expected [{m}, {h + 1}, {n}, F]")
-        length = None if lengths is None else _indices("lengths", _array("lengths", lengths, 1),
+        length = None if lengths is None else check_indices("lengths", check_array("lengths", lengths, 1),
                                                        "integer step counts")
-        _shaped("lengths", length, (m,), "one length per episode")
+        check_shape("lengths", length, (m,), "one length per episode")
         if length is not None and (length.min() < 1 or length.max() > h):
             raise InputError(f"lengths: each episode's length must lie in [1, H={h}], found "
                              f"[{length.min()}, {length.max()}]")
-        term = None if terminations is None else _flags("terminations", _array("terminations", terminations))
-        _shaped("terminations", term, (m, h, n), "[M, H, N]")
-        trunc = None if truncations is None else _flags("truncations", _array("truncations", truncations))
-        _shaped("truncations", trunc, (m, h, n), "[M, H, N]")
+        term = None if terminations is None else \
+            check_flags("terminations", check_array("terminations", terminations))
+        check_shape("terminations", term, (m, h, n), "[M, H, N]")
+        trunc = None if truncations is None else \
+            check_flags("truncations", check_array("truncations", truncations))
+        check_shape("truncations", trunc, (m, h, n), "[M, H, N]")
         term = np.zeros((m, h, n), dtype=bool) if term is None else term
         trunc = default_ends(m, h, n, length, term) if trunc is None else trunc
-        _check_ends(term, trunc, length)
+        check_ends(term, trunc, length)
         if act.ndim == 3:
             if isinstance(n_actions, bool) or not isinstance(n_actions, int | np.integer):
                 raise InputError("n_actions: discrete actions need the size of the action space "
@@ -405,11 +234,12 @@ class Demonstrations:
                 metadata: dict[str, Any] | None) -> tuple[np.ndarray | None, np.ndarray | None,
                                                           dict[str, Any]]:
         """Rewards, hidden assignments and metadata, checked against (M, H, N, K)."""
-        rew = None if rewards is None else _floats("rewards", _array("rewards", rewards, 3))
-        _shaped("rewards", rew, (m, h, n), "[M, H, N]")
-        z = None if assignments is None else _indices("assignments", _array("assignments", assignments, 3))
+        rew = None if rewards is None else check_floats("rewards", check_array("rewards", rewards, 3))
+        check_shape("rewards", rew, (m, h, n), "[M, H, N]")
+        z = None if assignments is None else \
+            check_indices("assignments", check_array("assignments", assignments, 3))
         if z is not None:
-            _shaped("assignments", z, (m, h, n), "[M, H, N]")
+            check_shape("assignments", z, (m, h, n), "[M, H, N]")
             if z.min() < 0 or z.max() >= k:
                 raise InputError(f"assignments: goal indices must lie in [0, {k}), "
                                  f"found [{z.min()}, {z.max()}]")
@@ -661,7 +491,7 @@ class Demonstrations:
             raise InputError(f"{field} {path}: not a regular file; give the dataset file (.npz)")
         where = f"{field} {path}"
         with open(path, "rb") as fp:
-            meta, arrays = _read_archive(fp, where)
+            meta, arrays = read_archive(fp, where)
         version = meta.get("format_version")
         if version not in READABLE_VERSIONS or isinstance(version, bool):
             raise InputError(f"{where}: format_version {version!r}, this lga reads "
@@ -728,157 +558,3 @@ class Demonstrations:
         if self.note():
             lines.append(self.note())
         return "\n".join(lines)
-
-
-# ------------------------------------------------------------------------------ bounded reading
-
-
-def gib(n: int) -> str:
-    """A byte count for a message: MiB, GiB or TiB.
-
-    Args:
-        n: bytes.
-
-    Returns:
-        Three significant digits and the largest unit of TiB / GiB it reaches, else MiB ("0.5 MiB").
-    """
-    for unit, size in (("TiB", 1024**4), ("GiB", 1024**3)):
-        if n >= size:
-            return f"{n / size:.3g} {unit}"
-    return f"{n / 1024**2:.3g} MiB"
-
-
-def check_zip_directory(fp: IO[bytes], size: int, where: str, fix: str = FIX_FILE,
-                        max_entries: int = MAX_ENTRIES) -> None:
-    """Read a zip's end record ourselves: refuse a directory too large to parse in memory.
-
-    Args:
-        fp: the open archive (binary, seekable); left at offset 0.
-        size: the file's size in bytes.
-        where: the file's name in the message.
-        fix: what the user should do, appended to the message.
-        max_entries: the most entries the directory may list.
-
-    Raises:
-        InputError: no end record (not a zip, or truncated), a damaged zip64 record, more than
-            max_entries entries or a directory over MAX_DIRECTORY_BYTES.
-    """
-    tail_len = min(size, 22 + 65535)
-    fp.seek(size - tail_len)
-    tail = fp.read(tail_len)
-    at = tail.rfind(b"PK\x05\x06")
-    if at < 0 or len(tail) - at < 22:
-        raise InputError(f"{where}: unreadable or truncated (not a zip archive); {fix}")
-    _, _, _, _, entries, cd_size, _, _ = struct.unpack("<4s4H2LH", tail[at:at + 22])
-    if (entries == 0xFFFF or cd_size == 0xFFFFFFFF) and at >= 20 and tail[at - 20:at - 16] == b"PK\x06\x07":
-        (offset,) = struct.unpack("<Q", tail[at - 12:at - 4])  # the zip64 end record
-        if offset + 56 > size:
-            raise InputError(f"{where}: damaged zip64 directory; {fix}")
-        fp.seek(offset)
-        record = fp.read(56)
-        if record[:4] != b"PK\x06\x06":
-            raise InputError(f"{where}: damaged zip64 directory; {fix}")
-        entries, cd_size = struct.unpack("<QQ", record[32:48])
-    if entries > max_entries or cd_size > MAX_DIRECTORY_BYTES:
-        raise InputError(f"{where}: the archive lists {entries} entries ({gib(cd_size)} of directory), "
-                         f"more than the {max_entries} allowed; {fix}")
-    fp.seek(0)
-
-
-def _entries(zf: zipfile.ZipFile, size: int, where: str) -> dict[str, zipfile.ZipInfo]:
-    """The entries lga reads, each checked: plain deflate or stored, not encrypted, within the
-    limits, and all together not out of proportion to the file's size (a zip bomb).
-    """
-    wanted = {"metadata.json", *(f"{n}.npy" for n in ARRAY_NAMES)}
-    found: dict[str, zipfile.ZipInfo] = {}
-    for info in zf.infolist():
-        if info.filename not in wanted:
-            continue  # entries lga does not know are never read
-        if info.filename in found:
-            raise InputError(f"{where}: {info.filename} appears twice in the archive; {FIX_FILE}")
-        if info.flag_bits & 0x1:
-            raise InputError(f"{where}: {info.filename} is encrypted; {FIX_FILE}")
-        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-            raise InputError(f"{where}: {info.filename} uses compression method {info.compress_type}; "
-                             f"lga reads stored or deflated entries; {FIX_FILE}")
-        found[info.filename] = info
-    total = sum(i.file_size for n, i in found.items() if n != "metadata.json")
-    if total > MAX_DATA_BYTES:
-        raise InputError(f"{where}: the arrays would take {gib(total)}, over the {gib(MAX_DATA_BYTES)} "
-                         "a dataset may hold; split the demonstrations into several files")
-    if total > max(FREE_BYTES, MAX_RATIO * size):
-        raise InputError(f"{where}: {gib(size)} of file claims {gib(total)} of arrays, "
-                         f"{total / max(size, 1):.0f}x; more than {MAX_RATIO}x is refused as a zip bomb; "
-                         f"{FIX_FILE}")
-    meta = found.get("metadata.json")
-    if meta is not None and meta.file_size > MAX_METADATA_BYTES:
-        raise InputError(f"{where}: metadata.json is {gib(meta.file_size)}, over the "
-                         f"{gib(MAX_METADATA_BYTES)} allowed; {FIX_FILE}")
-    return found
-
-
-def _read_npy(f: IO[bytes], info: zipfile.ZipInfo, where: str) -> np.ndarray:
-    """One .npy entry: its header checked against the entry's size, then read in chunks into
-    an array of exactly that size (never more than the header promised and the entry holds).
-    """
-    name = f"{where}: {info.filename}"
-    version = np.lib.format.read_magic(f)
-    if version == (1, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-    elif version == (2, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    else:
-        raise InputError(f"{name}: .npy format version {version} is not read; {FIX_FILE}")
-    if dtype.hasobject or dtype.kind not in "fiub" or dtype.itemsize > 16 or dtype.fields is not None:
-        raise InputError(f"{name}: dtype {dtype} is not a plain number type (object arrays would need "
-                         f"pickle, which lga never runs); {FIX_FILE}")
-    if any(not isinstance(d, int) or d < 0 for d in shape):
-        raise InputError(f"{name}: invalid shape {shape}; {FIX_FILE}")
-    nbytes = math.prod(shape) * dtype.itemsize
-    header = f.tell()
-    if header + nbytes != info.file_size:
-        raise InputError(f"{name}: the header declares shape {shape} ({gib(nbytes)}) but the entry "
-                         f"holds {info.file_size - header} bytes of data; {FIX_FILE}")
-    arr = np.empty(shape[::-1] if fortran else shape, dtype=dtype)
-    buf = arr.reshape(-1).view(np.uint8).data
-    at = 0
-    while at < nbytes:
-        got = f.readinto(buf[at:at + READ_CHUNK])  # type: ignore[attr-defined]
-        if not got:
-            raise InputError(f"{name}: ends after {at} of {nbytes} bytes (truncated); {FIX_FILE}")
-        at += got
-    if f.read(1):  # also makes zipfile check the entry's CRC
-        raise InputError(f"{name}: longer than its header says; {FIX_FILE}")
-    return arr.T if fortran else arr
-
-
-def _read_archive(fp: IO[bytes], where: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """metadata.json (validated) and the arrays of a dataset file; any damage is an InputError."""
-    size = fp.seek(0, io.SEEK_END)
-    if size > MAX_FILE_BYTES:
-        raise InputError(f"{where}: {gib(size)} is over the {gib(MAX_FILE_BYTES)} a dataset may "
-                         "take; split the demonstrations into several files")
-    check_zip_directory(fp, size, where)
-    try:
-        with zipfile.ZipFile(fp) as zf:
-            entries = _entries(zf, size, where)
-            if "metadata.json" not in entries:
-                raise InputError(f"{where}: metadata.json missing; not an lga dataset")
-            with zf.open(entries["metadata.json"]) as f:
-                text = f.read(MAX_METADATA_BYTES + 1)
-            meta = parse_json(text, f"{where}: metadata.json", FIX_FILE)
-            if not isinstance(meta, dict):
-                raise InputError(f"{where}: metadata.json holds {type(meta).__name__}, not an object; "
-                                 f"{FIX_FILE}")
-            check_metadata(meta, f"{where}: metadata")
-            arrays = {}
-            for name in ARRAY_NAMES:
-                if f"{name}.npy" in entries:
-                    with zf.open(entries[f"{name}.npy"]) as f:
-                        arrays[name] = _read_npy(f, entries[f"{name}.npy"], where)
-    except InputError:
-        raise
-    except Exception as e:  # zipfile, zlib and numpy raise many types for a damaged file
-        raise InputError(f"{where}: unreadable or truncated dataset ({type(e).__name__}: "
-                         f"{' '.join(str(e).split())[:100]}); {FIX_FILE}") from None
-    return meta, arrays
