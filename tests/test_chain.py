@@ -224,46 +224,6 @@ def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatc
     assert learner.eps == pytest.approx(switches / (lengths - 1).sum(), rel=1e-5)
 
 
-def test_rescore_every_scores_settled_episodes_only_every_few_e_steps(monkeypatch):
-    # 20 episodes: 14 with a clear planted map (they settle), 6 ambiguous ones (they never do).
-    import lga.methods.lga as lga_module
-    from lga.config import preset_config
-    from lga.methods import make_method
-    from lga.methods.base import TrainingData
-
-    m, h, n, k, eps = 20, 6, 3, 3, 0.01
-    paths = simulate_paths(m, h, n, k, 0.0, seed=1)
-    log_lik = planted(paths, k, sep=8.0, noise=0.3, seed=2)
-    log_lik[14:] = planted(paths[14:], k, sep=0.2, noise=0.3, seed=3)
-    data = TrainingData(obs=torch.zeros(m * h, n, 4), goals=torch.zeros(m * h, k, 2),
-                        actions=torch.zeros(m * h, n, 2), n_episodes=m, horizon=h)
-    scored: list[int] = []
-
-    def fake_log_likelihood(model, d):
-        scored.append(d.n_episodes)
-        return (log_lik if d.n_episodes == m else log_lik[~settled_before]).flatten(0, 1).float()
-
-    monkeypatch.setattr(lga_module, "log_likelihood", fake_log_likelihood)
-    learner = make_method(preset_config("lga", switch_rate=eps, learn_switch_rate=False, rescore_every=3,
-                                        outlier_rate=0.0), None)  # type: ignore[arg-type]
-    settled_before = torch.zeros(m, dtype=torch.bool)
-    full = chain_posterior(log_lik.float().double(), eps)  # what the E-step sees: float32 log pi
-    out = [learner.assign(None, data, 1)]  # full: nothing has settled yet
-    settled_before = learner.settled.clone()
-    out.append(learner.assign(None, data, 2))  # the unchanged sure ones settle here ...
-    settled_before = learner.settled.clone()
-    assert settled_before[:14].all() and not settled_before[14:].any()
-    out.append(learner.assign(None, data, 3))  # ... and are left out of this E-step
-    assert scored == [m, m, 6]
-    assert [a.complete for a in out] == [True, True, False] and out[2].extras["rescored"] == 6 / m
-    lam = out[2].weights.view(m, h, n, k).double()
-    assert torch.equal(lam[:14], torch.nn.functional.one_hot(full.lam[:14].argmax(-1), k).double())
-    assert torch.allclose(lam[14:], full.lam[14:], atol=1e-7)  # scored afresh (float32 weights)
-    assert out[2].log_evidence == pytest.approx(full.log_evidence, rel=1e-12)
-    learner.assign(None, data, 4)  # every rescore_every-th E-step scores them all again
-    assert scored[-1] == m
-
-
 def test_em_on_static_data_drives_eps_to_the_floor_and_the_tied_posterior():
     m, h, n, k = 50, 10, 3, 3
     paths = simulate_paths(m, h, n, k, 0.0, seed=9)

@@ -164,19 +164,18 @@ def test_infer_reports_each_methods_own_assignment(tmp_path: Path, capsys):
           "hidden labels")
 
 
-def test_a_run_written_before_later_config_fields_still_evaluates(tmp_path: Path, capsys):
+def test_a_run_of_another_lga_version_is_refused_naming_its_fields(tmp_path: Path, capsys):
     data, run = tmp_path / "d.npz", tmp_path / "run"
     assert main(["generate", "--episodes", "8", "--horizon", "10", "--out", str(data), "--quiet"]) == 0
     assert main(["train", "--method", "lga", "--data", str(data), "--out", str(run), *TINY]) == 0
     capsys.readouterr()
     assert main(["evaluate", str(run), "--episodes", "4", "--json"]) == 0
-    now = json.loads(capsys.readouterr().out)
     config = json.loads((run / "config.json").read_text())
-    for name in ("candidates", "max_iterations", "step_epochs", "settle_tol"):  # as older lga wrote it
-        del config["train"][name]
+    good = json.dumps(config)
+    del config["train"]["settle_tol"]  # as an older lga wrote it
     (run / "config.json").write_text(json.dumps(config))
-    assert main(["evaluate", str(run), "--episodes", "4", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out) == now
+    fails(capsys, ["evaluate", str(run)], "another lga version (missing settle_tol)")
+    config = json.loads(good)
     config["train"]["no_such_field"] = 1
     (run / "config.json").write_text(json.dumps(config))
     fails(capsys, ["evaluate", str(run)], "unknown no_such_field")

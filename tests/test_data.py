@@ -44,7 +44,9 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path):
 
 
 def test_from_arrays_without_optional_fields(tmp_path: Path):
-    d = Demonstrations.from_arrays(**arrays())
+    a = arrays()
+    d = Demonstrations.from_arrays(**{k: np.concatenate([v, v[:, -1:]], 1) if k != "actions" else v
+                                      for k, v in a.items()})  # format 2: the final observation too
     back = Demonstrations.load(d.save(tmp_path / "x.npz"))
     assert back.rewards is None and back.hidden_assignments is None and back.n_episodes == 4
 

@@ -5,6 +5,7 @@ as before."""
 from __future__ import annotations
 
 import json
+import shutil
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -65,11 +66,6 @@ def test_format1_file_trains_exactly_as_the_format1_code_did(method: str):
     assert got == pytest.approx([ref["weights_sum"], ref["weights_abs"]], rel=1e-5)
 
 
-def test_format1_save_is_byte_identical_to_the_file(tmp_path: Path):
-    demos = Demonstrations.load(DATA / "v1_seed7.npz")
-    assert demos.save(tmp_path / "again.npz").read_bytes() == (DATA / "v1_seed7.npz").read_bytes()
-
-
 # ------------------------------------------------------------------------------ generated
 
 
@@ -90,12 +86,27 @@ def test_generated_data_is_format2_with_the_final_state():
     np.testing.assert_array_equal(demos.goals[:, 25], env.state.goals[:6].numpy())
 
 
+def format1_view(demos: Demonstrations) -> Demonstrations:
+    """The same episodes as format 1 held them: the H observations actions were taken on."""
+    return Demonstrations.from_arrays(demos.step_observations(), demos.actions, demos.step_goals(),
+                                      assignments=demos.hidden_assignments, rewards=demos.rewards)
+
+
 def test_generated_format2_trains_exactly_as_its_format1_view():
     demos = generate_demonstrations(16, seed=9)
+    v1 = format1_view(demos)
+    assert v1.version == 1
     a = train(demos, reference_config("lga"))
-    b = train(demos.as_v1(), reference_config("lga"))
+    b = train(v1, reference_config("lga"))
     assert torch.equal(weights(a.model), weights(b.model))
-    assert checksum(demos.as_v1().arrays()) != checksum(demos.arrays())
+    assert checksum(v1.arrays()) != checksum(demos.arrays())
+
+
+def test_a_format1_dataset_is_read_but_never_written(tmp_path: Path):
+    v1 = Demonstrations.load(DATA / "v1_seed7.npz")
+    with pytest.raises(InputError, match="no longer writes"):
+        v1.save(tmp_path / "again.npz")
+    assert not (tmp_path / "again.npz").exists()
 
 
 # ------------------------------------------------------------------------------ round trip
@@ -198,11 +209,6 @@ def test_format2_refusals_name_the_field(change, message):
         Demonstrations.from_arrays(**a)
 
 
-def test_as_v1_refuses_other_layouts():
-    with pytest.raises(InputError, match="not in lga's own layout"):
-        Demonstrations.from_arrays(**arrays2()).as_v1()
-
-
 def test_unknown_format_version_is_refused(tmp_path: Path):
     path = generate_demonstrations(3, seed=1).save(tmp_path / "d.npz")
     with zipfile.ZipFile(path) as zf:
@@ -217,17 +223,15 @@ def test_unknown_format_version_is_refused(tmp_path: Path):
         Demonstrations.load(path)
 
 
-def test_a_format1_grid_dataset_is_extended_in_format1(tmp_path: Path):
-    from lga.experiments.grid import DATA_SEED_OFFSET, GridConfig, dataset_path, seed_dataset
+def test_a_format1_grid_dataset_is_refused(tmp_path: Path):
+    from lga.experiments.grid import GridConfig, dataset_path, seed_dataset
 
     grid = GridConfig()
     path = dataset_path(tmp_path, 0, grid)
     path.parent.mkdir(parents=True)
-    old = generate_demonstrations(5, seed=DATA_SEED_OFFSET).as_v1()
-    old.save(path)
-    grown = seed_dataset(tmp_path, grid, "static", 0, 9)
-    assert grown.version == 1 and Demonstrations.load(path).version == 1
-    assert checksum(grown.subset(5).arrays()) == checksum(old.arrays())
+    shutil.copy(DATA / "v1_seed7.npz", path)
+    with pytest.raises(InputError, match="format-1"):
+        seed_dataset(tmp_path, grid, "static", 0, 30)
     assert seed_dataset(tmp_path / "new", grid, "static", 0, 3).version == 2
 
 

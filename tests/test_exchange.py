@@ -62,7 +62,7 @@ def test_minari_round_trip_of_discrete_ragged_images_with_features(tmp_path: Pat
 
 def test_format1_and_missing_datasets_are_refused(tmp_path: Path):
     with pytest.raises(InputError, match="format-1 dataset has no final observation"):
-        to_minari(generate_demonstrations(2, seed=0).as_v1(), "x-v0", root=tmp_path)
+        to_minari(Demonstrations.load(Path(__file__).parent / "data" / "v1_seed7.npz"), "x-v0", root=tmp_path)
     with pytest.raises(InputError, match="no such Minari dataset"):
         from_minari("nothing-v0", root=tmp_path)
 

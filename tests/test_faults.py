@@ -92,7 +92,7 @@ class Base:
     run32: Path  # a finished lga run of another shape (hidden 32)
     bc: Path  # a finished bc run
     results: Path  # a finished one-cell grid (GRID)
-    data1: Path  # the same dataset as a format-1 file
+    data1: Path  # a format-1 file (written by an older lga)
     demos1: Demonstrations
 
 
@@ -106,7 +106,7 @@ def base(tmp_path_factory) -> Base:
                  "--hidden", "32"]) == 0
     assert main(["train", "--method", "bc", "--data", str(data), "--out", str(root / "bc"), *TINY]) == 0
     assert main(["reproduce", "--out", str(root / "R"), *GRID]) == 0
-    data1 = demos.as_v1().save(root / "d1.npz")
+    data1 = Path(shutil.copy(Path(__file__).parent / "data" / "v1_seed7.npz", root / "d1.npz"))
     return Base(root, data, demos, root / "run", root / "run32", root / "bc", root / "R", data1,
                 Demonstrations.load(data1))
 

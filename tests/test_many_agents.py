@@ -226,11 +226,11 @@ def test_more_goals_than_agents_train_and_evaluate_end_to_end(tmp_path):
     assert main(["evaluate", str(run), "--episodes", "3"]) == 0
 
 
-def test_up_to_prune_above_goals_every_goal_is_scored_beyond_it_the_nearest_c(many):
+def test_up_to_eight_goals_every_goal_is_scored_beyond_it_the_nearest_c(many):
     cfg = preset_config("lga")
     assert (cfg.candidate_count(8), cfg.candidate_count(9), cfg.candidates) == (None, 4, 4)
     small = dict(iterations=2, max_iterations=2, steps_per_iteration=20, model=ModelConfig(hidden=16))
-    exact = train(many, preset_config("lga", prune_above=9, **small))  # K = 9: every goal
+    exact = train(many, preset_config("lga", candidates=9, **small))  # all 9 of K = 9
     pruned = train(many, preset_config("lga", **small))  # K = 9 > 8: the 4 nearest
     unpruned = train(many, preset_config("lga", candidates=None, **small))
     assert weights_bytes(exact.model) == weights_bytes(unpruned.model) != weights_bytes(pruned.model)

@@ -37,7 +37,9 @@ def test_static_datasets_are_those_of_the_format1_code():
     same seed gives the same scenes and labels exactly, and the same physics up to float32
     rounding (which differs between CPUs' vector units, hence a tolerance, not a checksum)."""
     old = Demonstrations.load(Path(__file__).parent / "data" / "v1_seed7.npz").arrays()
-    new = generate_demonstrations(24, seed=7).as_v1().arrays()
+    demos = generate_demonstrations(24, seed=7)
+    new = {"observations": demos.step_observations(), "actions": demos.actions, "goals": demos.step_goals(),
+           "rewards": demos.rewards, "assignments": demos.hidden_assignments}
     assert sorted(old) == sorted(new)
     for key in ("goals", "assignments"):
         np.testing.assert_array_equal(new[key], old[key])

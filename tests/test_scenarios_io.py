@@ -106,7 +106,7 @@ def test_generate_takes_a_scenario_and_its_defaults(tmp_path: Path, capsys):
     fails(capsys, ["generate", "--out", str(tmp_path / "x.npz"), "--scenario", "relay", "--goals", "4"],
           "use --goals 6")
     fails(capsys, ["generate", "--out", str(tmp_path / "x.npz"), "--scenario", "swap", "--swap-rate", "2"],
-          "use a value in [0, 1]")
+          "--swap-rate must be >= 0 and <= 1")
     fails(capsys, ["generate", "--out", str(tmp_path / "x.npz"), "--scenario", "spin"], "invalid choice")
     assert not (tmp_path / "x.npz").exists()
 

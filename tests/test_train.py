@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.evaluation import assignment_accuracy, evaluate, score_policy
-from lga.methods.lga import posterior_of
+from lga.methods import inferred_assignment
 from lga.trainer import restart_seed, train
 
 M = 80
@@ -51,7 +50,7 @@ def trained(demos):
 def test_lga_recovers_the_planted_assignment(trained, demos):
     acc = trained["lga"].metrics[-1]
     assert acc["acc_step"] > 0.9 and acc["acc_episode"] > 0.9
-    lam = posterior_of(trained["lga"].model, demos, tiny("lga"))
+    lam = inferred_assignment(trained["lga"].model, tiny("lga"), demos)
     assert lam.shape == (M, 25, 3, 3)
     assert assignment_accuracy(lam, demos.hidden_assignments)["acc_step"] > 0.9
 
@@ -86,17 +85,6 @@ def test_same_seed_same_weights_other_seed_differs(demos):
     assert weights_bytes(a.model) == weights_bytes(b.model) != weights_bytes(c.model)
 
 
-def test_rescoring_settled_episodes_less_often_still_recovers_the_assignment(demos, trained):
-    lazy = train(demos, tiny("lga", rescore_every=3), monitor=lambda it, w: assignment_accuracy(
-        w.view(M, 25, 3, 3).numpy(), demos.hidden_assignments))
-    rows = lazy.metrics
-    # E-steps 1 and 4 score every episode, the others only those not settled
-    assert rows[1]["rescored"] == rows[4]["rescored"] == 1.0 and min(r["rescored"] for r in rows[1:]) < 1
-    assert all(math.isnan(r["changed"]) for r in rows[1:] if r["rescored"] < 1)  # no stop on those
-    assert rows[-1]["acc_step"] > 0.9
-    assert abs(rows[-1]["acc_step"] - trained["lga"].metrics[-1]["acc_step"]) < 0.01
-
-
 def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
     cfg = tiny("lga", iterations=4, restarts=3, restart_iterations=2)
     result = train(demos, cfg)
@@ -115,10 +103,9 @@ def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
     assert bc.restart == 0 and len(bc.restart_evidence) == 1
 
 
-@pytest.mark.parametrize("method, extra", [("lga", dict(update_prior=True, posterior="episode")), ("bc", {}),
+@pytest.mark.parametrize("method, extra", [("lga", dict(posterior="episode")), ("bc", {}),
                                            ("lga", dict(posterior="chain")), ("hard-em-viterbi", {}),
-                                           ("lga", dict(restarts=2, restart_iterations=1)),
-                                           ("lga", dict(rescore_every=2))])
+                                           ("lga", dict(restarts=2, restart_iterations=1))])
 def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, extra):
     cfg = tiny(method, iterations=4, **extra)
     full = train(demos, cfg, run_dir=tmp_path / "full")
@@ -250,8 +237,9 @@ def test_on_static_data_the_learned_switch_rate_falls_and_the_chain_is_the_tied_
     result = train(demos, cfg)
     rates = [r["switch_rate"] for r in result.metrics[1:]]
     assert rates[0] == cfg.switch_rate and rates[-1] < rates[0] / 4
-    lam_chain = posterior_of(result.model, demos, cfg)
-    lam_tied = posterior_of(result.model, demos, tiny("lga", posterior="episode"))
+    state = {"eps": result.metrics[-1]["switch_rate"]}
+    lam_chain = inferred_assignment(result.model, cfg, demos, state)
+    lam_tied = inferred_assignment(result.model, tiny("lga", posterior="episode"), demos)
     assert (lam_chain.argmax(-1) == lam_tied.argmax(-1)).mean() > 0.99
 
 

@@ -12,8 +12,7 @@ from lga.config import ModelConfig, preset_config
 from lga.data.generate import generate_demonstrations
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.models import GaussianPolicy
-from lga.runs import CHECKPOINT, load_checkpoint, save_checkpoint
-from lga.trainer import flat_adam, flat_optimizer_state, m_step, train
+from lga.trainer import flat_adam, m_step
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:
@@ -34,25 +33,6 @@ def test_flat_adam_m_step_gives_the_same_bits_as_adam_over_separate_parameters()
         models.append(model)
     assert weights_bytes(models[0]) == weights_bytes(models[1])
     assert weights_bytes(models[0]) != weights_bytes(GaussianPolicy(data.in_dim, cfg.model))  # it trained
-
-
-def test_a_checkpoint_with_per_parameter_adam_state_resumes_exactly(tmp_path):
-    demos = generate_demonstrations(12, seed=4)
-    cfg = preset_config("lga", iterations=3, max_iterations=None, steps_per_iteration=20,
-                        model=ModelConfig(hidden=16))
-    whole = train(demos, cfg)
-    train(demos, cfg, run_dir=tmp_path, stop_after=2)
-    state = load_checkpoint(tmp_path / CHECKPOINT)
-    flat = state["optimizer"]["state"][0]
-    sizes = [p.numel() for p in whole.model.parameters()]
-    parts = [torch.split(flat[key], sizes) for key in ("exp_avg", "exp_avg_sq")]
-    old = {"state": {i: {"step": flat["step"].clone(), "exp_avg": parts[0][i], "exp_avg_sq": parts[1][i]}
-                     for i in range(len(sizes))},
-           "param_groups": [{**state["optimizer"]["param_groups"][0], "params": list(range(len(sizes)))}]}
-    assert flat_optimizer_state(old)["state"][0]["exp_avg"].equal(flat["exp_avg"])
-    save_checkpoint(tmp_path / CHECKPOINT, {**state, "optimizer": old})  # as written before flat_adam
-    resumed = train(demos, cfg, run_dir=tmp_path, resume=True)
-    assert weights_bytes(resumed.model) == weights_bytes(whole.model)
 
 
 @pytest.mark.parametrize("candidates", [None, 2])

@@ -17,55 +17,21 @@ import typing
 from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
+from lga.config import Range
 from lga.errors import InputError
 
 T = TypeVar("T")
 
-SEED_MAX = 2**32 - 1
 MAX_LIST = 1000  # values of one comma-separated option
-# Accepted ranges of numeric fields, by field name: (low, high, low excluded). Checked when the
-# command line is parsed, so a value that would crash or exhaust memory later never starts a
-# run; the sizes bound what one dataset may hold (lga.data.dataset.MAX_DATA_BYTES). Fields the config
-# classes check themselves (probabilities, the scenarios' constants) are not repeated here.
-RANGES: dict[str, tuple[float, float, bool]] = {
-    # EnvConfig
-    "n_agents": (2, 50, False), "n_goals": (1, 64, False), "horizon": (1, 1000, False),
-    "dt": (0, 1, True), "damping": (0, 0.999, False), "mass": (0, 1e3, True),
-    "sensitivity": (0, 1e3, False), "agent_radius": (0, 10, False), "contact_force": (0, 1e6, False),
-    "contact_margin": (0, 10, True), "arena": (0, 1e3, True), "collision_penalty": (0, 1e3, False),
-    "success_radius": (0, 1e3, True),
-    # ExpertConfig
-    "kp": (0, 1e3, False), "kd": (0, 1e3, False), "repulse_radius": (0, 1e3, False),
-    "repulse_gain": (0, 1e3, False), "settle_radius": (0, 1e3, False), "contact_range": (0, 1e3, False),
-    "settle_shift": (0, 1e3, False), "noise": (0, 10, False),
-    # ModelConfig, TrainConfig
-    "hidden": (1, 4096, False), "layers": (1, 8, False), "min_std": (0, 10, True),
-    "iterations": (1, 100_000, False), "max_iterations": (1, 100_000, False),
-    "steps_per_iteration": (1, 1_000_000, False),
-    "tol": (0, 1e3, True), "max_epochs_per_iteration": (1, 10_000, False), "lr": (0, 10, True),
-    "batch_size": (1, 2**20, False), "seed": (0, SEED_MAX, False), "threads": (1, 256, False),
-    # GridConfig (each element of the lists)
-    "demos": (1, 1_000_000, False), "seeds": (0, SEED_MAX, False), "eval_episodes": (1, 100_000, False),
-}
 
 
-def in_range(flag: str, value: float, bounds: tuple[float, float, bool] | None) -> None:
-    """Raise argparse's error for a value outside `bounds` (low, high, low excluded).
-
-    Args:
-        flag: the option named in the message ("--lr").
-        value: the parsed number.
-        bounds: (low, high, low excluded) from RANGES; None accepts any value.
-
-    Raises:
-        argparse.ArgumentTypeError: below low (or equal to it when excluded) or above high.
+def in_range(flag: str, value: float, bounds: Range | None) -> None:
+    """Raise argparse's error for a value outside the field's range (lga.config.Range), so a
+    value that would crash or exhaust memory later never starts a run.
     """
-    if bounds is None:
-        return
-    low, high, open_low = bounds
-    if value < low or (open_low and value == low) or value > high:
-        lo = f"> {low:g}" if open_low else f">= {low:g}"
-        raise argparse.ArgumentTypeError(f"{flag} must be {lo} and <= {high:g}, got {value:g}")
+    problem = "" if bounds is None else bounds.problem(value)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{flag} {problem}, got {value:g}")
 
 
 def flag_of(f: dataclasses.Field) -> str:
@@ -81,7 +47,7 @@ def flag_of(f: dataclasses.Field) -> str:
     return "--" + (f.metadata.get("flag") or f.name).replace("_", "-")
 
 
-def _number(kind: type, flag: str, bounds: tuple[float, float, bool] | None = None) -> Callable[[str], Any]:
+def _number(kind: type, flag: str, bounds: Range | None = None) -> Callable[[str], Any]:
     def parse(text: str) -> Any:
         try:
             value = kind(text)
@@ -119,14 +85,15 @@ def _listed(parse: Callable[[str], Any], choices: tuple[Any, ...] | None, flag: 
     return parse_list
 
 
-def _scalar(kind: Any, flag: str, name: str = "") -> tuple[Callable[[str], Any], tuple[Any, ...] | None]:
+def _scalar(kind: Any, flag: str,
+            bounds: Range | None = None) -> tuple[Callable[[str], Any], tuple[Any, ...] | None]:
     """(parser, choices) of a scalar annotation: int, float, str or a Literal of them; numbers
-    are range-checked by RANGES[name].
+    are checked against the field's range.
     """
     if typing.get_origin(kind) is Literal:
         return str, typing.get_args(kind)
     if kind in (int, float):
-        return _number(kind, flag, RANGES.get(name)), None
+        return _number(kind, flag, bounds), None
     return str, None
 
 
@@ -180,12 +147,12 @@ def add_fields(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: t
         if optional:
             kind = next(a for a in args if a is not type(None))
         if typing.get_origin(kind) is tuple:
-            parse, choices = _scalar(typing.get_args(kind)[0], flag, f.name)
+            parse, choices = _scalar(typing.get_args(kind)[0], flag, f.metadata.get("bounds"))
             parser.add_argument(flag, dest=dest, type=_listed(parse, choices, flag), default=None,
                                 metavar="A,B,...",
                                 help=f"{text}, comma-separated (default: {_show(default)})")
             continue
-        parse, choices = _scalar(kind, flag, f.name)
+        parse, choices = _scalar(kind, flag, f.metadata.get("bounds"))
         parser.add_argument(flag, dest=dest, type=_optional(parse) if optional else parse, default=None,
                             choices=choices, metavar=None if choices else f.name.upper(),
                             help=f"{text} (default: {_show(default)})")

@@ -347,15 +347,6 @@ class Run:
         return ExpertConfig(**_known(ExpertConfig, self.info["data"].get("expert") or {}))
 
 
-# TrainConfig fields added after run folders were first written, each with the value that gives
-# an older run's behaviour: no EM past `iterations`, no M-step pass cap, every goal scored.
-LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "step_epochs": None,
-                                "switch_rate": 0.05, "learn_switch_rate": True, "candidates": None,
-                                "restarts": 1, "restart_iterations": 5, "rescore_every": 1,
-                                "outlier_rate": 0.0, "final_fit": False, "prune_above": 0,
-                                "m_step_balance": None}
-
-
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     """RUN/config.json, checked field by field to hold a valid training configuration.
 
@@ -363,8 +354,7 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
         run_dir: the run folder.
 
     Returns:
-        The parsed config.json, TrainConfig fields added since older runs filled in with the
-        values that reproduce those runs (LATER_FIELDS).
+        The parsed config.json.
 
     Raises:
         InputError: no config.json, too large, invalid JSON or types, fields of another lga
@@ -383,9 +373,6 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     if len(text) > MAX_CONFIG_BYTES:
         raise InputError(f"{where}: larger than {gib(MAX_CONFIG_BYTES)}; {fix}")
     info = parse_json(text, where, fix)
-    if isinstance(info, dict) and isinstance(info.get("train"), dict):
-        for name, value in LATER_FIELDS.items():  # a run from before a field existed stays readable
-            info["train"].setdefault(name, value)
     validate(info, CONFIG_SCHEMA, where, fix)
     require(info, ("train", "data"), where, fix)
     require(info["data"], ("n_agents", "n_goals", "sha256"), f"{where}: data", fix)

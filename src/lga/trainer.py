@@ -105,26 +105,6 @@ def flat_adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam([flat], lr=lr)
 
 
-def flat_optimizer_state(state: dict) -> dict:
-    """An Adam state_dict over the separate parameters (checkpoints before flat_adam) as one
-    over flat_adam's single buffer, in parameter order; a flat one is returned as it is.
-
-    Args:
-        state: an Adam state_dict with one param group (every parameter with a state entry).
-
-    Returns:
-        A state_dict of one parameter: step, exp_avg and exp_avg_sq concatenated flat.
-    """
-    ids = state["param_groups"][0]["params"]
-    if len(ids) == 1:
-        return state
-    per = [state["state"][i] for i in ids]
-    merged = {"step": per[0]["step"]}
-    for key in ("exp_avg", "exp_avg_sq"):
-        merged[key] = torch.cat([s[key].reshape(-1) for s in per])
-    return {"state": {0: merged}, "param_groups": [{**state["param_groups"][0], "params": [0]}]}
-
-
 def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Tensor, data: TrainingData,
            kind: Loss, cfg: TrainConfig, generator: torch.Generator) -> tuple[float, int]:
     """Fit the decoder to weighted (step, agent, goal) rows; returns (objective, Adam updates).
@@ -343,7 +323,7 @@ def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch
                                                         saved.dtype == value.dtype):
                 raise ValueError(f"method state {key}")
         model.load_state_dict(state["model"])
-        opt.load_state_dict(flat_optimizer_state(state["optimizer"]))
+        opt.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         method.load_state_dict(state["method"])
     except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as e:
@@ -428,8 +408,7 @@ def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: Train
     """The M-step on an E-step's assignment, and the iteration's metrics row (appended to s)."""
     objective, steps = m_step(s.model, s.opt, assignment.weights, data, s.method.loss, cfg, s.generator)
     argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
-    changed = math.nan if s.previous is None or it < 2 or not assignment.complete else \
-        float((argmax != s.previous).float().mean())  # settling is judged on complete E-steps only
+    changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
     s.previous = argmax
     row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
            "m_steps": steps, **assignment.extras, "changed": changed,

@@ -13,11 +13,13 @@ from typing import Any
 import torch
 
 from lga.config import (
+    SEED_MAX,
     EnvConfig,
+    Range,
     default_threads,
 )
 from lga.errors import InputError
-from lga.options import SEED_MAX, given, in_range
+from lga.options import given, in_range
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
 RUN_FIELDS = ("method", "preset", "seed", "threads", "device")
@@ -47,7 +49,7 @@ def _int_at_least(name: str, low: int, high: int = 2**31 - 1) -> Callable[[str],
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text[:40]!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"{name} must be at least {low}, got {value}")
-        in_range(name, value, (low, high, False))
+        in_range(name, value, Range(low, high))
         return value
     return parse
 

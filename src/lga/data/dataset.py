@@ -40,7 +40,7 @@ from lga.data.validation import (
 from lga.errors import InputError
 from lga.io import atomic_write
 
-FORMAT_VERSION = 2  # what `save` writes for new data; a format-1 dataset is saved as format 1
+FORMAT_VERSION = 2  # what `save` writes; format-1 files are read, never written
 
 
 READABLE_VERSIONS = (1, 2)
@@ -391,36 +391,6 @@ class Demonstrations:
                        if isinstance(getattr(self, f.name), np.ndarray)}
         return replace(self, **per_episode, metadata={**self.metadata, "episodes": episodes})
 
-    def as_v1(self) -> Demonstrations:
-        """The format-1 view of data in lga's own layout (the H observations actions were taken
-        on, 2-D forces and goals, positions equal to observations[..., 2:4], full episodes):
-        exactly the arrays, and so the checksum, format 1 gave the same data.
-
-        Returns:
-            `self` for a format-1 dataset, else a new format-1 dataset (no final observation,
-            positions, features or end flags).
-
-        Raises:
-            InputError: the data is not in that layout.
-        """
-        if self.version == 1:
-            return self
-        n = self.n_agents
-        obs = self.step_observations()
-        pos = self.step_positions()
-        fits = (not self.discrete and self.actions.shape[3] == 2 and self.goal_dim == 2
-                and self.observations.dtype == np.float32 and self.obs_shape == (4 + 2 * (n - 1),)
-                and self.lengths is None and self.features is None
-                and pos is not None and np.array_equal(pos, obs[..., 2:4]))
-        if not fits:
-            raise InputError("this dataset is not in lga's own layout (2-D forces and goals, "
-                             "observations of 4 + 2 (N - 1) with the position at [2:4], full episodes), "
-                             "so format 1 cannot hold it")
-        return Demonstrations(observations=np.ascontiguousarray(obs), actions=self.actions,
-                              goals=np.ascontiguousarray(self.step_goals()), rewards=self.rewards,
-                              hidden_assignments=self.hidden_assignments, metadata=dict(self.metadata),
-                              version=1)
-
     # ----------------------------------------------------------------------------- files
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -452,6 +422,10 @@ class Demonstrations:
         path = Path(path)
         if path.exists() and not force:
             raise InputError(f"--out {path}: file exists; pass --force to overwrite it")
+        if self.version == 1:
+            raise InputError(f"--out {path}: this is a format-1 dataset (written by an older lga), "
+                             "which lga reads but no longer writes; train on its file as it is, or "
+                             "regenerate the data")
         arrays = self.arrays()
         meta = {**self.metadata, "format_version": self.version, "sha256": checksum(arrays),
                 "arrays": {k: {"shape": list(v.shape), "dtype": v.dtype.str} for k, v in arrays.items()},

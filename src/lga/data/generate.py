@@ -43,7 +43,7 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
     """M expert episodes, deterministic in `seed`; `noise` overrides the expert's action noise.
 
     The dataset is format 2: H + 1 observations and goal sets (the state after the last step
-    included) and the agents' positions; `as_v1()` of it is exactly what format 1 held.
+    included) and the agents' positions;
 
     Args:
         episodes: M, at least 1.

@@ -19,11 +19,14 @@ from lga.config import (
     LGA_ONLY_PRESETS,
     METHODS,
     PRESETS,
+    SEED_MAX,
     EnvConfig,
     MethodName,
     PresetName,
+    Range,
     Scenario,
     TrainConfig,
+    check_ranges,
     opt,
     preset_config,
     scenario_config,
@@ -68,11 +71,14 @@ class GridConfig:
     """The grid; defaults are the paper's: four counts, five seeds, 100 evaluation episodes."""
 
     methods: tuple[MethodName, ...] = opt(("oracle", "bc", "hard-em", "lga"), "methods of the grid")
-    demos: tuple[int, ...] = opt(PAPER_DEMOS, "numbers of demonstrations")
-    seeds: tuple[int, ...] = opt((0, 1, 2, 3, 4), "seeds (each has its own dataset and training seed)")
+    demos: tuple[int, ...] = opt(PAPER_DEMOS, "numbers of demonstrations", bounds=Range(1, 1_000_000))
+    seeds: tuple[int, ...] = opt((0, 1, 2, 3, 4), "seeds (each has its own dataset and training seed)",
+                                 bounds=Range(0, SEED_MAX))
     presets: tuple[PresetName, ...] = opt(("default",), "training presets (paper applies to lga only)")
-    eval_episodes: int = opt(100, "evaluation episodes per cell, the same for every cell")
-    threads: int = opt(1, "torch threads per cell, fixed so records do not depend on the backend")
+    eval_episodes: int = opt(100, "evaluation episodes per cell, the same for every cell",
+                             bounds=Range(1, 100_000))
+    threads: int = opt(1, "torch threads per cell, fixed so records do not depend on the backend",
+                       bounds=Range(1, 256))
     scenarios: tuple[Scenario, ...] = opt(("static",), "goal dynamics of the data (each its own datasets)")
     overrides: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields for every cell
     env: dict[str, Any] = field(default_factory=dict)  # EnvConfig fields for every dataset
@@ -83,12 +89,10 @@ class GridConfig:
             if bad:
                 raise InputError(f"--{name}: unknown {', '.join(map(str, bad))}; choose from "
                                  f"{', '.join(allowed)}")
-        if any(n < 1 for n in self.demos):
-            raise InputError(f"--demos {','.join(map(str, self.demos))}: every count must be at least 1")
-        if any(s < 0 for s in self.seeds):
-            raise InputError(f"--seeds {','.join(map(str, self.seeds))}: seeds must be >= 0")
-        if self.eval_episodes < 1 or self.threads < 1:
-            raise InputError("eval_episodes and threads must be at least 1")
+        try:
+            check_ranges(self)
+        except ValueError as e:
+            raise InputError(str(e)) from None
         for scenario in self.scenarios:
             try:
                 self.env_config(scenario)
@@ -233,8 +237,8 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
     """The first `episodes` episodes of the (scenario, seed) dataset, generating or extending it.
 
     Generation is prefix-stable, so extending the file keeps every episode a finished cell
-    trained on; a file that is not the prefix of what this lga generates is refused. A format-1
-    file (written before format 2) is extended in format 1, so the records naming it still hold.
+    trained on; a file that is not the prefix of what this lga generates (or a format-1 file of an
+    older lga) is refused.
 
     Args:
         results: the results folder.
@@ -260,7 +264,7 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
     demos = generate_demonstrations(episodes, seed=DATA_SEED_OFFSET + seed,
                                     env_config=grid.env_config(scenario))
     if have is not None and have.version == 1:
-        demos = demos.as_v1()  # a format-1 folder stays format 1: its cells' checksums hold
+        raise InputError(f"{path}: a format-1 dataset, made by an older lga; use a new --out folder")
     if have is not None and checksum(demos.subset(have.n_episodes).arrays()) != checksum(have.arrays()):
         raise InputError(f"{path}: not the data this lga version generates for seed {seed} (made by "
                          "another version?); use a new --out folder")

@@ -139,26 +139,6 @@ class TrainingData:
         return x, per_agent_step(self.actions)
 
 
-    def episodes(self, index: torch.Tensor) -> TrainingData:
-        """The episodes `index` as data of their own (copies of their rows), e.g. to re-score
-        only some of them.
-
-        Args:
-            index: [E] long episode indices.
-
-        Returns:
-            TrainingData of E episodes of H steps, in the order of `index`.
-        """
-        steps = (index[:, None] * self.horizon + torch.arange(self.horizon, device=index.device)).flatten()
-
-        def pick(x: torch.Tensor | None) -> torch.Tensor | None:
-            return None if x is None else x[steps]
-
-        return TrainingData(obs=self.obs[steps], goals=self.goals[steps], actions=self.actions[steps],
-                            n_episodes=len(index), horizon=self.horizon, positions=pick(self.positions),
-                            features=pick(self.features), mask=pick(self.mask),
-                            candidates=None if self.candidates is None else self.candidates[index])
-
     def transitions(self) -> tuple[int, int]:
         """(step transitions t-1 -> t between real steps, transitions into padding): what eps's
         M-step divides by, and the padded tail that ragged episodes carry to H.
@@ -271,7 +251,6 @@ class Assignment:
     weights: torch.Tensor  # [T, N, K], rows sum to one
     log_evidence: float = math.nan  # the E-step's log p(a | o, G), or an ELBO where approximate
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the switch rate used, for metrics
-    complete: bool = True  # False: some weights are kept from an earlier E-step (TrainConfig.rescore_every)
 
 
 class Method(Protocol):

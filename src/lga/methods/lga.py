@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
 import torch
 
 from lga.config import Posterior, TrainConfig
@@ -149,9 +148,6 @@ def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
     return robust if mask is None else robust.mul_(mask[:, None, None])
 
 
-SETTLED = 0.999  # rescore_every: an unchanged episode this sure of every step waits to be re-scored
-
-
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
@@ -159,33 +155,16 @@ class LatentGoalAllocation:
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
-        self.log_theta: torch.Tensor | None = None  # log prior over goal indices [K]
         self.eps = cfg.switch_rate  # the chain's switch rate per step
-        # rescore_every > 1: each episode's argmax map when last scored, whether it has settled,
-        # and its evidence and expected switches then
-        self.argmax: torch.Tensor | None = None  # [M, H, N]
-        self.settled: torch.Tensor | None = None  # [M] bool
-        self.episode_evidence: torch.Tensor | None = None  # [M]
-        self.episode_switches: torch.Tensor | None = None  # [M]
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
-        """The registry's constructor.
-
-        Args:
-            cfg: the training configuration (posterior, one_goal_per_agent, update_prior,
-                switch_rate, learn_switch_rate).
-            demos: not read.
-
-        Returns:
-            The method: uniform prior, eps = cfg.switch_rate.
-        """
+        """The registry's constructor (the data is not read)."""
         return cls(cfg)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
-        """The E-step (eq. 7) under the current decoder, then the method's own M-steps: eps from
-        the expected switches of real transitions (chain, learn_switch_rate) or theta (update_prior),
-        used from the next E-step on.
+        """The E-step (eq. 7) under the current decoder, then, for the chain, eps's M-step from
+        the expected switches of real transitions (used from the next E-step on).
 
         Args:
             model: the current decoder.
@@ -200,154 +179,46 @@ class LatentGoalAllocation:
             # The untrained decoder's likelihoods are arbitrary, and an episode-tied posterior
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
-        if self.cfg.posterior == "chain":
-            used = self.eps
-            real, padded = data.transitions()
-            if self.cfg.rescore_every > 1:
-                lam, log_evidence, switches, rescored = self._lazy_chain_e_step(model, data, iteration)
-            else:
-                lam, log_evidence, switches = chain_e_step(self.log_lik(model, data), data.horizon, used)
-                rescored = 1.0
-            # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
-            # its prior alone: eps expected switches per padded transition, none of them data.
-            switches = max(switches - used * padded, 0.0)
-            if self.cfg.learn_switch_rate:
-                # M-step for the switch rate: eps = expected switches / transitions.
-                _, n, k = data.shape
-                self.eps = switch_rate_m_step(switches, real, math.perm(k, n))
-            extras = {"switch_rate": used, "switches": switches}
-            if self.cfg.rescore_every > 1:
-                extras["rescored"] = rescored
-            return Assignment(lam, log_evidence, extras, complete=rescored == 1.0)
-        lam, log_evidence = self.posterior(model, data)
-        if self.cfg.update_prior:
-            # M-step for the multinomial prior: theta_k = mean of lambda_k.
-            self.log_theta = torch.log(lam.mean((0, 1)).clamp_min(1e-12))
-        return Assignment(lam, log_evidence)
+        if self.cfg.posterior != "chain":
+            lam, log_evidence = self.posterior(model, data)
+            return Assignment(lam, log_evidence)
+        used = self.eps
+        real, padded = data.transitions()
+        lam, log_evidence, switches = chain_e_step(self.log_lik(model, data), data.horizon, used)
+        # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
+        # its prior alone: eps expected switches per padded transition, none of them data.
+        switches = max(switches - used * padded, 0.0)
+        if self.cfg.learn_switch_rate:
+            # M-step for the switch rate: eps = expected switches / transitions.
+            _, n, k = data.shape
+            self.eps = switch_rate_m_step(switches, real, math.perm(k, n))
+        return Assignment(lam, log_evidence, {"switch_rate": used, "switches": switches})
 
-    def _lazy_chain_e_step(self, model: GaussianPolicy, data: TrainingData, iteration: int
-                           ) -> tuple[torch.Tensor, float, float, float]:
-        """The chain E-step that re-scores settled episodes only every cfg.rescore_every E-steps.
-
-        An episode is settled when its argmax map is the one it had when last scored and every
-        real step's largest lambda is at least SETTLED; until it is scored again it trains on
-        that argmax (one-hot, within 1 - SETTLED of its lambda) and keeps its evidence and
-        switch count. The first E-step and every rescore_every-th after it score every episode.
-
-        Returns:
-            (lambda [T, N, K], log evidence, expected switches, share of episodes scored).
-        """
-        t, n, k = data.shape
-        m, h = data.n_episodes, data.horizon
-        record = (self.argmax, self.settled, self.episode_evidence, self.episode_switches)
-        full = record[0] is None or (iteration - 1) % self.cfg.rescore_every == 0
-        index = torch.arange(m) if full or record[1] is None else torch.nonzero(~record[1]).squeeze(1)  # [E]
-        sub = data if full else data.episodes(index.to(data.device))
-        log_lik = self.log_lik(model, sub, data).cpu().view(len(index), h, n, k)  # [E, H, N, K]
-        chain = chain_posterior(log_lik, self.eps)
-        argmax = chain.lam.argmax(-1).to(torch.int16 if k < 2**15 else torch.int64)  # [E, H, N]
-        confident = chain.lam.amax(-1)  # [E, H, N]
-        if sub.mask is not None:  # padding follows the prior: it says nothing of settling
-            confident = confident.masked_fill(~sub.mask.cpu().view(-1, h, 1), 1.0)
-        last, settled, evidence, switches = record
-        if last is None or settled is None or evidence is None or switches is None:  # the first E-step
-            last, settled = argmax, torch.zeros(m, dtype=torch.bool)
-            evidence, switches = chain.episode_evidence, chain.episode_switches
-        else:
-            same = (argmax == last[index]).flatten(1).all(1)  # [E]
-            settled[index] = same & (confident.flatten(1).amin(1) >= SETTLED)
-            last[index] = argmax
-            evidence[index] = chain.episode_evidence
-            switches[index] = chain.episode_switches
-        self.argmax, self.settled = last, settled
-        self.episode_evidence, self.episode_switches = evidence, switches
-        if full:
-            lam = chain.lam
-        else:
-            lam = torch.nn.functional.one_hot(last.long(), k).double()  # [M, H, N, K]
-            lam[index] = chain.lam
-        lam = lam.view(t, n, k).to(device=data.device, dtype=data.goals.dtype)
-        return lam, float(evidence.sum()), float(switches.sum()), len(index) / m
-
-    def log_lik(self, model: GaussianPolicy, data: TrainingData,
-                whole: TrainingData | None = None) -> torch.Tensor:
+    def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
         """The E-step's emission log-likelihoods [T, N, K]: log pi, with cfg.outlier_rate's share
         of off-model actions (robust_log_likelihood).
-
-        Args:
-            model: the decoder.
-            data: the unlabelled data to score.
-            whole: the data whose actions' range sets u when `data` is some of its episodes
-                (the lazy E-step); None: `data` itself.
-
-        Returns:
-            [T, N, K] float.
         """
         log_lik = log_likelihood(model, data)
         if self.cfg.outlier_rate == 0.0:
             return log_lik
-        log_u = uniform_action_log_density(model, whole if whole is not None else data)
+        log_u = uniform_action_log_density(model, data)
         return robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
 
     def state_dict(self) -> dict[str, Any]:
-        """What the next E-step uses beyond the decoder.
-
-        Returns:
-            {"log_theta": [K] tensor or None (uniform), "eps": float, and for rescore_every > 1
-            the settled episodes' record: "argmax" [M, H, N], "settled" [M], "episode_evidence"
-            and "episode_switches" [M] (None before the first E-step)}.
-        """
-        return {"log_theta": self.log_theta, "eps": self.eps, "argmax": self.argmax,
-                "settled": self.settled, "episode_evidence": self.episode_evidence,
-                "episode_switches": self.episode_switches}
+        """What the next E-step uses beyond the decoder: {"eps": the switch rate}."""
+        return {"eps": self.eps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the prior, the switch rate and the settled episodes' record.
-
-        Args:
-            state: from `state_dict` (a state without the record, from before rescore_every,
-                restores it as None).
-        """
-        self.log_theta = state["log_theta"]
+        """Restore the switch rate."""
         self.eps = float(state["eps"])
-        for key in ("argmax", "settled", "episode_evidence", "episode_switches"):
-            setattr(self, key, state.get(key))
 
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
-        """The E-step under the current decoder: lambda [T, N, K] and the log evidence.
-
-        Args:
-            model: the decoder.
-            data: the unlabelled data.
-
-        Returns:
-            (lambda [T, N, K], log evidence) under cfg.posterior with the current theta (uniform
-            until learned) or eps; nothing is updated.
+        """The E-step under the current decoder and eps, without updating anything:
+        (lambda [T, N, K], log evidence) under cfg.posterior with a uniform prior theta.
         """
         _, _, k = data.shape
         if self.cfg.posterior == "chain":
             lam, log_evidence, _ = chain_e_step(self.log_lik(model, data), data.horizon, self.eps)
             return lam, log_evidence
-        log_theta = self.log_theta if self.log_theta is not None else uniform_log_prior(k, data.device)
-        return e_step(self.log_lik(model, data), log_theta, data.horizon, self.cfg.posterior,
-                      self.cfg.one_goal_per_agent)
-
-
-def posterior_of(model: GaussianPolicy, demos: Demonstrations, cfg: TrainConfig) -> np.ndarray:
-    """The E-step posterior lambda [M, H, N, K] of a trained decoder on any dataset.
-
-    Uses the run's posterior settings with a uniform prior; labels are never read.
-
-    Args:
-        model: the trained decoder (the data goes to its device).
-        demos: the dataset (its unlabelled view is read).
-        cfg: the run's configuration; the chain runs at cfg.switch_rate, not a learned eps
-            (lga.methods.inferred_assignment loads the method's state for that).
-
-    Returns:
-        [M, H, N, K] float numpy array, rows summing to one.
-    """
-    data = TrainingData.from_demonstrations(demos, next(model.parameters()).device,
-                                          cfg.candidate_count(demos.n_goals))
-    lam, _ = LatentGoalAllocation(cfg).posterior(model, data)
-    return lam.view(data.n_episodes, data.horizon, *lam.shape[1:]).cpu().numpy()
+        return e_step(self.log_lik(model, data), uniform_log_prior(k, data.device), data.horizon,
+                      self.cfg.posterior, self.cfg.one_goal_per_agent)
