@@ -11,7 +11,7 @@ in ``--rounds`` interleaved rounds (medians reported, every ratio between rows o
    torch.distributions) on the same weights, and against a **matmul** of the decoder's hidden
    layer, [R, h] @ [h, h] for the same R = T N K rows in chunks of the same size: the one GEMM
    no implementation can avoid, so "vs matmul" is the share of that rate the whole E-step reaches.
-2. **M-step**: ``lga.trainer.m_step`` (the default 200 Adam updates of 512 rows) with today's
+2. **M-step**: ``lga.m_step.m_step`` (the default 200 Adam updates of 512 rows) with today's
    decoder against the same loop on the previous decoder's forward (``PreviousDecoder``), each on
    its own copy of the same weights.
 3. **posterior**: the default preset's E-step posterior on those log-likelihoods (lga's chain:
@@ -57,11 +57,11 @@ from lga.config import EnvConfig, preset_config  # noqa: E402
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations  # noqa: E402
 from lga.env.navenv import scaled_env_config  # noqa: E402
+from lga.m_step import m_step
 from lga.methods.base import SCORE_ROWS, TrainingData, log_likelihood, uniform_weights  # noqa: E402
-from lga.methods.chain import chain_route  # noqa: E402
+from lga.methods.chain import chain_route
 from lga.methods.lga import chain_e_step, e_step, uniform_log_prior  # noqa: E402
 from lga.models import GaussianPolicy  # noqa: E402
-from lga.trainer import m_step  # noqa: E402
 
 
 class PreviousDecoder(GaussianPolicy):

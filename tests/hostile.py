@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import pickle
 import struct
 import zipfile
 import zlib
@@ -116,10 +117,12 @@ def npy_header(shape: tuple[int, ...], descr: str = "<f4", fortran: bool = False
 
 
 def npy(arr: np.ndarray) -> bytes:
-    """An .npy entry as an attacker would write it: object arrays become pickles, which the
-    loader must refuse unread (this test helper is the only writer of them)."""
+    """An .npy entry as an attacker would write it: an object array becomes a header of dtype
+    object and a pickle, as numpy writes one, which the loader must refuse unread."""
+    if arr.dtype.hasobject:
+        return npy_header(arr.shape, "|O") + pickle.dumps(arr, protocol=3)
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, arr, allow_pickle=True)
+    np.lib.format.write_array(buf, arr)
     return buf.getvalue()
 
 

@@ -12,15 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import lga.methods.chain as chain
-from lga.methods.chain import (
-    EPS_FLOOR,
-    chain_log_joint,
-    chain_posterior,
-    chain_viterbi,
-    segment_chain_posterior,
-    switch_rate_m_step,
-)
+import lga.methods.segments as segments
+from lga.methods.chain import EPS_FLOOR, chain_log_joint, chain_posterior, chain_viterbi, switch_rate_m_step
 from lga.methods.lga import assignment_posterior, injective_maps, sinkhorn_posterior
+from lga.methods.segments import segment_chain_posterior
 
 TINY = [(2, 2, 4), (2, 3, 3), (3, 3, 3)]  # (N, K, H): 16, 216 and 216 whole chains
 
@@ -306,16 +301,16 @@ def test_segment_route_agrees_with_the_exact_chain_on_planted_switches(n, k):
 def test_scaled_sinkhorn_is_log_space_sinkhorn_and_falls_back_where_a_column_underflows():
     price = torch.zeros(30, 5, dtype=torch.float64)
     log_a = random_log_lik((30, 5, 5), seed=17)
-    scaled = chain._sinkhorn_scaled(log_a, price, 30, 1e-6)  # no underflow: no fallback
-    reference = chain._sinkhorn_log(log_a, price, 30, 1e-6)
+    scaled = segments._sinkhorn_scaled(log_a, price, 30, 1e-6)  # no underflow: no fallback
+    reference = segments._sinkhorn_log(log_a, price, 30, 1e-6)
     assert torch.isfinite(scaled).all()
     assert torch.allclose(torch.softmax(log_a + scaled[:, None], -1),
                           torch.softmax(log_a + reference[:, None], -1), atol=1e-6)
     extreme = random_log_lik((30, 5, 5), seed=17, scale=1e4)  # whole columns of exp underflow
-    assert not torch.isfinite(chain._sinkhorn_scaled(extreme, price, 30, 1e-6)).all()
-    fitted, log_perm = chain._sinkhorn_bethe(extreme, price, 30, 1e-6)
+    assert not torch.isfinite(segments._sinkhorn_scaled(extreme, price, 30, 1e-6)).all()
+    fitted, log_perm = segments._sinkhorn_bethe(extreme, price, 30, 1e-6)
     assert torch.isfinite(fitted).all() and torch.isfinite(log_perm).all()
-    reference = chain._sinkhorn_log(extreme, price, 30, 1e-6)
+    reference = segments._sinkhorn_log(extreme, price, 30, 1e-6)
     assert torch.allclose(torch.softmax(extreme + fitted[:, None], -1),
                           torch.softmax(extreme + reference[:, None], -1), atol=1e-6)
 

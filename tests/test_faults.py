@@ -54,6 +54,7 @@ from hostile import (
     snapshot,
 )
 
+from lga.checkpoints import load_checkpoint, load_model_state
 from lga.cli.common import json_safe
 from lga.cli.main import main
 from lga.config import ModelConfig, preset_config
@@ -62,16 +63,7 @@ from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.io import temp_files
 from lga.lock import owner
-from lga.runs import (
-    EMPTY,
-    FINISHED,
-    INTERRUPTED,
-    load_checkpoint,
-    load_model_state,
-    read_metrics,
-    read_run_info,
-    run_state,
-)
+from lga.runs import EMPTY, FINISHED, INTERRUPTED, read_metrics, read_run_info, run_state
 from lga.trainer import train
 
 TINY = ["--iterations", "2", "--steps-per-iteration", "10", "--hidden", "16", "--batch-size", "128",
@@ -1371,7 +1363,7 @@ def test_ctrl_c_exits_130_with_the_resume_hint_and_resumes_exactly(tmp_path: Pat
 def test_ctrl_c_inside_torchs_writer_is_an_interrupt_and_drops_the_write(tmp_path: Path, monkeypatch):
     # A SIGINT that lands while torch.save's C++ zip writer is calling the file's write: raised
     # there, the KeyboardInterrupt would come out of torch.save as a RuntimeError.
-    from lga.runs import save_checkpoint
+    from lga.checkpoints import save_checkpoint
 
     path = tmp_path / "checkpoint.pt"
     save_checkpoint(path, {"x": torch.zeros(3)})

@@ -20,11 +20,12 @@ from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.env.navenv import all_goal_inputs, scaled_arena, scaled_env_config
-from lga.methods import chain
+from lga.m_step import fixed_updates
+from lga.methods import chain, segments
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.methods.candidates import coverage, nearest_goals
 from lga.models import GaussianPolicy
-from lga.trainer import fixed_updates, most_em_steps, train
+from lga.trainer import most_em_steps, train
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:
@@ -157,7 +158,7 @@ def brute_force_one_reset(log_lik: torch.Tensor, eps: float) -> tuple[torch.Tens
 def test_one_reset_chain_is_the_chain_restricted_to_one_reset():
     torch.manual_seed(3)
     log_lik = torch.randn(3, 4, 2, 3, dtype=torch.float64)  # [M, H, N, K]
-    lam, log_evidence, switches = chain.one_reset_chain_posterior(log_lik, 0.2, exact_segments=True)
+    lam, log_evidence, switches = segments.one_reset_chain_posterior(log_lik, 0.2, exact_segments=True)
     for e in range(3):
         ref_lam, ref_ev, ref_sw = brute_force_one_reset(log_lik[e], 0.2)
         assert torch.allclose(lam[e], ref_lam, atol=1e-12)
@@ -167,7 +168,7 @@ def test_one_reset_chain_is_the_chain_restricted_to_one_reset():
 def test_one_reset_chain_with_two_steps_is_the_exact_chain():
     torch.manual_seed(4)
     log_lik = torch.randn(5, 2, 3, 4, dtype=torch.float64) * 2
-    for ours, exact in zip(chain.one_reset_chain_posterior(log_lik, 0.1, exact_segments=True),
+    for ours, exact in zip(segments.one_reset_chain_posterior(log_lik, 0.1, exact_segments=True),
                            chain.exact_chain_posterior(log_lik, 0.1), strict=True):
         assert torch.allclose(ours, exact, atol=1e-12)
 

@@ -10,9 +10,9 @@ import torch
 import lga.methods.base as base
 from lga.config import ModelConfig, preset_config
 from lga.data.generate import generate_demonstrations
+from lga.m_step import flat_adam, m_step
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.models import GaussianPolicy
-from lga.trainer import flat_adam, m_step
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:

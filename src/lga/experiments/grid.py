@@ -178,7 +178,7 @@ def _jsonable(value: Any) -> Any:
 QUICK = GridConfig(demos=(100, 500), seeds=(0, 1, 2), eval_episodes=100)
 
 
-# Beyond the paper (issue 11): every scenario at 500 demonstrations, and little data on the
+# Beyond the paper: every scenario at 500 demonstrations, and little data on the
 # paper's static task; the baselines with hard-em's Viterbi variant, lga with each posterior.
 _DYNAMIC = GridConfig(methods=("oracle", "bc", "hard-em", "hard-em-viterbi", "lga"),
                       presets=("default", "episode", "step"), demos=(500,),

@@ -22,9 +22,8 @@ from lga.models import GaussianPolicy, Inputs
 
 CHUNK = 65536  # (step, agent, goal) rows per forward pass in an M-step's full objective
 # (step, agent, candidate) rows per chunk of a vector decoder's E-step: each chunk's [rows, hidden]
-# buffers then stay near L2, and the results do not depend on it (the rows' GEMMs are the same
-# bits). Measured (one thread, log_likelihood on 1 500 demonstrations of N = 3): 0.59 s at
-# 2 048 against 0.80 s at 8 192 and 1.10 s at 16 384; N = 20 and 50: 1.13x and 1.11x.
+# buffers then stay near the L2 cache, and the results do not depend on it (the rows' GEMMs are
+# the same bits; benchmarks/train_speed.py measures the E-step).
 SCORE_ROWS = 2048
 IMAGE_SCORE_ROWS = 8192  # the same for image decoders, whose conv encoder wants larger batches
 IMAGE_ROWS_PER_STEP = 64  # images are encoded once per (step, agent): ~1000 per pass

@@ -1,16 +1,14 @@
 """Candidate pruning for many agents: which goals the E-step scores for each (episode, agent).
 
 With N agents and K goals, scoring every pair costs T N K decoder rows per E-step (at N = K = 50
-and 500 demonstrations of 103 steps, 129 M rows, ~4 TFLOP). A demonstrator heads for its goal,
+and 500 demonstrations of 103 steps, 129 M rows). A demonstrator heads for its goal,
 so its own goal is almost always among the few landmarks it comes nearest to during the
 episode, and that is read off positions and G alone (the dataset's positions, or lga's
 observation layout; data without positions scores every goal). So, per (episode, agent),
 only the C goals with the smallest distance to the agent over
 the episode are scored (`nearest_goals`); C >= K scores all, exactly as without pruning.
-Measured (200 expert episodes, `benchmarks/train_speed.py --coverage`): with C = 4 the hidden
-goal is a candidate at 100 % of agent-steps at N = 10 and 99.95 % at N = 20 in the scaled
-arena, and 99.5 % in relay with N = 10 (K = 20, each agent visiting two landmarks in turn),
-where the distance at the last step alone would give 57 %.
+How often the hidden goal is a candidate is measured by `benchmarks/train_speed.py --coverage`
+(docs/decisions/many-agents.md).
 
 A pruned goal of an agent-step gets the value of its lowest-scoring candidate there
 (lga.methods.base.log_likelihood): every one-goal-per-agent map stays possible (a pruned

@@ -1,7 +1,7 @@
 """Latent Goal Allocation by variational EM (Appendix B).
 
 E-step, eq. (7): lambda_ik^t ∝ theta_k N(a_i^t; mu_ik^t, Sigma_ik^t), in log space.
-M-step, eq. (8): the shared trainer fits the decoder on lambda-weighted pairs (lga.trainer.m_step).
+M-step, eq. (8): the shared trainer fits the decoder on lambda-weighted pairs (lga.m_step).
 
 Besides the paper's per-step mean field (`posterior="step"`, `one_goal_per_agent=False`), the
 posterior can be tied over an episode (goals that do not move in an episode keep their
