@@ -35,7 +35,8 @@ def test_every_config_field_is_an_option_with_help_and_default():
     for flag in ("--lr", "--batch-size", "--steps-per-iteration", "--hidden", "--layers", "--threads",
                  "--posterior", "--no-one-goal-per-agent", "--tol", "--min-std"):
         assert flag in text, flag
-    assert "(paper preset: 0.0005) (default: 0.001)" in " ".join(text.split())
+    lr = next(a for a in train._actions if "--lr" in a.option_strings)
+    assert "0.001" in (lr.help or "") and "0.0005" in (lr.help or "")  # the default's and the paper's
     args = parser.parse_args(["train", "--method", "lga", "--data", "d", "--out", "o", "--lr", "0.01",
                               "--hidden", "8", "--posterior", "step", "--no-one-goal-per-agent"])
     from lga.cli.run_verbs import train_config

@@ -132,3 +132,15 @@ def test_git_commit_names_only_lgas_own_checkout(tmp_path: Path):
     assert git_commit(other / "lga") == "unknown"  # another repository's HEAD is not ours
     (tmp_path / "bare" / "lga").mkdir(parents=True)
     assert git_commit(tmp_path / "bare" / "lga") == "unknown"
+
+
+def test_designs_table_names_every_package_and_module():
+    """DESIGN.md's table of the layers stays true: each package and top-level module is in it."""
+    root = Path(__file__).resolve().parents[1]
+    design = (root / "DESIGN.md").read_text()
+    table = "\n".join(line for line in design.splitlines() if line.startswith("| `"))
+    src = root / "src" / "lga"
+    names = [p.name + "/" for p in src.iterdir() if p.is_dir() and (p / "__init__.py").exists()]
+    names += [p.name for p in src.glob("*.py") if p.name != "__init__.py"]
+    missing = [n for n in names if f"`{n}`" not in table]
+    assert not missing, f"DESIGN.md's table lacks {missing}"
