@@ -13,9 +13,12 @@ from hypothesis import strategies as st
 
 import lga.methods.chain as chain
 import lga.methods.segments as segments
+from lga.data.dataset import Demonstrations
 from lga.methods.chain import EPS_FLOOR, chain_log_joint, chain_posterior, chain_viterbi, switch_rate_m_step
+from lga.methods.exclusivity import EXCLUSIVITY_CAP
 from lga.methods.lga import assignment_posterior, injective_maps, sinkhorn_posterior
 from lga.methods.segments import segment_chain_posterior
+from lga.methods.sharing import sharing_posterior
 
 TINY = [(2, 2, 4), (2, 3, 3), (3, 3, 3)]  # (N, K, H): 16, 216 and 216 whole chains
 
@@ -186,8 +189,9 @@ def test_em_on_eps_recovers_a_planted_switch_rate(n, m, start):
     assert abs(eps - eps_true) < 4 * math.sqrt(eps_true * (1 - eps_true) / (m * (h - 1)))
 
 
-@pytest.mark.parametrize("method", ["lga", "hard-em-viterbi"])
-def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatch):
+@pytest.mark.parametrize("method,preset",
+                         [("lga", "one-goal"), ("lga", "default"), ("hard-em-viterbi", "default")])
+def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, preset, monkeypatch):
     # Episodes of lengths 3..10 padded to H = 10 (log-likelihood 0 on padding, as
     # base.log_likelihood masks it): eps's M-step must equal the one over the episodes cut to
     # their own lengths -- the padded tail, crossed on the prior, adds no switches.
@@ -208,10 +212,17 @@ def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatc
     assert data.transitions() == (int((lengths - 1).sum()), int((h - lengths).sum()))
     module = lga_module if method == "lga" else hard_em_module
     monkeypatch.setattr(module, "log_likelihood", lambda model, data: log_lik.flatten(0, 1).float())
-    learner = make_method(preset_config(method, switch_rate=eps, outlier_rate=0.0), None)  # type: ignore[arg-type]
+    monkeypatch.setattr(lga_module, "uniform_action_log_density", lambda model, data: 0.0)
+    cfg = preset_config(method, preset, switch_rate=eps, outlier_rate=0.0, switch_prior=0.0,
+                        learn_exclusivity=False)
+    learner = make_method(cfg, Demonstrations(observations=np.zeros((m, h + 1, n, 4)),
+                                              actions=np.zeros((m, h, n, 2)),
+                                              goals=np.zeros((m, h + 1, k, 2))))
     learner.assign(None, data, 1)
     cut = [log_lik[j:j + 1, :lengths[j]] for j in range(m)]
-    if method == "lga":
+    if method == "lga" and preset == "default":  # the chain over joint maps, beta at its cap
+        switches = sum(sharing_posterior(c, eps, EXCLUSIVITY_CAP).switches for c in cut)
+    elif method == "lga":
         switches = sum(chain_posterior(c, eps).expected_switches for c in cut)
     else:
         switches = sum(float((p[:, 1:] != p[:, :-1]).any(-1).sum()) for p in (chain.chain_viterbi(c, eps)

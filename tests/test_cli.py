@@ -53,7 +53,8 @@ def test_bad_option_values_are_one_line_errors(tmp_path: Path, capsys):
     out = str(tmp_path / "d.npz")
     fails(capsys, ["generate", "--out", out, "--noise", "nan"], "finite")
     fails(capsys, ["generate", "--out", out, "--seed", "-1"], "--seed must be at least 0")
-    fails(capsys, ["generate", "--out", out, "--agents", "4", "--goals", "3"], "n_goals=3 < n_agents=4")
+    fails(capsys, ["generate", "--out", out, "--scenario", "relay", "--agents", "4", "--goals", "3"],
+          "must be a multiple m >= 2 of n_agents=4")
     fails(capsys, ["train", "--method", "lga", "--data", out, "--out", "r", "--posterior", "x"],
           "invalid choice")
     fails(capsys, ["train", "--method", "lga", "--data", out, "--out", "r", "--lr", "-1"], "--lr must be > 0")

@@ -127,10 +127,10 @@ def test_cli_generate_inspect_and_errors(tmp_path: Path, capsys):
     assert out.read_bytes() == before
     assert main(["generate", "--episodes", "5", "--agents", "1", "--out", str(tmp_path / "e.npz")]) == 2
     assert "--agents must be >= 2" in capsys.readouterr().err
-    assert main(["generate", "--episodes", "5", "--agents", "3", "--goals", "2",
-                 "--out", str(tmp_path / "e.npz")]) == 2
-    assert "--goals >= --agents" in capsys.readouterr().err
     assert not (tmp_path / "e.npz").exists()
+    assert main(["generate", "--episodes", "5", "--agents", "3", "--goals", "2",  # agents share goals
+                 "--out", str(tmp_path / "k.npz"), "--quiet"]) == 0
+    assert Demonstrations.load(tmp_path / "k.npz").n_goals == 2
     assert main(["inspect", str(out)]) == 0
     assert "episodes M=12" in capsys.readouterr().out
     assert main(["inspect", str(tmp_path / "missing.npz")]) == 2

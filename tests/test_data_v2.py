@@ -35,7 +35,8 @@ def reference_config(method: str):
     later defaults do not change (posterior tied over the episode, no epoch cap, the decoder's
     own likelihood in the E-step)."""
     return replace(preset_config(method), iterations=3, max_iterations=None, steps_per_iteration=20,
-                   posterior="episode", step_epochs=None, outlier_rate=0.0, model=ModelConfig(hidden=32))
+                   posterior="episode", one_goal_per_agent=True, step_epochs=None, outlier_rate=0.0,
+                   uncommitted=False, switch_prior=0.0, model=ModelConfig(hidden=32))
 
 
 # ----------------------------------------------------------------------------- format 1

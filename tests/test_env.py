@@ -30,9 +30,13 @@ def test_assignment_is_injective_and_uniform():
     assert torch.allclose(counts, torch.full((4,), 0.25), atol=0.02)
 
 
-def test_fewer_goals_than_agents_is_refused():
-    with pytest.raises(ValueError, match="n_goals=2 < n_agents=3"):
-        EnvConfig(n_agents=3, n_goals=2)
+def test_fewer_goals_than_agents_share_them_evenly():
+    env = NavEnv(EnvConfig(n_agents=5, n_goals=2), batch_size=4000)
+    env.reset(seed=0)
+    counts = torch.nn.functional.one_hot(env.state.assignment, 2).sum(1)  # [B, K]
+    assert set(counts.sort(1).values.unique(dim=0).flatten().tolist()) == {2, 3}  # balanced: 2 + 3
+    share = float((env.state.assignment[:, 0] == 0).double().mean())
+    assert abs(share - 0.5) < 0.03  # and uniformly random
 
 
 def test_options_fix_the_scene():
@@ -44,8 +48,10 @@ def test_options_fix_the_scene():
     assert env.state.assignment.tolist() == [[2, 0, 1], [2, 0, 1]]
     # o_1 = (vel, pos, p_0 - p_1, p_2 - p_1)
     assert torch.allclose(obs[0, 1], torch.tensor([0, 0, 0.5, 0, -0.5, 0, -0.5, 0.5]))
-    with pytest.raises(ValueError, match="distinct goal index"):
-        env.reset(options={"assignment": [0, 0, 1]})
+    env.reset(options={"assignment": [0, 0, 1]})  # agents may share a goal ...
+    assert env.state.assignment.tolist() == [[0, 0, 1], [0, 0, 1]]
+    with pytest.raises(ValueError, match=r"goal index in \[0, 3\)"):  # ... that exists
+        env.reset(options={"assignment": [0, 3, 1]})
     with pytest.raises(ValueError, match="unknown reset option"):
         env.reset(options={"agents": pos})
 

@@ -369,8 +369,6 @@ DATASETS: dict[str, Callable[[Path, Base], Path]] = {
                                v1=True),
     "v1-goals-3d-points": _with(lambda a: a.__setitem__("goals", np.tile(a["goals"], 2)[..., :3]), v1=True),
     "v1-nan": _with(_poke(OBS, (1, 2, 0, 3), np.nan), v1=True),
-    "v1-K-lt-N": _with(lambda a: a.update(goals=a["goals"][:, :, :2],
-                                          assignments=np.minimum(a["assignments"], 1)), v1=True),
     "obs-H-steps": _with(lambda a: a.__setitem__(OBS, a[OBS][:, :25])),
     "obs-fewer-agents": _with(lambda a: a.__setitem__(OBS, a[OBS][:, :, :2])),
     "positions-shape": _with(lambda a: a.__setitem__("positions", a["positions"][:, :25])),
@@ -392,8 +390,6 @@ DATASETS: dict[str, Callable[[Path, Base], Path]] = {
     "actions-fewer-episodes": _with(lambda a: a.__setitem__("actions", a["actions"][:11])),
     "goals-fewer-steps": _with(lambda a: a.__setitem__("goals", a["goals"][:, :24])),
     "goals-3d-points": _with(lambda a: a.__setitem__("goals", np.tile(a["goals"], 2)[..., :3])),
-    "K-lt-N": _with(lambda a: a.update(goals=a["goals"][:, :, :2],
-                                       assignments=np.minimum(a["assignments"], 1))),
     "K-0": _with(lambda a: a.update(goals=a["goals"][:, :, :0]) or a.pop("assignments")),
     "N-1": _with(lambda a: a.update(observations=a[OBS][:, :, :1, :4], actions=a["actions"][:, :, :1],
                                    rewards=a["rewards"][:, :, :1], assignments=a["assignments"][:, :, :1])),
@@ -494,6 +490,11 @@ LEGAL_DATASETS: dict[str, Callable[[Path, Base], Path]] = {
     "stored-entries": _entries(lambda e: None, method=zipfile.ZIP_STORED),
     "user-metadata": _meta(lambda m: m.__setitem__("source", {"lab": "x", "runs": [1, 2]})),
     "K-gt-N": _with(lambda a: a.update(goals=np.concatenate([a["goals"], a["goals"][:, :, :1] + 1], 2))),
+    # fewer goals than agents: agents share them (lga learns how often)
+    "K-lt-N": _with(lambda a: a.update(goals=a["goals"][:, :, :2],
+                                       assignments=np.minimum(a["assignments"], 1))),
+    "v1-K-lt-N": _with(lambda a: a.update(goals=a["goals"][:, :, :2],
+                                          assignments=np.minimum(a["assignments"], 1)), v1=True),
     "v1-file": lambda p, b: b.data1,
     "v1-no-optional-arrays": _with(lambda a: (a.pop("rewards"), a.pop("assignments")), v1=True),
     "no-flags": _with(lambda a: (a.pop("terminations"), a.pop("truncations"))),
@@ -520,19 +521,17 @@ def test_legal_dataset_variants_load_and_train(tmp_path: Path, capsys, base: Bas
 
 def test_hostile_dataset_through_infer(tmp_path: Path, capsys, base: Base):
     for name in ("K-lt-N", "npy-header-2.2TiB", "obs-1e300-float64", "metadata-list", "folder"):
-        path = DATASETS[name](tmp_path / f"{name}.npz", base)
+        path = {**DATASETS, **LEGAL_DATASETS}[name](tmp_path / f"{name}.npz", base)  # K < N: not the run's K
         refuses(capsys, ["infer", str(base.run), "--data", str(path), "--out", str(tmp_path / "lam.npz")],
                 [tmp_path, base.root], "--data")
 
 
-def test_from_arrays_and_train_refuse_k_below_n(base: Base):
+def test_fewer_goals_than_agents_train_and_only_one_goal_per_agent_refuses_them(base: Base):
     a = _good_arrays(base.demos)
-    with pytest.raises(InputError, match="K=2 goals for N=3 agents"):
-        Demonstrations.from_arrays(a[OBS], a["actions"], a["goals"][:, :, :2])
-    # A Demonstrations built around the validation still cannot be trained on.
-    fake = Demonstrations(observations=a[OBS], actions=a["actions"], goals=a["goals"][:, :, :2])
-    with pytest.raises(InputError, match="K >= N"):
-        train(fake, preset_config("bc", iterations=1, model=ModelConfig(hidden=8)))
+    shared = Demonstrations.from_arrays(a[OBS], a["actions"], a["goals"][:, :, :2])
+    train(shared, preset_config("bc", iterations=1, model=ModelConfig(hidden=8)))
+    with pytest.raises(InputError, match="--one-goal-per-agent needs K >= N"):
+        train(shared, preset_config("lga", "one-goal", iterations=1, model=ModelConfig(hidden=8)))
 
 
 # ----------------------------------------------------------------- catalogue 3: run folders
@@ -869,20 +868,20 @@ PATHS: dict[str, Callable[[Path, Base], list[str]]] = {
     "evaluate-assignment-bad": lambda t, b: ["evaluate", str(b.run), "--assignment", "0,0,x"],
     "evaluate-assignment-short": lambda t, b: ["evaluate", str(b.run), "--assignment", "0,1"],
     "evaluate-assignment-range": lambda t, b: ["evaluate", str(b.run), "--assignment", "0,1,7"],
-    "render-assignment-dup": lambda t, b: ["render", str(b.run), "--out", str(t / "g.gif"),
-                                           "--assignment", "1,1,0"],
+    "render-assignment-range": lambda t, b: ["render", str(b.run), "--out", str(t / "g.gif"),
+                                             "--assignment", "1,3,0"],
     "evaluate-builtin-env-missing": lambda t, b: ["evaluate", str(_mine(t))],
     "infer-other-agents": lambda t, b: ["infer", str(b.run), "--data", str(_n2(t)), "--out", str(t / "l")],
     "train-resume-other-agents": lambda t, b: ["train", "--method", "lga", "--data", str(_n2(t)), "--out",
                                                str(_copy(b.run, t / "run")), "--resume", *TINY],
 }
 CATALOGUE += [f"path:{k}" for k in PATHS]
-SCHEDULE = ["0:0,1,2;x:1,2,0", "garbage", "", "0:0,1,2;99999:1,2,0", "5:0,1,2", "0:0,0,0", "0:0,1",
+SCHEDULE = ["0:0,1,2;x:1,2,0", "garbage", "", "0:0,1,2;99999:1,2,0", "5:0,1,2", "0:0,0,-1", "0:0,1",
             "0:0,1,2;3:0,1,2;2:1,2,0", "0:0,1,9"]
 for i, text in enumerate(SCHEDULE):
     PATHS[f"evaluate-schedule-{i}"] = lambda t, b, text=text: ["evaluate", str(b.run), "--schedule", text]
-PATHS["render-schedule-dup"] = lambda t, b: ["render", str(b.run), "--out", str(t / "g.gif"), "--schedule",
-                                             "0:0,1,2;4:1,1,0"]
+PATHS["render-schedule-range"] = lambda t, b: ["render", str(b.run), "--out", str(t / "g.gif"), "--schedule",
+                                               "0:0,1,2;4:1,3,0"]
 PATHS["schedule-and-assignment"] = lambda t, b: ["evaluate", str(b.run), "--schedule", "0:0,1,2",
                                                  "--assignment", "0,1,2"]
 for name, extra in (("scenario-fly", ["--scenario", "fly"]),

@@ -205,7 +205,7 @@ def test_render_gif_bad_input(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="fps"):
         render_gif(PDExpert(), tmp_path / "x.gif", fps=0)
     with pytest.raises(InputError, match="assignment"):
-        render_gif(PDExpert(), tmp_path / "x.gif", options={"assignment": [0, 0, 1]})
+        render_gif(PDExpert(), tmp_path / "x.gif", options={"assignment": [0, 3, 1]})
     assert not list(tmp_path.iterdir())
 
 

@@ -24,6 +24,11 @@ def expert_rollout(config: EnvConfig, episodes: int, seed: int = 0, **kwargs) ->
     return rollout(NavEnv(config, batch_size=episodes), PDExpert(), seed=seed, noise=0.1, **kwargs)
 
 
+# the scenarios that keep z^0's kind (injective here, K >= N); gather and handoff share landmarks
+# (tests/test_sharing_scenarios.py)
+ONE_GOAL_EACH = tuple(name for name in SCENARIOS if name not in ("gather", "handoff"))
+
+
 def switches(z: torch.Tensor) -> torch.Tensor:
     """z^{t+1} != z^t per agent  [B, H-1, N]; z [B, H, N]."""
     return z[:, 1:] != z[:, :-1]
@@ -72,7 +77,7 @@ def test_deterministic_in_the_seed(name):
 # ------------------------------------------------------------------------- every scenario
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name", ONE_GOAL_EACH)
 def test_assignment_is_injective_at_every_step(name):
     cfg = scenario_config(name, swap_rate=0.3)  # frequent swaps: many distinct maps per episode
     z = expert_rollout(cfg, 400).assignments  # [B, H, N]
@@ -82,7 +87,7 @@ def test_assignment_is_injective_at_every_step(name):
         assert bool(switches(z).any())  # the check saw switching episodes
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name", ONE_GOAL_EACH)
 def test_reward_measures_the_goal_acted_on_and_nothing_advances_after_the_last_step(name):
     cfg = scenario_config(name, swap_rate=0.3)
     tr = rollout(NavEnv(cfg, batch_size=300, dtype=torch.float64), PDExpert(), seed=2, noise=0.1)
@@ -100,7 +105,7 @@ def test_reward_measures_the_goal_acted_on_and_nothing_advances_after_the_last_s
         expected = expected + cfg.relay_bonus * entered.double()
     assert torch.allclose(tr.rewards, expected, rtol=0, atol=1e-12)
     assert torch.allclose(tr.final_distance, distance[:, -1], rtol=0, atol=1e-12)
-    if name != "static":  # the check saw goals that changed within the episode
+    if name not in ("static", "late"):  # the check saw goals that changed within the episode
         assert not torch.equal(held[:, 1:], held[:, :-1])
 
 
@@ -229,7 +234,7 @@ def test_the_expert_follows_the_goal_it_holds(name, floor):
 # -------------------------------------------------------------------------------- schedules
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name", [n for n in ONE_GOAL_EACH if n != "late"])
 def test_a_schedule_retasks_at_the_given_steps(name):
     cfg = scenario_config(name)
     k = cfg.n_goals
@@ -246,7 +251,7 @@ def test_bad_schedules_are_refused():
     cases = [([(3, [0, 1, 2])], "first entry must be at step 0"),
              ([(0, [0, 1, 2]), (0, [1, 0, 2])], "must increase strictly"),
              ([(0, [0, 1, 2]), (25, [1, 0, 2])], "lie in [0, 25)"),
-             ([(0, [0, 0, 2])], "distinct goal index in [0, 3)"),
+             ([(0, [0, 3, 2])], "goal index in [0, 3)"),
              ([(0, [0, 1])], "expected (3,)"),
              ([(0, [0, 1, 2]), (2.5, [1, 0, 2])], "must be integers"),
              ([], "is empty"),

@@ -92,13 +92,16 @@ def test_a_schedule_retasks_the_adapters_agents():
 def test_generate_takes_a_scenario_and_its_defaults(tmp_path: Path, capsys):
     text = " ".join(build_parser()._subparsers._group_actions[0].choices["generate"]  # type: ignore[union-attr]
                     .format_help().split())
-    for flag in ("--scenario {static,swap,moving,relay}", "--swap-rate", "--speed-min", "--speed-max",
-                 "--relay-radius", "--relay-separation"):
+    for flag in ("--scenario {static,swap,moving,relay,gather,handoff,late}", "--swap-rate", "--speed-min",
+                 "--speed-max", "--relay-radius", "--relay-separation", "--gather-mix", "--handoff-rate",
+                 "--commit-delay", "--drift-radius"):
         assert flag in text, flag
     for argv, want in ((["--scenario", "relay"], (3, 6, 50)),
                        (["--scenario", "relay", "--agents", "2"], (2, 4, 50)),
                        (["--scenario", "relay", "--goals", "9", "--horizon", "20"], (3, 9, 20)),
-                       (["--scenario", "swap"], (3, 3, 25))):
+                       (["--scenario", "swap"], (3, 3, 25)),
+                       (["--scenario", "gather"], (6, 2, 25)),
+                       (["--scenario", "handoff"], (3, 4, 50))):
         out = tmp_path / "d.npz"
         assert main(["generate", "--episodes", "3", "--out", str(out), "--force", "--quiet", *argv]) == 0
         env = Demonstrations.load(out).metadata["env"]
@@ -126,13 +129,13 @@ def test_evaluate_and_render_score_a_run_in_its_own_scenario(tmp_path: Path, cap
     model = load_run(run).model
     assert result["policy"] == evaluate(model, cfg, episodes=6)["policy"]  # scored on its scenario
     if name != "static":
-        assert result["expert"] != evaluate(model, EnvConfig(n_goals=cfg.n_goals, horizon=10),
-                                            episodes=6)["expert"]
-    k = cfg.n_goals
-    schedule = f"0:{k - 1},0,1;4:0,{k - 1},1"
+        other = EnvConfig(n_agents=cfg.n_agents, n_goals=cfg.n_goals, horizon=10)
+        assert result["expert"] != evaluate(model, other, episodes=6)["expert"]
+    k, rest = cfg.n_goals, [1] * (cfg.n_agents - 3)
+    plan = [(0, [k - 1, 0, 1, *rest]), (4, [0, k - 1, 1, *rest])]
+    schedule = ";".join(f"{step}:{','.join(map(str, z))}" for step, z in plan)
     assert main(["evaluate", str(run), "--episodes", "6", "--schedule", schedule, "--json"]) == 0
     retasked = json.loads(capsys.readouterr().out)
-    plan = [(0, [k - 1, 0, 1]), (4, [0, k - 1, 1])]
     assert retasked["policy"] == evaluate(model, cfg, episodes=6, schedule=plan)["policy"]
     expert = rollout(NavEnv(cfg, batch_size=6), PDExpert(), seed=0, options={"schedule": plan})
     expert_reward = float(expert.rewards.sum((1, 2)).double().mean())
@@ -157,8 +160,8 @@ def test_bad_schedules_on_the_command_line_are_one_line_errors(tmp_path: Path, c
     fails(capsys, [*ev, "0:2,0"], "give one per agent (3)")
     fails(capsys, [*ev, "3:0,1,2"], "first entry must be at step 0")
     fails(capsys, [*ev, "0:0,1,2;10:1,0,2"], "lie in [0, 10)")
-    fails(capsys, [*ev, "0:0,1,2;4:1,1,2"], "distinct goal index in [0, 3)")
+    fails(capsys, [*ev, "0:0,1,2;4:1,3,2"], "goal index in [0, 3)")
     fails(capsys, [*ev, "0:0,1,2", "--assignment", "0,1,2"], "give one")
     fails(capsys, ["render", str(run), "--out", str(tmp_path / "x.gif"), "--schedule", "0:9,0,1"],
-          "distinct goal index")
+          "goal index in [0, 3)")
     assert not (tmp_path / "x.gif").exists()

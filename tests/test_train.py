@@ -147,7 +147,7 @@ def test_cli_train_evaluate_infer_and_errors(demos, tmp_path: Path, capsys):
 
     assert main(["evaluate", str(run), "--episodes", "10", "--json"]) == 0
     assert '"normalised_reward"' in capsys.readouterr().out
-    fails(["evaluate", str(run), "--assignment", "0,0,1"], "distinct goal indices")
+    fails(["evaluate", str(run), "--assignment", "0,3,1"], "goal indices in [0, 3)")
     assert main(["infer", str(run), "--data", str(data), "--out", str(tmp_path / "lam.npz"), "--json"]) == 0
     assert '"acc_step"' in capsys.readouterr().out
     with np.load(tmp_path / "lam.npz", allow_pickle=False) as f:
@@ -176,7 +176,7 @@ def test_per_step_posterior_and_the_papers_tol_m_step_train(demos):
     def monitor(it, w):
         return assignment_accuracy(w.view(M, 25, 3, 3).numpy(), z)
 
-    step = train(demos, tiny("lga", posterior="step"), monitor=monitor)
+    step = train(demos, preset_config("lga", "step", **TINY), monitor=monitor)
     assert step.metrics[-1]["acc_step"] > 0.5  # above chance (1/3); the paper's posterior is weak
     paper = train(demos, preset_config("lga", "paper", iterations=3, max_epochs_per_iteration=3,
                                        batch_size=512, model=ModelConfig(hidden=32)), monitor=monitor)
@@ -206,7 +206,7 @@ def test_accuracy_leaves_out_the_padding_of_shorter_episodes():
     lam[1, 4:] = np.eye(3)[2]
     mask = np.arange(8)[None, :] < np.array([8, 4])[:, None]
     acc = assignment_accuracy(lam, z, mask)
-    assert acc == {"acc_step": 1.0, "acc_episode": 1.0}  # no switch into the padding either
+    assert acc == {"acc_step": 1.0, "acc_episode": 1.0, "ece": 0.0}  # no switch into the padding either
     lam[1, 3, 0] = np.eye(3)[0]
     assert assignment_accuracy(lam, z, mask)["acc_step"] == 23 / 24
     assert assignment_accuracy(lam, z)["acc_step"] < 0.75  # counted with the padding
@@ -237,9 +237,10 @@ def test_on_static_data_the_learned_switch_rate_falls_and_the_chain_is_the_tied_
     result = train(demos, cfg)
     rates = [r["switch_rate"] for r in result.metrics[1:]]
     assert rates[0] == cfg.switch_rate and rates[-1] < rates[0] / 4
-    state = {"eps": result.metrics[-1]["switch_rate"]}
+    state = {"eps": result.metrics[-1]["switch_rate"], "beta": result.metrics[-1]["exclusivity"]}
     lam_chain = inferred_assignment(result.model, cfg, demos, state)
-    lam_tied = inferred_assignment(result.model, tiny("lga", posterior="episode"), demos)
+    tied = tiny("lga", posterior="episode", one_goal_per_agent=True)
+    lam_tied = inferred_assignment(result.model, tied, demos)
     assert (lam_chain.argmax(-1) == lam_tied.argmax(-1)).mean() > 0.99
 
 

@@ -13,16 +13,16 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
 MethodName = Literal["bc", "oracle", "lga", "hard-em", "hard-em-viterbi"]
-PresetName = Literal["default", "paper", "episode", "step"]
+PresetName = Literal["default", "paper", "episode", "step", "one-goal"]
 Posterior = Literal["step", "episode", "chain"]
 Covariance = Literal["diag", "full"]
 Device = Literal["cpu", "cuda"]
-Scenario = Literal["static", "swap", "moving", "relay"]
+Scenario = Literal["static", "swap", "moving", "relay", "gather", "handoff", "late"]
 
 METHODS: tuple[MethodName, ...] = ("bc", "oracle", "lga", "hard-em", "hard-em-viterbi")
-PRESETS: tuple[PresetName, ...] = ("default", "paper", "episode", "step")
-LGA_ONLY_PRESETS: tuple[PresetName, ...] = ("paper", "episode", "step")  # lga's posterior ablations
-SCENARIOS: tuple[Scenario, ...] = ("static", "swap", "moving", "relay")
+PRESETS: tuple[PresetName, ...] = ("default", "paper", "episode", "step", "one-goal")
+LGA_ONLY_PRESETS: tuple[PresetName, ...] = ("paper", "episode", "step", "one-goal")  # lga's ablations
+SCENARIOS: tuple[Scenario, ...] = ("static", "swap", "moving", "relay", "gather", "handoff", "late")
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,8 @@ class EnvConfig:
     """Goal-conditioned cooperative navigation; physics constants are mpe2 1.1.1 simple_spread_v3."""
 
     n_agents: int = opt(3, "number of agents N", flag="agents", bounds=Range(2, 50))
-    n_goals: int = opt(3, "number of landmarks K (K >= N)", flag="goals", bounds=Range(1, 64))
+    n_goals: int = opt(3, "number of landmarks K (K < N: agents share landmarks)", flag="goals",
+                       bounds=Range(1, 64))
     horizon: int = opt(25, "steps per episode H", bounds=Range(1, 1000))
     dt: float = opt(0.1, "physics time step (mpe2)", bounds=Range(0, 1, low_open=True))
     damping: float = opt(0.25, "velocity damping per step (mpe2)", bounds=Range(0, 0.999))
@@ -92,8 +93,10 @@ class EnvConfig:
     collision_penalty: float = opt(1.0, "reward lost per other agent in contact", bounds=NON_NEGATIVE)
     success_radius: float = opt(0.1, "'reached' means within this distance at the last step", bounds=POSITIVE)
     # Goal dynamics (lga.env.scenarios). Each scenario reads only its own parameters below.
-    scenario: Scenario = opt("static", "goal dynamics: static (the paper's), swap, moving or relay "
-                                       "(relay: --goals 2N and --horizon 50 unless given)")
+    scenario: Scenario = opt("static", "goal dynamics: static (the paper's), swap, moving, relay, "
+                                       "gather, handoff or late (relay: --goals 2N --horizon 50, "
+                                       "gather: --agents 6 --goals 2, handoff: --goals N+1 --horizon 50 "
+                                       "unless given)")
     swap_rate: float = opt(0.05, "swap: chance per step that two agents, chosen uniformly, "
                                  "exchange landmarks", bounds=Range(0, 1))
     speed_min: float = opt(0.1, "moving: slowest landmark speed (units/s; drawn per landmark)",
@@ -103,16 +106,21 @@ class EnvConfig:
                               bounds=POSITIVE)
     relay_bonus: float = opt(5.0, "relay: reward for each arrival at a landmark (so visiting beats "
                                   "hovering near the first one)", bounds=NON_NEGATIVE)
-    relay_separation: float = opt(0.3, "relay: landmarks are drawn at least this far apart, so "
+    relay_separation: float = opt(0.3, "relay, handoff: landmarks are drawn at least this far apart, so "
                                        "arriving at one is never arriving at another", bounds=NON_NEGATIVE)
+    gather_mix: float = opt(0.5, "gather: share of agents whose landmark is drawn uniformly and "
+                                 "independently; the others keep a balanced map (every landmark held "
+                                 "by floor(N/K) or ceil(N/K) of them)", bounds=Range(0, 1))
+    handoff_rate: float = opt(0.3, "handoff: chance that an arriving agent turns to a landmark another "
+                                   "agent holds, where one does (else to one nobody holds)",
+                              bounds=Range(0, 1))
+    commit_delay: int = opt(6, "late: steps each agent first drifts toward a point of its own before "
+                               "it heads to its landmark", bounds=Range(0, 1000))
+    drift_radius: float = opt(0.0, "late: that point is uniform within this distance of the agent's "
+                                   "start (0: it waits)", bounds=NON_NEGATIVE)
 
     def __post_init__(self) -> None:
         check_ranges(self)
-        if self.n_goals < self.n_agents:
-            raise ValueError(
-                f"n_goals={self.n_goals} < n_agents={self.n_agents}: each agent needs its own "
-                "landmark (one-goal-per-agent assignment); use --goals >= --agents"
-            )
         if self.scenario not in SCENARIOS:
             raise ValueError(f"scenario={self.scenario!r}: choose one of {', '.join(SCENARIOS)}")
         if self.speed_min > self.speed_max:
@@ -128,13 +136,20 @@ class EnvConfig:
                 f"scenario relay: n_goals={self.n_goals} must be a multiple m >= 2 of "
                 f"n_agents={self.n_agents} (each agent visits its own m landmarks in turn); use "
                 f"--goals {2 * self.n_agents}")
+        if self.scenario == "handoff" and self.n_goals < 2:
+            raise ValueError(f"scenario handoff: n_goals={self.n_goals}; an arriving agent turns to "
+                             "another landmark, so give --goals 2 or more")
+        if self.scenario == "late" and self.commit_delay >= self.horizon:
+            raise ValueError(f"scenario late: commit_delay={self.commit_delay} >= horizon="
+                             f"{self.horizon}; the agents would never head to their landmarks: give "
+                             f"--commit-delay below {self.horizon}")
         # Expected close pairs of K uniform landmarks (Poisson approximation): above 4, fewer
         # than 2 % of draws are separated and placing them by rejection takes too long.
         pairs = self.n_goals * (self.n_goals - 1) / 2
         close = pairs * math.pi * self.relay_separation**2 / (2 * self.arena) ** 2
-        if self.scenario == "relay" and close > 4:
+        if self.scenario in ("relay", "handoff") and close > 4:
             fit = 2 * self.arena * math.sqrt(4 / (pairs * math.pi))
-            raise ValueError(f"scenario relay: {self.n_goals} landmarks at least "
+            raise ValueError(f"scenario {self.scenario}: {self.n_goals} landmarks at least "
                              f"relay_separation={self.relay_separation} apart are too hard to draw "
                              f"in the arena; use --relay-separation {math.floor(fit * 100) / 100} or less")
 
@@ -165,6 +180,8 @@ class ExpertConfig:
                                bounds=NON_NEGATIVE)
     settle_shift: float = opt(0.09, "expert: how far off its landmark a crowded agent may settle",
                               bounds=NON_NEGATIVE)
+    share_spacing: float = opt(0.35, "expert: agents that share a landmark settle on a ring around it, "
+                                     "neighbours this far apart (centre to centre)", bounds=NON_NEGATIVE)
     noise: float = opt(0.1, "std of Gaussian noise added to the demonstrated action", bounds=Range(0, 10))
 
     def __post_init__(self) -> None:
@@ -233,8 +250,16 @@ class TrainConfig:
     lr: float = opt(1e-3, "Adam learning rate", bounds=Range(0, 10, low_open=True))
     batch_size: int = opt(512, "rows per Adam update", bounds=Range(1, 2**20))
     posterior: Posterior = opt("chain", "lga: E-step per step (eq. 7), tied over each episode, or a "
-                                          "chain over steps with switch rate eps (needs one goal per agent)")
-    one_goal_per_agent: bool = opt(True, "lga: posterior over injective agent -> goal maps")
+                                          "chain over steps with switch rate eps")
+    one_goal_per_agent: bool = opt(False, "lga: a hard one goal per agent (posteriors over injective "
+                                          "maps, K >= N); off, the chain learns how exclusive goals are "
+                                          "(exclusivity) and per step / episode each agent is free")
+    exclusivity: float = opt(30.0, "lga chain: beta to start from, the prior's cost in nats of each pair "
+                                   "of agents on one goal at the first step and at a switch (30, the "
+                                   "cap: one goal per agent where K >= N; 0: goals shared freely)",
+                             bounds=Range(0, 30))
+    learn_exclusivity: bool = opt(True, "lga chain: beta's M-step, matching the prior's expected shared "
+                                        "pairs to the posterior's; else beta stays fixed")
     candidates: int | None = opt(4, f"goals scored per (episode, agent) where K > {SCORE_ALL_GOALS_UP_TO}: "
                                     "the C an agent comes nearest to (no labels read); unset: all K",
                                  bounds=Range(1, 64))
@@ -246,10 +271,19 @@ class TrainConfig:
                                     "share of off-model actions (uniform over the actions' range), so "
                                     "one badly predicted step cannot make the posterior jump; 0: the "
                                     "decoder alone (the paper preset)", bounds=SHARE)
+    uncommitted: bool = opt(True, "lga: agents may pursue no goal yet: a share per step of the episode, "
+                                  "learned, of actions scored by the decoder with the agent's own "
+                                  "position as its goal (waiting, drifting before it commits); the "
+                                  "decoder is fitted to the goal part of each weight")
+    uncommitted_rate: float = opt(0.01, "lga: that share at every step, to start from", bounds=SHARE)
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from",
                              bounds=SHARE)
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
                                         "(or Viterbi) switch count; else eps stays fixed")
+    switch_prior: float = opt(1000.0, "lga chain: eps's Beta prior in pseudo-transitions without a "
+                                      "switch, so eps = expected switches / (transitions + this): "
+                                      "switches the data does not support are not invented (0: maximum "
+                                      "likelihood)", bounds=Range(0, 1e9))
     restarts: int = opt(1, "EM: initialisations tried, each for restart_iterations EM steps; training "
                            "goes on from the one of highest log evidence (labels are never read)",
                         bounds=Range(1, 1000))
@@ -266,9 +300,6 @@ class TrainConfig:
                               ("posterior", ("step", "episode", "chain"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {', '.join(allowed)}")
-        if self.posterior == "chain" and not self.one_goal_per_agent:
-            raise ValueError("posterior='chain' is a chain over one-goal-per-agent maps; drop "
-                             "--no-one-goal-per-agent or use --posterior step")
         if self.max_iterations is not None and self.max_iterations < self.iterations:
             raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
                              "give a cap of at least iterations, or none")
@@ -295,11 +326,16 @@ class TrainConfig:
 
 def scenario_defaults(scenario: Scenario, n_agents: int = EnvConfig.n_agents) -> dict[str, Any]:
     """The EnvConfig values a scenario recommends where the user gives none: relay needs K = 2N
-    landmarks (two per agent) and 50 steps to visit them more than once; the other scenarios keep
-    the paper's K = N and H = 25.
+    landmarks (two per agent) and 50 steps to visit them more than once; handoff N + 1 landmarks
+    (one free beside those the agents hold) and 50 steps; gather 6 agents on 2 landmarks; the
+    other scenarios keep the paper's K = N and H = 25.
     """
     if scenario == "relay":
         return {"n_goals": 2 * n_agents, "horizon": 50}
+    if scenario == "handoff":
+        return {"n_goals": n_agents + 1, "horizon": 50}
+    if scenario == "gather":
+        return {"n_agents": 6, "n_goals": 2}
     return {}
 
 
@@ -322,20 +358,28 @@ EM_METHODS: tuple[MethodName, ...] = ("lga", "hard-em", "hard-em-viterbi")
 EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30, final_fit=True, m_step_balance=0.125)
 
 
+# The one-goal-per-agent chain of the previous default: a hard constraint instead of the learned
+# exclusivity, eps by maximum likelihood, a fixed off-model share and the decoder fitted to lambda.
+ONE_GOAL: dict[str, Any] = dict(one_goal_per_agent=True, switch_prior=0.0, uncommitted=False)
+
+
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:
     """The training configuration of a named preset, `overrides` (TrainConfig fields) on top.
 
-    default: the TrainConfig defaults (lga's chain posterior with a learned switch rate) plus
-    EM_DEFAULTS for the EM methods; episode / step: the same with lga's posterior tied over the
-    episode or per step (the chain's ablations); paper: Appendix C verbatim (200 EM steps, the
-    per-step mean-field E-step (7), M-step (8) with Adam at 5e-4 repeated until the improvement
-    drops below 1e-4). An invalid value is a ValueError.
+    default: the TrainConfig defaults (lga's chain over joint maps with learned exclusivity,
+    switch rate and off-model share) plus EM_DEFAULTS for the EM methods; one-goal: the previous
+    default (the chain over one-goal-per-agent maps, ONE_GOAL); episode / step: that one's
+    ablations, lga's one-goal-per-agent posterior tied over the episode or per step; paper:
+    Appendix C verbatim (200 EM steps, the per-step mean-field E-step (7), M-step (8) with Adam
+    at 5e-4 repeated until the improvement drops below 1e-4). An invalid value is a ValueError.
     """
     if preset == "paper":
         base: dict[str, Any] = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
-                                    one_goal_per_agent=False, outlier_rate=0.0)
+                                    one_goal_per_agent=False, outlier_rate=0.0, uncommitted=False)
     else:
         base = dict(EM_DEFAULTS) if method in EM_METHODS else {}
+        if preset in ("episode", "step", "one-goal"):
+            base.update(ONE_GOAL)
         if preset in ("episode", "step"):
             base["posterior"] = preset
     return TrainConfig(method=method, preset=preset, **{**base, **overrides})

@@ -18,6 +18,7 @@ from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv
 from lga.env.rollout import Policy, Trajectories, rollout
+from lga.env.scenarios import crowd_radius
 from lga.methods.base import Monitor
 from lga.models import DecoderSpec, GaussianPolicy
 
@@ -29,24 +30,34 @@ class PolicyScore:
     """A policy's scores over the evaluation episodes."""
 
     team_reward: float  # mean over episodes of the summed reward of all agents and steps
-    success: float  # share of agents within success_radius of their landmark at the end
+    success: float  # share of agents within success_radius of their landmark (or shared ring) at the end
     final_distance: float  # mean distance to the assigned landmark at the end
     collisions: float  # colliding agent pairs summed over steps, mean per episode
 
 
-def episode_scores(tr: Trajectories, success_radius: float) -> dict[str, torch.Tensor]:
+def episode_scores(tr: Trajectories, success_radius: float, agent_radius: float = 0.0,
+                   n_goals: int | None = None) -> dict[str, torch.Tensor]:
     """The scores of each recorded episode (the fields of PolicyScore), each [B].
+
+    An agent succeeds within success_radius of its landmark at the end, or, where n agents
+    share that landmark, within success_radius of the ring they fit on side by side (its
+    radius `lga.env.scenarios.crowd_radius`: no two agents can both sit on the landmark).
 
     Args:
         tr: B recorded episodes.
         success_radius: distance to the assigned landmark at the end that counts as success.
+        agent_radius: the agents' radius, for shared landmarks.
+        n_goals: K, for shared landmarks (None: no landmark is counted as shared).
 
     Returns:
         {"team_reward", "success" (share of agents), "final_distance" (mean over agents),
         "collisions" (colliding pairs summed over steps)}, each [B] float64.
     """
+    reach = torch.full_like(tr.final_distance, success_radius, dtype=torch.float64)
+    if n_goals is not None:
+        reach = reach + crowd_radius(tr.assignments[:, -1], n_goals, agent_radius).to(reach.device)
     return {"team_reward": tr.rewards.sum(dim=(1, 2)).double(),
-            "success": (tr.final_distance < success_radius).double().mean(1),
+            "success": (tr.final_distance.double() < reach).double().mean(1),
             "final_distance": tr.final_distance.double().mean(1),
             "collisions": tr.collisions.sum(dim=(1, 2)).double() / 2}
 
@@ -70,7 +81,7 @@ def score_policy(policy: Policy, env_config: EnvConfig, episodes: int, seed: int
     env = NavEnv(env_config, batch_size=episodes)
     options = {k: v for k, v in (("assignment", assignment), ("schedule", schedule)) if v is not None}
     tr = rollout(env, policy, seed=seed, options=options)
-    scores = episode_scores(tr, env_config.success_radius)
+    scores = episode_scores(tr, env_config.success_radius, env_config.agent_radius, env_config.n_goals)
     return PolicyScore(**{k: float(v.mean()) for k, v in scores.items()})
 
 
@@ -169,6 +180,50 @@ def near_switch(assignments: np.ndarray, radius: int = SWITCH_RADIUS,
     return near if mask is None else near & mask[..., None]
 
 
+CALIBRATION_BINS = 10
+
+
+@dataclass
+class Reliability:
+    """How far lambda's confidence is a probability: per bin of confidence, the share right."""
+
+    ece: float  # expected calibration error: sum over bins of |accuracy - confidence| x share
+    confidence: np.ndarray  # [B] mean max-prob confidence of each bin (nan where empty)
+    accuracy: np.ndarray  # [B] share of its (step, agent) pairs whose argmax is the label
+    count: np.ndarray  # [B] (step, agent) pairs in the bin
+    edges: np.ndarray  # [B + 1] the bins' edges on [0, 1]
+
+
+def reliability(lam: np.ndarray, assignments: np.ndarray, mask: np.ndarray | None = None,
+                bins: int = CALIBRATION_BINS) -> Reliability:
+    """Calibration of lambda against hidden labels (measurement only): each real (episode, step,
+    agent) gives a confidence max_k lambda_ik^t and a hit (argmax == z); the pairs fall into
+    `bins` equal-width bins of confidence on [0, 1] (the last one closed), and the expected
+    calibration error is sum_b (n_b / n) |hits_b / n_b - mean confidence_b| (Guo et al. 2017).
+
+    Args:
+        lam: [M, H, N, K] goal weights.
+        assignments: [M, H, N] hidden goals z^t.
+        mask: [M, H] bool, the real steps (None: all).
+        bins: the number of bins.
+
+    Returns:
+        Reliability: the ECE and each bin's confidence, accuracy and count.
+    """
+    real = np.ones(assignments.shape[:2], dtype=bool) if mask is None else mask
+    confidence = lam.max(-1)[real].astype(np.float64).ravel()  # [P]
+    hit = (lam.argmax(-1) == assignments)[real].astype(np.float64).ravel()
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(confidence, edges[1:-1], right=False), 0, bins - 1)  # [P]
+    count = np.bincount(which, minlength=bins).astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        mean_conf = np.bincount(which, confidence, minlength=bins) / count
+        accuracy = np.bincount(which, hit, minlength=bins) / count
+    filled = count > 0
+    ece = float((count[filled] / count.sum() * np.abs(accuracy[filled] - mean_conf[filled])).sum())
+    return Reliability(ece, mean_conf, accuracy, count.astype(np.int64), edges)
+
+
 def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray,
                         mask: np.ndarray | None = None) -> dict[str, float]:
     """Accuracy of the posterior against hidden labels (measurement only).
@@ -176,7 +231,8 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray,
     lam [M, H, N, K], assignments [M, H, N]. Per step: argmax_k lambda_ik^t == z_i^t. Per episode:
     the argmax of lambda summed over the episode equals the agent's most frequent true goal.
     Near switches (only where z changes within an episode): the per-step accuracy on the steps
-    within SWITCH_RADIUS of a change.
+    within SWITCH_RADIUS of a change. ECE: `reliability`'s expected calibration error of the
+    per-step confidence max_k lambda_ik^t.
 
     Args:
         lam: [M, H, N, K] goal weights (a posterior, or one-hot).
@@ -185,7 +241,7 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray,
             None: every step is real): padded steps count in none of the accuracies.
 
     Returns:
-        {"acc_step", "acc_episode"} in [0, 1], and "acc_near_switch" where z changes; means
+        {"acc_step", "acc_episode", "ece"} in [0, 1], and "acc_near_switch" where z changes;
         over the real (episode, step, agent) triples.
     """
     real = np.ones(assignments.shape[:2], dtype=bool) if mask is None else mask  # [M, H]
@@ -194,7 +250,8 @@ def assignment_accuracy(lam: np.ndarray, assignments: np.ndarray,
     counts = np.stack([((assignments == j) & real[..., None]).sum(1) for j in range(k)], axis=-1)  # [M, N, K]
     weights = (lam * real[..., None, None]).sum(1)  # [M, N, K]
     out = {"acc_step": float(correct[real].mean()),
-           "acc_episode": float((weights.argmax(-1) == counts.argmax(-1)).mean())}
+           "acc_episode": float((weights.argmax(-1) == counts.argmax(-1)).mean()),
+           "ece": reliability(lam, assignments, mask).ece}
     near = near_switch(assignments, mask=mask)
     if near.any():
         out["acc_near_switch"] = float(correct[near].mean())

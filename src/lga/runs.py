@@ -273,8 +273,8 @@ def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     except (TypeError, ValueError) as e:
         raise InputError(f"{where}: invalid training configuration ({e}); {fix}") from None
     n, k = info["data"]["n_agents"], info["data"]["n_goals"]
-    if n < 2 or k < n:
-        raise InputError(f"{where}: data.n_agents={n}, data.n_goals={k}: need 2 <= N <= K; {fix}")
+    if n < 2 or k < 1:
+        raise InputError(f"{where}: data.n_agents={n}, data.n_goals={k}: need N >= 2 and K >= 1; {fix}")
     env = info["data"].get("env") or {}
     try:
         EnvConfig(**_known(EnvConfig, env))

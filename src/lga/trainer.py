@@ -126,19 +126,16 @@ def settled(cfg: TrainConfig, iteration: int, changed: float) -> bool:
 
 
 def check_trainable(demos: Demonstrations) -> None:
-    """Refuse data no method can train on: fewer goals than agents, positions whose dimension is
-    not the goals', or images the conv encoder cannot read.
+    """Refuse data no method can train on: positions whose dimension is not the goals', or
+    images the conv encoder cannot read (K < N, agents sharing goals, is the methods' to judge).
 
     Args:
         demos: the training data.
 
     Raises:
-        InputError: K < N, positions of another dimension than the goals, images under 4 x 4,
-            or observations neither [D] nor [C, H, W].
+        InputError: positions of another dimension than the goals, images under 4 x 4, or
+            observations neither [D] nor [C, H, W].
     """
-    if demos.n_goals < demos.n_agents:
-        raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents; each agent "
-                         "needs its own goal (one-goal-per-agent assignment), so give K >= N")
     if demos.positions is not None and demos.positions.shape[-1] != demos.goal_dim:
         raise InputError(f"--data: positions of dimension {demos.positions.shape[-1]} for goals of "
                          f"{demos.goal_dim}; the relative goal input needs the same")
@@ -259,7 +256,8 @@ def _fresh_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, 
 def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: TrainConfig, it: int,
                restart: int, t0: float, monitor: Monitor | None) -> dict[str, float]:
     """The M-step on an E-step's assignment, and the iteration's metrics row (appended to s)."""
-    objective, steps = m_step(s.model, s.opt, assignment.weights, data, s.method.loss, cfg, s.generator)
+    fit = assignment.weights if assignment.fit_weights is None else assignment.fit_weights
+    objective, steps = m_step(s.model, s.opt, fit, data, s.method.loss, cfg, s.generator)
     argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
     changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
     s.previous = argmax

@@ -174,7 +174,7 @@ def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int]
         [z_1, ..., z_N], or None when not given.
 
     Raises:
-        InputError: not integers, not distinct, outside [0, K), or not N of them.
+        InputError: not integers, outside [0, K), or not N of them.
     """
     if text is None:
         return None
@@ -183,8 +183,8 @@ def parse_assignment(text: str | None, n_agents: int, n_goals: int) -> list[int]
     except ValueError:
         raise InputError(f"--assignment {text!r}: give goal indices separated by commas, "
                          "e.g. 2,0,1") from None
-    if len(set(z)) != len(z) or min(z) < 0 or max(z) >= n_goals:
-        raise InputError(f"--assignment {text!r}: need distinct goal indices in [0, {n_goals})")
+    if min(z) < 0 or max(z) >= n_goals:
+        raise InputError(f"--assignment {text!r}: need goal indices in [0, {n_goals})")
     if len(z) != n_agents:
         raise InputError(f"--assignment {text!r}: give one goal index per agent ({n_agents})")
     return z

@@ -195,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="print the report as JSON")
     f.add_argument("--posterior", choices=typing.get_args(Posterior), default=None,
                    help="lga: the E-step to use instead of the run's own")
+    f.add_argument("--plot", default=None, metavar="DIR",
+                   help="where the data has labels, also draw lambda's reliability diagram into DIR "
+                        "(fig_reliability.png and .pdf)")
     _threads_option(f)
     f.set_defaults(func=cmd_infer)
 
@@ -204,9 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="results folder; finished cells there are skipped")
     r.add_argument("--quick", action="store_true",
                    help="a reduced grid, minutes on a laptop (100 and 500 demos, seeds 0,1,2)")
-    r.add_argument("--suite", choices=("dynamic",), default=None,
+    r.add_argument("--suite", choices=("dynamic", "sharing"), default=None,
                    help="dynamic: every scenario x oracle, bc, hard-em (per step and Viterbi), lga with "
-                        "each posterior at 500 demonstrations, and 20 / 50 on the static task")
+                        "each posterior at 500 demonstrations, and 20 / 50 on the static task; sharing: "
+                        "gather, handoff and late x oracle, bc, lga at 500")
     r.add_argument("--backend", default="local", choices=("local", "ray"), help="(default: local)")
     r.add_argument("--workers", type=_int_at_least("--workers", 1, MAX_WORKERS), default=1,
                    help="parallel cells, local processes or ray CPUs (default: 1)")

@@ -132,7 +132,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
 
     from lga.api import infer
     from lga.data.dataset import Demonstrations
-    from lga.evaluation import assignment_accuracy
+    from lga.evaluation import CALIBRATION_BINS, assignment_accuracy
     from lga.io import atomic_write
     from lga.runs import check_data_fits, load_run
 
@@ -144,6 +144,9 @@ def cmd_infer(args: argparse.Namespace) -> None:
     check_data_fits(run.info, demos)
     out = Path(args.out)
     check_new_file(out, args.force)
+    if args.plot is not None and demos.hidden_assignments is None:
+        raise InputError(f"--plot {args.plot}: the reliability diagram needs labels, and --data has "
+                         "none; drop --plot or use a generated dataset")
     lam = infer(run, demos, args.posterior)  # [M, H, N, K]
     cfg = run.config if args.posterior is None else apply(run.config, {"posterior": args.posterior})
     with atomic_write(out) as f:
@@ -153,6 +156,12 @@ def cmd_infer(args: argparse.Namespace) -> None:
         report["posterior"] = cfg.posterior
     if demos.hidden_assignments is not None:
         report.update(assignment_accuracy(lam, demos.hidden_assignments, demos.step_mask()))
+    if args.plot is not None:
+        from lga.plots.calibration import fig_reliability
+
+        labels = demos.hidden_assignments
+        assert labels is not None  # checked before anything was written
+        report["plots"] = [str(p) for p in fig_reliability(lam, labels, args.plot, demos.step_mask())]
     if args.json:
         print(json.dumps(json_safe(report), indent=2, allow_nan=False))
     else:
@@ -163,6 +172,10 @@ def cmd_infer(args: argparse.Namespace) -> None:
                     else "")
             print(f"  assignment accuracy: per step {report['acc_step']:.4f}   "
                   f"per episode {report['acc_episode']:.4f}{near}")
+            print(f"  calibration of lambda: expected calibration error {report['ece']:.4f} "
+                  f"(per step, {CALIBRATION_BINS} bins of max-prob confidence)")
+        for path in report.get("plots", []):
+            print(f"wrote {path}")
 
 
 def cmd_render(args: argparse.Namespace) -> None:

@@ -148,9 +148,6 @@ class Demonstrations:
         k = gl.shape[2]
         if k < 1:
             raise InputError(f"goals: K={k}; need at least one goal per step")
-        if k < n:
-            raise InputError(f"goals: K={k} goals for N={n} agents; each agent needs its own goal "
-                             "(one-goal-per-agent assignment), so give K >= N goals per step")
         extras = {"positions": positions, "features": features, "terminations": terminations,
                   "truncations": truncations, "lengths": lengths, "n_actions": n_actions}
         if obs.shape[:3] == (m, h, n):  # H observations: the format-1 layout

@@ -243,21 +243,51 @@ def assigned_goal(goals: torch.Tensor, assignment: torch.Tensor) -> torch.Tensor
     return torch.gather(goals, -2, idx)
 
 
+def assignment_keys(n_agents: int, n_goals: int) -> int:
+    """How many sort keys one episode's assignment takes (`balanced_map`): K for K >= N, N + K
+    for K < N.
+    """
+    return n_goals if n_goals >= n_agents else n_agents + n_goals
+
+
+def balanced_map(keys: torch.Tensor, n_agents: int, n_goals: int) -> torch.Tensor:
+    """The assignment that sort keys [B, assignment_keys(N, K)] give. For K >= N the first N of
+    their argsort: a uniformly random injective map. For K < N a uniformly random balanced map:
+    the first N keys rank the agents, the other K order the goals, and the agent of rank r takes
+    the (r mod K)-th goal, so every goal is held by floor(N / K) or ceil(N / K) agents and which
+    goals hold one more is uniform too.
+
+    Args:
+        keys: [B, assignment_keys(N, K)] float sort keys (ties have probability zero).
+        n_agents: N.
+        n_goals: K.
+
+    Returns:
+        [B, N] long goal indices in [0, K).
+    """
+    if n_goals >= n_agents:
+        return torch.argsort(keys, dim=1)[:, :n_agents]
+    rank = torch.argsort(torch.argsort(keys[:, :n_agents], dim=1), dim=1)  # [B, N]
+    goal_order = torch.argsort(keys[:, n_agents:], dim=1)  # [B, K]
+    return torch.gather(goal_order, 1, rank % n_goals)
+
+
 def random_assignment(batch: int, n_agents: int, n_goals: int,
                       generator: torch.Generator) -> torch.Tensor:
-    """A uniformly random injective map agents -> goals for each episode  [B, N] long.
+    """A uniformly random one-goal-per-agent map for each episode  [B, N] long: injective for
+    K >= N, balanced for K < N (`balanced_map`).
 
     Args:
         batch: B episodes.
         n_agents: N.
-        n_goals: K >= N (with K < N the result has only K columns).
-        generator: the CPU generator the B K float64 sort keys are drawn from.
+        n_goals: K.
+        generator: the CPU generator the float64 sort keys are drawn from (`assignment_keys`).
 
     Returns:
-        [B, N] long, distinct goal indices in [0, K) per row (the first N of a random permutation).
+        [B, N] long goal indices in [0, K) per row, distinct where K >= N.
     """
-    keys = torch.rand(batch, n_goals, generator=generator, dtype=torch.float64)
-    return torch.argsort(keys, dim=1)[:, :n_agents]
+    keys = torch.rand(batch, assignment_keys(n_agents, n_goals), generator=generator, dtype=torch.float64)
+    return balanced_map(keys, n_agents, n_goals)
 
 
 # For each float element size, a dtype one element of which spans exactly an (x, y) pair.
@@ -553,8 +583,8 @@ class NavEnv:
             (obs [B, N, D] o^0, goals [B, K, 2] G^0).
 
         Raises:
-            ValueError: an unknown option, an option of the wrong shape, or an assignment that
-                is not injective into [0, K) (the scenario checks its own options likewise).
+            ValueError: an unknown option, an option of the wrong shape, or an assignment with
+                an index outside [0, K) (the scenario checks its own options likewise).
         """
         cfg = self.config
         b, n, k = self.batch_size, cfg.n_agents, cfg.n_goals
@@ -568,29 +598,27 @@ class NavEnv:
         g = self.generator
         # Draw everything in a fixed order, whether or not options override it, so fixing one
         # part of the scene does not change the random draws of the others: starts [B, N, 2],
-        # landmarks [B, K, 2], then the assignment's sort keys [B, K], in one call (the CPU
-        # generator fills a tensor in order, so this is the very stream of three calls).
-        draws = torch.rand(b * (n + k) * 2 + b * k, generator=g, dtype=torch.float64)
+        # landmarks [B, K, 2], then the assignment's sort keys (K per episode where K >= N), in
+        # one call (the CPU generator fills a tensor in order: the very stream of three calls).
+        keys_per_episode = assignment_keys(n, k)
+        draws = torch.rand(b * (n + k) * 2 + b * keys_per_episode, generator=g, dtype=torch.float64)
         pos, goals = torch.empty((b, n, 2), dtype=self.dtype), torch.empty((b, k, 2), dtype=self.dtype)
         assignment = torch.empty((b, n), dtype=torch.long)
-        if self.backend != "numba" or not self._kernels.scene_kernel(
+        if self.backend != "numba" or k < n or not self._kernels.scene_kernel(
                 draws.numpy(), float(cfg.arena), pos.numpy(), goals.numpy(), assignment.numpy()):
             scene = (draws[:b * (n + k) * 2] * 2 - 1) * cfg.arena
             pos = scene[:b * n * 2].view(b, n, 2).to(device=self.device, dtype=self.dtype)
             goals = scene[b * n * 2:].view(b, k, 2).to(device=self.device, dtype=self.dtype)
-            keys = draws[b * (n + k) * 2:].view(b, k)
-            assignment = torch.argsort(keys, dim=1)[:, :n].to(self.device)  # = random_assignment
+            keys = draws[b * (n + k) * 2:].view(b, keys_per_episode)
+            assignment = balanced_map(keys, n, k).to(self.device)  # = random_assignment
         if "agent_pos" in options:
             pos = self._batched(options["agent_pos"], (b, n, 2), "agent_pos", self.dtype)
         if "landmark_pos" in options:
             goals = self._batched(options["landmark_pos"], (b, k, 2), "landmark_pos", self.dtype)
         if "assignment" in options:
             assignment = self._batched(options["assignment"], (b, n), "assignment", torch.long)
-            ok = (assignment >= 0) & (assignment < k)
-            distinct = torch.sort(assignment, dim=1).values.diff(dim=1).ne(0).all()
-            if not bool(ok.all()) or not bool(distinct):
-                raise ValueError(
-                    f"options['assignment'] must give each agent a distinct goal index in [0, {k})")
+            if not bool(((assignment >= 0) & (assignment < k)).all()):
+                raise ValueError(f"options['assignment'] must give each agent a goal index in [0, {k})")
         vel = torch.zeros_like(pos)
         state = NavState(pos=pos, vel=vel, goals=goals, assignment=assignment, t=0)
         self.dynamics.start(state, seed, options)  # scenario hook: its draws, a schedule's z^0
@@ -968,7 +996,7 @@ class NavEnv:
         rew, pos = rew.view(h, b, n), pos.view(h + 1, b, n, 2)
         col = _empty((h, b, n), torch.long, dev)
         obs[0], pos[0] = obs0, s.pos
-        goal = assigned_goal(goals, s.assignment)  # [B, N, 2]: G_{z_i}, fixed if static
+        goal = self.dynamics.acting_goal(s, assigned_goal(goals, s.assignment))  # [B, N, 2]: fixed if static
         gen = noise_generator if noise_generator is not None else self.generator
         static = type(self.dynamics) is Dynamics and (options or {}).get("schedule") is None
         if not static:  # G^t and z^t as the agents see them at step t
@@ -996,7 +1024,7 @@ class NavEnv:
                     goals_rec[t], z_rec[t] = s.goals, s.assignment
                 out = self.step(action)
                 if not static:
-                    goal = assigned_goal(s.goals, s.assignment)
+                    goal = self.dynamics.acting_goal(s, assigned_goal(s.goals, s.assignment))
                 rew[t], col[t], pos[t + 1] = out.reward, out.collisions, s.pos
                 if t + 1 < h:
                     obs[t + 1] = out.obs

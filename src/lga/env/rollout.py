@@ -60,7 +60,7 @@ def rollout_stepwise(env: NavEnv, policy: Policy, seed: int | None = None,
     rec["pos"].append(env.state.pos.clone())
     for _ in range(h):
         z = env.state.assignment
-        action = policy(obs, assigned_goal(goals, z))
+        action = policy(obs, env.dynamics.acting_goal(env.state, assigned_goal(goals, z)))
         if noise > 0:
             gen = noise_generator if noise_generator is not None else env.generator
             eps = torch.randn(action.shape, generator=gen, dtype=torch.float64)

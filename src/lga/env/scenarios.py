@@ -11,8 +11,10 @@ so the reward measures the distance, after the move, to the landmark the agent w
 where it was when the agent chose its action. After the last step nothing advances: the final
 distance is to the last goal acted on.
 
-Scenarios (their parameters are `EnvConfig` fields; every one keeps z^t injective, the
-one-goal-per-agent maps the learner's posterior ranges over):
+Scenarios (their parameters are `EnvConfig` fields). z^0 is the env's: a uniformly random
+injective map for K >= N, a balanced one for K < N (every landmark held by floor(N / K) or
+ceil(N / K) agents; lga.env.navenv.balanced_map). static, swap, moving and relay keep that
+map's kind (injective stays injective); gather and handoff let agents share a landmark:
 
 - `static`: the paper's. G and z are fixed for the episode.
 - `swap`: after each step, with probability `swap_rate`, two agents chosen uniformly among
@@ -28,6 +30,20 @@ one-goal-per-agent maps the learner's posterior ranges over):
   owned sets are disjoint, so z is injective at every step. The landmarks are drawn uniformly
   subject to being `relay_separation` apart (whole episodes redrawn), so that no arrival at one
   landmark counts as an arrival at another (which would flip z back and forth every step).
+- `gather`: static goals, several agents per landmark (K < N by default: 6 agents, 2
+  landmarks). Each agent, with probability `gather_mix`, takes a landmark drawn uniformly and
+  independently instead of its place in the balanced map, so a landmark may be held by anything
+  from no agent to all N.
+- `handoff`: a relay over shared landmarks. Each agent heads for its landmark and, on arriving
+  (within `relay_radius`, earning `relay_bonus`), turns to another: with probability
+  `handoff_rate` one that another agent still holds (heads to or sits at), drawn uniformly
+  among those, else one nobody holds (where none is free, a held one). Landmarks are drawn
+  `relay_separation` apart, as in relay.
+- `late`: static goals and z, but each agent commits late: for its first `commit_delay` steps
+  it acts on a point of its own instead of its landmark, uniform in the disc of radius
+  `drift_radius` around its start (drawn per agent and episode; 0: it waits where it started);
+  the label z is the landmark it then pursues all along. Only the goal the agents
+  act on changes (`acting_goal`); the reward is against z's landmark throughout.
 
 A reset option `schedule=[(0, z_a), (12, z_b), ...]` re-tasks the agents at given steps (each
 z holds from its step until the next entry's); it overrides the scenario's own switching (goal
@@ -83,7 +99,7 @@ def scenario_seed(seed: int) -> int:
 
 
 def check_assignment(z: torch.Tensor, n_goals: int, name: str) -> None:
-    """Refuse an assignment [B, N] that is not injective into [0, K).
+    """Refuse an assignment [B, N] with an index outside [0, K) (agents may share a goal).
 
     Args:
         z: [B, N] (or [N]) long goal indices.
@@ -91,12 +107,10 @@ def check_assignment(z: torch.Tensor, n_goals: int, name: str) -> None:
         name: what z is, the start of the message ("options['schedule'] at step 12").
 
     Raises:
-        ValueError: an index outside [0, K), or two agents of an episode on one goal.
+        ValueError: an index outside [0, K).
     """
-    in_range = bool(((z >= 0) & (z < n_goals)).all())
-    distinct = bool(torch.sort(z, dim=-1).values.diff(dim=-1).ne(0).all())
-    if not (in_range and distinct):
-        raise ValueError(f"{name} must give each agent a distinct goal index in [0, {n_goals})")
+    if not bool(((z >= 0) & (z < n_goals)).all()):
+        raise ValueError(f"{name} must give each agent a goal index in [0, {n_goals})")
 
 
 def _batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) -> torch.Tensor:
@@ -245,6 +259,19 @@ class Dynamics:
         scene.goals = self._move(scene.goals)
         scene.assignment = z_next
 
+    def acting_goal(self, scene: Scene, goal: torch.Tensor) -> torch.Tensor:
+        """The goal each agent acts on at step scene.t  [B, N, 2], given its landmark G_{z_i}
+        [B, N, 2]: the landmark itself except where a scenario says otherwise (late).
+
+        Args:
+            scene: the env's state before the agents act.
+            goal: [B, N, 2] G^t_{z_i^t}.
+
+        Returns:
+            [B, N, 2] the goal the policy is given (here: `goal`).
+        """
+        return goal
+
     def reward_bonus(self, goal_distance: torch.Tensor) -> torch.Tensor | None:
         """What the scenario adds to the reward of this step [B, N] (None: nothing), from each
         agent's distance after the move to the landmark it acted on [B, N].
@@ -385,7 +412,112 @@ class Relay(Dynamics):
         return torch.gather(self.owned, 1, self.leg[:, None, :]).squeeze(1)  # [B, N]
 
 
-DYNAMICS: dict[str, type[Dynamics]] = {"static": Dynamics, "swap": Swap, "moving": Moving, "relay": Relay}
+class Gather(Dynamics):
+    """Static goals shared by several agents: a share gather_mix of the agents re-draw their
+    landmark uniformly and independently.
+    """
+
+    def _start(self, scene: Scene, options: dict[str, Any]) -> None:
+        super()._start(scene, options)
+        b, n, k = self.batch_size, self.config.n_agents, self.config.n_goals
+        redraw = torch.rand(b, n, generator=self.generator, dtype=torch.float64) < self.config.gather_mix
+        fresh = torch.randint(k, (b, n), generator=self.generator)  # drawn whether or not used
+        if options.get("assignment") is None:
+            scene.assignment = torch.where(redraw, fresh, scene.assignment.cpu()).to(self.device)
+
+
+def crowd_radius(assignment: torch.Tensor, n_goals: int, agent_radius: float) -> torch.Tensor:
+    """How far from its landmark an agent may sit because others share it  [B, N]: 0 alone, and
+    for n > 1 agents on one landmark agent_radius / sin(pi / n), the radius of the ring on which
+    n agents of that radius fit side by side (0.15 for two agents of mpe2's radius, 0.17 for three).
+
+    Args:
+        assignment: [B, N] long z.
+        n_goals: K.
+        agent_radius: the agents' radius.
+
+    Returns:
+        [B, N] float64 distances, on assignment's device.
+    """
+    onehot = torch.nn.functional.one_hot(assignment, n_goals)  # [B, N, K]
+    sharing = onehot.sum(-2, keepdim=True).expand_as(onehot).gather(-1, assignment[..., None])[..., 0]
+    n = sharing.double()
+    return torch.where(sharing > 1, agent_radius / torch.sin(math.pi / n.clamp_min(2)), 0.0)
+
+
+class Handoff(Relay):
+    """A relay over shared landmarks: an arriving agent turns to one another agent holds with
+    probability handoff_rate, else to a free one. An agent sharing its landmark arrives within
+    relay_radius of the ring the sharers fit on (`crowd_radius`), as no two can sit at its centre.
+    """
+
+    reach: torch.Tensor  # [B, N] relay_radius + crowd_radius of the current z
+
+    def reward_bonus(self, goal_distance: torch.Tensor) -> torch.Tensor:
+        """relay_bonus for each agent that entered its arrival radius in this step."""
+        inside = goal_distance < self.reach.to(goal_distance.dtype)  # [B, N]
+        entered = inside & ~self.inside
+        self.inside = inside
+        return self.config.relay_bonus * entered.to(goal_distance.dtype)
+
+    def _start(self, scene: Scene, options: dict[str, Any]) -> None:
+        Dynamics._start(self, scene, options)
+        if options.get("landmark_pos") is None:
+            scene.goals = self._separated(scene.goals)
+        b, n = self.batch_size, self.config.n_agents
+        self.inside = torch.zeros(b, n, dtype=torch.bool, device=self.device)
+        self.reach = self._reach(scene.assignment)
+
+    def _reach(self, z: torch.Tensor) -> torch.Tensor:
+        c = self.config
+        return c.relay_radius + crowd_radius(z, c.n_goals, c.agent_radius)
+
+    def _switch(self, scene: Scene) -> torch.Tensor:
+        b, n, k = self.batch_size, self.config.n_agents, self.config.n_goals
+        g = self.generator
+        held_draw = torch.rand(b, n, generator=g, dtype=torch.float64)  # [B, N] held or free
+        keys = torch.rand(b, n, k, generator=g, dtype=torch.float64)  # [B, N, K] which one
+        z = scene.assignment.cpu()  # [B, N]
+        goal = torch.gather(scene.goals, 1, scene.assignment[..., None].expand(-1, -1, 2))  # [B, N, 2]
+        reached = (torch.linalg.vector_norm(scene.pos - goal, dim=-1) < self.reach.to(goal.dtype)).cpu()
+        onehot = torch.nn.functional.one_hot(z, k).bool()  # [B, N, K] agent i holds k
+        count = onehot.sum(1, keepdim=True)  # [B, 1, K] agents holding k
+        own = onehot
+        held = (count - onehot.long()) > 0  # [B, N, K] another agent holds k
+        held_other = held & ~own
+        free = (count == 0).expand(b, n, k) & ~own
+        want_held = (held_draw < self.config.handoff_rate)[..., None]  # [B, N, 1]
+        has_held, has_free = held_other.any(-1, keepdim=True), free.any(-1, keepdim=True)
+        pick_held = (want_held & has_held) | ~has_free
+        choice = torch.where(pick_held, held_other, free)  # [B, N, K] the candidates
+        nxt = keys.masked_fill(~choice, -1.0).argmax(-1)  # [B, N] uniform among them
+        z_next = torch.where(reached, nxt, z).to(self.device)
+        self.reach = self._reach(z_next)
+        return z_next
+
+
+class Late(Dynamics):
+    """Static goals, late commitment: for its first commit_delay steps each agent drifts toward
+    a point of its own, uniform in the disc of radius drift_radius around its start (0: it waits).
+    """
+
+    def _start(self, scene: Scene, options: dict[str, Any]) -> None:
+        super()._start(scene, options)
+        c = self.config
+        draw = torch.rand(self.batch_size, c.n_agents, 2, generator=self.generator, dtype=torch.float64)
+        radius = c.drift_radius * torch.sqrt(draw[..., 0])  # uniform over the disc
+        angle = 2 * math.pi * draw[..., 1]
+        offset = radius[..., None] * torch.stack([torch.cos(angle), torch.sin(angle)], -1)  # [B, N, 2]
+        decoy = (scene.pos.cpu().double() + offset).clamp(-c.arena, c.arena)
+        self.decoy = decoy.to(device=self.device, dtype=self.dtype)  # [B, N, 2]
+
+    def acting_goal(self, scene: Scene, goal: torch.Tensor) -> torch.Tensor:
+        """The agent's own point during its first commit_delay steps, its landmark after."""
+        return self.decoy if scene.t < self.config.commit_delay else goal
+
+
+DYNAMICS: dict[str, type[Dynamics]] = {"static": Dynamics, "swap": Swap, "moving": Moving, "relay": Relay,
+                                       "gather": Gather, "handoff": Handoff, "late": Late}
 
 
 def make_dynamics(config: EnvConfig, batch_size: int, device: torch.device,

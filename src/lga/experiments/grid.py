@@ -185,8 +185,13 @@ _DYNAMIC = GridConfig(methods=("oracle", "bc", "hard-em", "hard-em-viterbi", "lg
                       scenarios=("static", "swap", "moving", "relay"))
 
 
+# Goals that agents share and agents that commit late (docs/environment.md), at 500 demonstrations.
+_SHARING = GridConfig(methods=("oracle", "bc", "lga"), demos=(500,), scenarios=("gather", "handoff", "late"))
+
+
 SUITES: dict[str, tuple[GridConfig, ...]] = {
     "dynamic": (_DYNAMIC, replace(_DYNAMIC, demos=(20, 50), scenarios=("static",))),
+    "sharing": (_SHARING,),
 }
 
 

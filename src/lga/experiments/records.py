@@ -75,7 +75,7 @@ RECORD_SCHEMA: dict[str, Any] = {
                            "collisions", "team_reward", "expert_team_reward", "expert_success",
                            "random_team_reward", "zero_team_reward", "acc_step", "acc_episode")},
     "iterations": int, "train_seconds": float, "data_sha256": str, "n_goals": int, "scenario": str,
-    "dataset": str, "acc_near_switch": (float, None),
+    "dataset": str, "acc_near_switch": (float, None), "ece": (float, None),
     "record_version": int, "git_commit": str, "versions": str, "config": str,
 }
 

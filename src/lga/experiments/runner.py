@@ -111,6 +111,7 @@ def _run_claimed_cell(root: Path, grid: GridConfig, cell: Cell, run_dir: Path) -
         "acc_episode": float(last.get("acc_episode", math.nan)),
         "acc_near_switch": (last["acc_near_switch"] if math.isfinite(last.get("acc_near_switch", math.nan))
                             else None),  # only where goals switch
+        "ece": float(last["ece"]) if math.isfinite(last.get("ece", math.nan)) else None,  # where labelled
         "iterations": len(metrics), "train_seconds": round(train_seconds, 2),
         "data_sha256": run.info["data"]["sha256"], "n_goals": demos.n_goals,
         "dataset": dataset_path(root, cell.seed, grid, cell.scenario).relative_to(root).as_posix(),

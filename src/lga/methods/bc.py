@@ -1,7 +1,8 @@
 """Behaviour cloning, the paper's baseline (Section 4).
 
 Each agent's goal index comes from a uniformly random permutation, drawn once per episode
-and kept fixed; the decoder's mean is fitted by mean squared error.
+and kept fixed (with K < N a uniformly random balanced map, lga.env.navenv.random_assignment);
+the decoder's mean is fitted by mean squared error.
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ class BehaviourCloning:
         return cls(seed=cfg.seed)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
-        """One-hot weights of a uniformly random injective map per episode, the same at every
-        step and iteration (drawn from the seed on first use).
+        """One-hot weights of a uniformly random injective (K < N: balanced) map per episode, the
+        same at every step and iteration (drawn from the seed on first use).
 
         Args:
             model: not read.

@@ -171,19 +171,23 @@ def exact_chain_posterior(log_lik: torch.Tensor, eps: float) -> tuple[torch.Tens
     return lam, log_c.sum(1), switches
 
 
-def switch_rate_m_step(expected_switches: float, transitions: int, n_maps: int) -> float:
-    """eps = E[#switches] / #transitions (M (H - 1) for M whole episodes of H steps), clamped to
-    [EPS_FLOOR, 1 - 1/P].
+def switch_rate_m_step(expected_switches: float, transitions: int, n_maps: int,
+                       prior_stays: float = 0.0) -> float:
+    """eps = E[#switches] / (#transitions + prior_stays) (M (H - 1) transitions for M whole
+    episodes of H steps), clamped to [EPS_FLOOR, 1 - 1/P].
 
     The expected complete-data log prior is E[#stays] log(1 - eps) + E[#switches] log(eps/(P-1)),
-    maximised at the switch share. The floor keeps EM from locking at eps = 0 (which yields no
-    switches, hence eps = 0 again); the cap 1 - 1/P is the uniform transition, past which the
-    prior would prefer changing goals. No transitions (H = 1): the floor.
+    maximised at the switch share; a Beta(1, 1 + prior_stays) prior on eps (prior_stays
+    transitions without a switch, seen before the data) makes that the MAP estimate above, so
+    a few switches in little data do not set eps. The floor keeps EM from locking at eps = 0
+    (which yields no switches, hence eps = 0 again); the cap 1 - 1/P is the uniform transition,
+    past which the prior would prefer changing goals. No transitions (H = 1): the floor.
 
     Args:
         expected_switches: E[#switches] summed over the transitions counted.
         transitions: the number of t-1 -> t transitions (real steps only for ragged episodes).
-        n_maps: P, the number of injective maps.
+        n_maps: P, the number of states of the chain.
+        prior_stays: the prior's pseudo-transitions without a switch (0: maximum likelihood).
 
     Returns:
         The new eps in [EPS_FLOOR, 1 - 1/P]; min(EPS_FLOOR, 1 - 1/P) without transitions or
@@ -192,7 +196,7 @@ def switch_rate_m_step(expected_switches: float, transitions: int, n_maps: int) 
     cap = 1.0 - 1.0 / n_maps
     if transitions < 1 or cap <= EPS_FLOOR:
         return min(EPS_FLOOR, cap)
-    return min(max(expected_switches / transitions, EPS_FLOOR), cap)
+    return min(max(expected_switches / (transitions + prior_stays), EPS_FLOOR), cap)
 
 
 def exact_chain_viterbi(log_lik: torch.Tensor, eps: float) -> torch.Tensor:

@@ -3,14 +3,16 @@
 E-step, eq. (7): lambda_ik^t ∝ theta_k N(a_i^t; mu_ik^t, Sigma_ik^t), in log space.
 M-step, eq. (8): the shared trainer fits the decoder on lambda-weighted pairs (lga.m_step).
 
-Besides the paper's per-step mean field (`posterior="step"`, `one_goal_per_agent=False`), the
-posterior can be tied over an episode (goals that do not move in an episode keep their
-assignment, so the log-likelihoods of its H steps add up), restricted to one goal per agent
-(a posterior over injective agent -> goal maps: exact for small N, Sinkhorn otherwise;
-lga.methods.posteriors), or a chain over the steps of an episode (`posterior="chain"`: the map
-stays with probability 1 - eps and jumps otherwise, lga.methods.chain), with eps learned by EM
-from the expected number of switches -- so goals may change within an episode, and on static
-data eps falls toward 0, where the chain is the episode-tied posterior.
+The default posterior is a chain over the steps of an episode (`posterior="chain"`): the joint
+map of agents to goals stays with probability 1 - eps and otherwise jumps to another map drawn
+from an exclusivity prior pi_beta(z) ∝ exp(-beta C(z)), C the pairs of agents sharing a goal
+(lga.methods.sharing). EM learns eps (expected switches, under a Beta prior that does not
+invent switches on little data), beta (large where goals are never shared, small where they
+are) and the share r of off-model actions (lga.methods.off_model: drift, collisions), the
+decoder fitted to the on-model part of each weight. Kept for comparison: the same chain over
+one-goal-per-agent maps (`one_goal_per_agent=True`, lga.methods.chain), the posterior tied
+over an episode or per step (the paper's mean field), with or without one goal per agent
+(lga.methods.posteriors).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import torch
 
 from lga.config import Posterior, TrainConfig
 from lga.data.dataset import Demonstrations
+from lga.errors import InputError
 from lga.methods.base import (
     Assignment,
     Loss,
@@ -31,6 +34,15 @@ from lga.methods.base import (
     uniform_weights,
 )
 from lga.methods.chain import chain_posterior, switch_rate_m_step
+from lga.methods.exclusivity import EXCLUSIVITY_CAP, exclusivity_m_step, expected_shared_pairs
+from lga.methods.off_model import (  # noqa: F401 - re-exported: lga's E-step primitives
+    mixture_log_likelihood,
+    on_model_weights,
+    robust_log_likelihood,
+    self_log_likelihood,
+    uncommitted_m_step,
+    uniform_action_log_density,
+)
 from lga.methods.posteriors import (  # noqa: F401 - re-exported: lga's E-step primitives
     MAX_EXACT_MAPS,
     assignment_posterior,
@@ -38,6 +50,7 @@ from lga.methods.posteriors import (  # noqa: F401 - re-exported: lga's E-step p
     injective_maps,
     sinkhorn_posterior,
 )
+from lga.methods.sharing import sharing_posterior
 from lga.models import GaussianPolicy
 
 
@@ -101,70 +114,30 @@ def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch
     return lam, chain.log_evidence, chain.expected_switches
 
 
-def uniform_action_log_density(model: GaussianPolicy, data: TrainingData) -> float:
-    """log u(a) of an action drawn uniformly over the actions' range: the box the data's
-    continuous actions span (each side at least 2 min_std, so a dimension the data holds
-    constant is as wide as the decoder's narrowest Gaussian), or 1 / n_actions.
-
-    Args:
-        model: the decoder (discrete or not, min_std).
-        data: the data whose real steps' actions set the range.
-
-    Returns:
-        log u, a float.
-    """
-    if model.spec.discrete:
-        return -math.log(model.spec.n_actions or 1)
-    actions = data.actions.flatten(0, 1) if data.mask is None else data.actions[data.mask].flatten(0, 1)
-    span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
-    return -float(span.log().sum())
-
-
-def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
-                          mask: torch.Tensor | None = None) -> torch.Tensor:
-    """log((1 - rate) pi(a | o, g) + rate u(a)) for log_lik = log pi  [T, N, K]: the E-step's
-    emission with a share `rate` of off-model actions drawn with density u.
-
-    One off-model step -- a collision the decoder has not learned -- then costs at most
-    log(rate u) against any goal, instead of tens of nats against the true one, and no longer
-    makes the chain jump for a step.
-
-    Args:
-        log_lik: [T, N, K] log pi(a_i^t | o_i^t, g_k^t) (log_likelihood).
-        log_u: log u(a), uniform_action_log_density of the training data.
-        rate: the share of off-model actions, in [0, 1); 0 returns log_lik unchanged.
-        mask: [T] bool, the real steps (None: all); padded steps stay 0.
-
-    Returns:
-        [T, N, K], log_lik's dtype.
-    """
-    if rate == 0.0:
-        return log_lik
-    # in place on one new tensor, the off-model term a broadcast scalar (many agents: [T, N, K] is
-    # 52 MB at N = K = 20, and three of them were the E-step's peak)
-    robust = log_lik + math.log1p(-rate)
-    torch.logaddexp(robust, torch.tensor(math.log(rate) + log_u, dtype=log_lik.dtype, device=log_lik.device),
-                    out=robust)
-    return robust if mask is None else robust.mul_(mask[:, None, None])
-
-
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
     loss: Loss = "nll"
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    def __init__(self, cfg: TrainConfig, horizon: int) -> None:
         self.cfg = cfg
         self.eps = cfg.switch_rate  # the chain's switch rate per step
+        self.beta = EXCLUSIVITY_CAP if cfg.one_goal_per_agent else cfg.exclusivity  # pairs' prior cost
+        # the share of agents that pursue no goal yet, per step of the episode  [H]
+        self.share = torch.full((horizon,), cfg.uncommitted_rate, dtype=torch.float64)
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
-        """The registry's constructor (the data is not read)."""
-        return cls(cfg)
+        """The registry's constructor; one goal per agent needs K >= N (an InputError otherwise)."""
+        if cfg.one_goal_per_agent and demos.n_goals < demos.n_agents:
+            raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents, but "
+                             "--one-goal-per-agent needs K >= N; drop it (the default learns how "
+                             "often agents share a goal)")
+        return cls(cfg, demos.horizon)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
-        """The E-step (eq. 7) under the current decoder, then, for the chain, eps's M-step from
-        the expected switches of real transitions (used from the next E-step on).
+        """The E-step (eq. 7) under the current decoder, then the M-steps of what the prior and
+        the emission learn (eps, beta, r), used from the next E-step on.
 
         Args:
             model: the current decoder.
@@ -172,53 +145,117 @@ class LatentGoalAllocation:
             iteration: the 0-based EM iteration; 0 gives uniform weights (no E-step).
 
         Returns:
-            lambda [T, N, K] and the log evidence; for the chain, extras "switch_rate" (the eps
-            used) and "switches" (expected switches of real transitions).
+            lambda [T, N, K] and the log evidence; with a learned off-model share, the on-model
+            weights the M-step fits; extras for the metrics: the values used ("switch_rate",
+            "exclusivity", "outlier_rate") and the expected "switches" of real transitions.
         """
         if iteration == 0:
             # The untrained decoder's likelihoods are arbitrary, and an episode-tied posterior
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
-        if self.cfg.posterior != "chain":
-            lam, log_evidence = self.posterior(model, data)
-            return Assignment(lam, log_evidence)
-        used = self.eps
+        cfg = self.cfg
+        emission, parts = self._emission(model, data)  # [T, N, K]
+        extras: dict[str, float] = {}
+        if cfg.posterior != "chain":
+            lam, log_evidence = e_step(emission, uniform_log_prior(data.shape[2], data.device), data.horizon,
+                                       cfg.posterior, cfg.one_goal_per_agent)
+        else:
+            lam, log_evidence, extras = self._chain(emission, data)
+        fit = None
+        if parts is not None:
+            free, log_self, share = parts
+            extras["uncommitted"] = float(share.mean())
+            fit, taken, agent_steps = on_model_weights(lam, emission, free, share, log_self, data.horizon,
+                                                       data.mask)
+            self.share = uncommitted_m_step(taken, agent_steps, cfg.outlier_rate)
+        return Assignment(lam, log_evidence, extras, fit_weights=fit)
+
+    def _chain(self, robust: torch.Tensor, data: TrainingData
+               ) -> tuple[torch.Tensor, float, dict[str, float]]:
+        """The chain E-step and the M-steps of eps and beta: (lambda, log evidence, extras)."""
+        cfg = self.cfg
+        _, n, k = data.shape
+        m, h = data.n_episodes, data.horizon
         real, padded = data.transitions()
-        lam, log_evidence, switches = chain_e_step(self.log_lik(model, data), data.horizon, used)
+        used_eps, used_beta = self.eps, self.beta
+        if cfg.one_goal_per_agent:
+            lam, log_evidence, switches = chain_e_step(robust, h, used_eps)
+            route, states, draws, pairs = "one-goal", math.perm(k, n), 0.0, 0.0
+        else:
+            post = sharing_posterior(robust.view(m, h, n, k), used_eps, used_beta, dtype=robust.dtype)
+            lam = post.lam.view(-1, n, k).to(device=robust.device)
+            log_evidence, switches = post.log_evidence, post.switches
+            route, states = post.route, post.n_states
+            draws, pairs = post.draws, post.pairs
+        chains = n if route == "agents" else 1  # the per-agent route's eps is per agent
         # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
-        # its prior alone: eps expected switches per padded transition, none of them data.
-        switches = max(switches - used * padded, 0.0)
-        if self.cfg.learn_switch_rate:
-            # M-step for the switch rate: eps = expected switches / transitions.
-            _, n, k = data.shape
-            self.eps = switch_rate_m_step(switches, real, math.perm(k, n))
-        return Assignment(lam, log_evidence, {"switch_rate": used, "switches": switches})
+        # its prior alone: eps expected switches per padded transition, none of them data, and
+        # their jump targets drawn from the prior.
+        prior_switches = used_eps * padded * chains
+        switches = max(switches - prior_switches, 0.0)
+        if cfg.learn_switch_rate:
+            # M-step for the switch rate: eps = expected switches / (transitions + prior's stays).
+            self.eps = switch_rate_m_step(switches, real * chains, states, cfg.switch_prior)
+        if cfg.learn_exclusivity and not cfg.one_goal_per_agent and route != "one-goal":
+            draws -= prior_switches if route == "joint" else 0.0
+            pairs -= prior_switches * expected_shared_pairs(used_beta, n, k) if route == "joint" else 0.0
+            self.beta = exclusivity_m_step(pairs / max(draws, 1e-12), n, k)
+        extras = {"switch_rate": used_eps, "switches": switches}
+        if not cfg.one_goal_per_agent:
+            extras["exclusivity"] = used_beta
+        return lam, log_evidence, extras
+
+    def _shares(self, horizon: int) -> torch.Tensor:
+        """s_t for the H steps of this data [H]: the learned ones, the last repeated past them."""
+        if len(self.share) >= horizon:
+            return self.share[:horizon]
+        return torch.cat([self.share, self.share[-1:].expand(horizon - len(self.share))])
+
+    def _emission(self, model: GaussianPolicy, data: TrainingData
+                  ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None]:
+        """The E-step's emission log-likelihoods [T, N, K] (lga.methods.off_model): the decoder's
+        with the off-model share, and with cfg.uncommitted the uncommitted share per step; then
+        also (goal-free part [T, N], log pi(a | o, g = p) [T, N], s_t [H]) for its M-step.
+        """
+        log_u = uniform_action_log_density(model, data)
+        log_lik = log_likelihood(model, data)
+        log_self = self_log_likelihood(model, data) if self.cfg.uncommitted else None
+        if log_self is None:
+            return robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask), None
+        share = self._shares(data.horizon)
+        emission, free = mixture_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, log_self, share,
+                                                data.mask)
+        return emission, (free, log_self, share)
 
     def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
-        """The E-step's emission log-likelihoods [T, N, K]: log pi, with cfg.outlier_rate's share
-        of off-model actions (robust_log_likelihood).
-        """
-        log_lik = log_likelihood(model, data)
-        if self.cfg.outlier_rate == 0.0:
-            return log_lik
-        log_u = uniform_action_log_density(model, data)
-        return robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
+        """The E-step's emission log-likelihoods [T, N, K] under the current shares."""
+        return self._emission(model, data)[0]
 
     def state_dict(self) -> dict[str, Any]:
-        """What the next E-step uses beyond the decoder: {"eps": the switch rate}."""
-        return {"eps": self.eps}
+        """What the next E-step uses beyond the decoder: the switch rate, the exclusivity and
+        the uncommitted shares.
+        """
+        return {"eps": self.eps, "beta": self.beta, "share": self.share}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the switch rate."""
-        self.eps = float(state["eps"])
+        """Restore the switch rate, the exclusivity and the uncommitted shares (what `state`
+        leaves out keeps its starting value).
+        """
+        self.eps, self.beta = float(state.get("eps", self.eps)), float(state.get("beta", self.beta))
+        self.share = torch.as_tensor(state.get("share", self.share), dtype=torch.float64).clone()
 
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
-        """The E-step under the current decoder and eps, without updating anything:
+        """The E-step under the current decoder, eps, beta and r, without updating anything:
         (lambda [T, N, K], log evidence) under cfg.posterior with a uniform prior theta.
         """
-        _, _, k = data.shape
-        if self.cfg.posterior == "chain":
-            lam, log_evidence, _ = chain_e_step(self.log_lik(model, data), data.horizon, self.eps)
+        _, n, k = data.shape
+        robust = self.log_lik(model, data)
+        if self.cfg.posterior == "chain" and self.cfg.one_goal_per_agent:
+            lam, log_evidence, _ = chain_e_step(robust, data.horizon, self.eps)
             return lam, log_evidence
-        return e_step(self.log_lik(model, data), uniform_log_prior(k, data.device), data.horizon,
+        if self.cfg.posterior == "chain":
+            post = sharing_posterior(robust.view(data.n_episodes, data.horizon, n, k), self.eps, self.beta,
+                                     dtype=robust.dtype)
+            return post.lam.view(-1, n, k).to(device=robust.device), post.log_evidence
+        return e_step(robust, uniform_log_prior(k, data.device), data.horizon,
                       self.cfg.posterior, self.cfg.one_goal_per_agent)

@@ -173,7 +173,7 @@ def _draw_scene(ax: Axes, tr: Trajectories, config: EnvConfig) -> dict[str, floa
                 zorder=6)
         ax.annotate(f"L{k}", g, xytext=(8, -12), textcoords="offset points", fontsize=9,
                     fontweight="bold", color=_rgb(k))
-    scores = episode_scores(tr, config.success_radius)
+    scores = episode_scores(tr, config.success_radius, config.agent_radius, config.n_goals)
     # contact_steps: (agent pair, step) contacts; each pair is counted once per step.
     return {"final_distance": float(scores["final_distance"][0]),
             "contact_steps": float(scores["collisions"][0]),
