@@ -18,7 +18,15 @@ settings of the static task: the paper's fixed arena [-1, 1]^2 with 25 steps; th
 as sqrt(N / 3) with 25 steps; and `lga.env.navenv.scaled_env_config` (arena and horizon scaled).
 Colliding pairs are summed over an episode's steps; per agent-step they compare across horizons.
 
+For scenarios whose agents share landmarks (gather, handoff) it adds the share of steps with two
+agents on one landmark and, at the end, the agents' mean speed and contacts per agent (whether
+those at one landmark settle); success there counts the ring a shared landmark's agents fit on
+(lga.evaluation.episode_scores). --set FIELD=VALUE changes any EnvConfig field, --share-spacing 0
+turns the expert's ring off.
+
     .venv/bin/python benchmarks/expert_quality.py [--episodes 20000] [--noise 0.1] [--scenario swap]
+    .venv/bin/python benchmarks/expert_quality.py --scenario gather --set gather_mix=0 --set n_goals=3 \
+        --set horizon=60 --episodes 500 [--share-spacing 0]
     .venv/bin/python benchmarks/expert_quality.py --vs-agents [--episodes 1000] [--agents 3,10,20,50]
 """
 
@@ -31,10 +39,11 @@ from dataclasses import replace
 
 import torch
 
-from lga.config import SCENARIOS, EnvConfig, ModelConfig, scenario_config
+from lga.config import SCENARIOS, EnvConfig, ExpertConfig, ModelConfig, scenario_config
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv, scaled_env_config
 from lga.env.rollout import Policy, rollout
+from lga.env.scenarios import crowd_radius
 from lga.evaluation import random_network
 
 SETTLE_STEPS = 10
@@ -43,7 +52,8 @@ SETTLE_STEPS = 10
 def quality(policy: Policy, config: EnvConfig, episodes: int, seed: int, noise: float) -> dict[str, float]:
     tr = rollout(NavEnv(config, batch_size=episodes), policy, seed=seed, noise=noise)
     z = tr.assignments  # [B, H, N]
-    reached = tr.final_distance < config.success_radius  # [B, N]
+    reach = config.success_radius + crowd_radius(z[:, -1], config.n_goals, config.agent_radius)  # [B, N]
+    reached = tr.final_distance.double() < reach  # [B, N]
     settled = (z[:, -SETTLE_STEPS:] == z[:, -1:]).all(1)  # [B, N] same goal over the last steps
     row = {
         "team reward": float(tr.rewards.sum(dim=(1, 2)).mean()),
@@ -56,6 +66,12 @@ def quality(policy: Policy, config: EnvConfig, episodes: int, seed: int, noise: 
     if config.scenario != "static":
         row["switches/agent"] = float((z[:, 1:] != z[:, :-1]).sum(1).float().mean())
         row["changed steps"] = float((z != z[:, :1]).float().mean())
+    if config.scenario in ("gather", "handoff"):
+        counts = torch.nn.functional.one_hot(z, config.n_goals).sum(2)  # [B, H, K]
+        row["shared steps"] = float((counts > 1).any(-1).float().mean())
+        step = tr.positions[:, -1] - tr.positions[:, -2]  # [B, N, 2]
+        row["end speed"] = float(torch.linalg.vector_norm(step, dim=-1).mean() / config.dt)
+        row["end contacts"] = float(tr.collisions[:, -1].float().mean())
     if config.scenario == "swap":
         row["settled success"] = float(reached[settled].float().mean())
     if config.scenario == "relay":
@@ -103,6 +119,8 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=None, help="H (default: the scenario's)")
     p.add_argument("--vs-agents", action="store_true", help="the expert against N, fixed and scaled arena")
     p.add_argument("--agents", default="3,5,8,10,12,20,50", help="N values for --vs-agents")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="an EnvConfig field")
+    p.add_argument("--share-spacing", type=float, default=None, help="the expert's ring (0: none)")
     args = p.parse_args()
     torch.set_num_threads(1)
     if args.vs_agents:
@@ -110,10 +128,15 @@ def main() -> None:
         agents_table([int(a) for a in args.agents.split(",")], episodes, args.seed, args.noise)
         return
     given = {k: v for k, v in (("n_goals", args.goals), ("horizon", args.horizon)) if v is not None}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        given[key] = type(getattr(EnvConfig(), key))(float(value))
     cfg = scenario_config(args.scenario, **given)
+    ring = {} if args.share_spacing is None else {"share_spacing": args.share_spacing}
+    expert = PDExpert(ExpertConfig(**ring))
     m, seed = args.episodes, args.seed
-    rows = {f"expert (noise {args.noise:.2g})": quality(PDExpert(), cfg, m, seed, args.noise),
-            "expert (no noise)": quality(PDExpert(), cfg, m, seed, 0.0)}
+    rows = {f"expert (noise {args.noise:.2g})": quality(expert, cfg, m, seed, args.noise),
+            "expert (no noise)": quality(expert, cfg, m, seed, 0.0)}
     for j in range(3):
         net = random_network(cfg.obs_dim + 2, ModelConfig(), 10_000 + j)
         rows[f"random-init network {j}"] = quality(net.act, cfg, args.episodes, args.seed, 0.0)

@@ -137,3 +137,27 @@ def test_lga_learns_who_shares_which_landmark_where_bc_cannot():
     assert acc["lga"] > 0.9 and acc["bc"] < 0.65
     reward = {m: evaluate(r.model, cfg, episodes=40, seed=1)["normalised_reward"] for m, r in runs.items()}
     assert reward["lga"] > reward["bc"] + 0.1
+
+
+def test_infer_reports_the_calibration_and_draws_the_reliability_diagram(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    from lga.cli.main import main
+    from lga.evaluation import reliability
+
+    data, run = tmp_path / "d.npz", tmp_path / "run"
+    assert main(["generate", "--episodes", "8", "--horizon", "6", "--out", str(data), "--quiet"]) == 0
+    assert main(["train", "--method", "bc", "--data", str(data), "--out", str(run), "--iterations", "1",
+                 "--max-iterations", "none", "--steps-per-iteration", "5", "--hidden", "8", "--quiet"]) == 0
+    capsys.readouterr()
+    figs = tmp_path / "figs"
+    assert main(["infer", str(run), "--data", str(data), "--out", str(tmp_path / "l.npz"),
+                 "--plot", str(figs), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    lam = np.load(tmp_path / "l.npz")["posterior"]
+    labels = generate_demonstrations(8, seed=0, env_config=EnvConfig(horizon=6)).hidden_assignments
+    assert report["ece"] == pytest.approx(reliability(lam, labels).ece)
+    assert report["ece"] == pytest.approx(1 - report["acc_step"])  # bc's one-hot labels: confidence 1
+    assert sorted(p.name for p in figs.iterdir()) == ["fig_reliability.pdf", "fig_reliability.png"]

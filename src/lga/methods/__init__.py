@@ -54,8 +54,8 @@ def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstr
     """The goal weights a trained method gives a dataset, in its own way  [M, H, N, K]:
     lga's posterior, hard-em's hard assignment (or Viterbi path), bc's random permutation
     (drawn from its seed), oracle's hidden labels (the one that reads them). `method_state` is
-    what training learned (lga's switch rate and prior; lga.runs.Run.method_state); without it
-    the configuration's starting values are used.
+    what training learned (lga's switch rate, exclusivity and uncommitted shares;
+    lga.runs.Run.method_state); without it the configuration's starting values are used.
 
     Args:
         model: the trained decoder (the data goes to its device).

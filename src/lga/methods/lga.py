@@ -8,8 +8,9 @@ map of agents to goals stays with probability 1 - eps and otherwise jumps to ano
 from an exclusivity prior pi_beta(z) ∝ exp(-beta C(z)), C the pairs of agents sharing a goal
 (lga.methods.sharing). EM learns eps (expected switches, under a Beta prior that does not
 invent switches on little data), beta (large where goals are never shared, small where they
-are) and the share r of off-model actions (lga.methods.off_model: drift, collisions), the
-decoder fitted to the on-model part of each weight. Kept for comparison: the same chain over
+are) and, per step of the episode, the share of agents that pursue no goal yet
+(lga.methods.off_model: waiting before they commit), the decoder fitted to the goal part of
+each weight. Kept for comparison: the same chain over
 one-goal-per-agent maps (`one_goal_per_agent=True`, lga.methods.chain), the posterior tied
 over an episode or per step (the paper's mean field), with or without one goal per agent
 (lga.methods.posteriors).
@@ -137,7 +138,7 @@ class LatentGoalAllocation:
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
         """The E-step (eq. 7) under the current decoder, then the M-steps of what the prior and
-        the emission learn (eps, beta, r), used from the next E-step on.
+        the emission learn (eps, beta, the uncommitted shares), used from the next E-step on.
 
         Args:
             model: the current decoder.
@@ -145,9 +146,10 @@ class LatentGoalAllocation:
             iteration: the 0-based EM iteration; 0 gives uniform weights (no E-step).
 
         Returns:
-            lambda [T, N, K] and the log evidence; with a learned off-model share, the on-model
-            weights the M-step fits; extras for the metrics: the values used ("switch_rate",
-            "exclusivity", "outlier_rate") and the expected "switches" of real transitions.
+            lambda [T, N, K] and the log evidence; with the uncommitted share, the goal part of
+            the weights, which the M-step fits; extras for the metrics: the values used
+            ("switch_rate", "exclusivity", "uncommitted": the mean share) and the expected
+            "switches" of real transitions.
         """
         if iteration == 0:
             # The untrained decoder's likelihoods are arbitrary, and an episode-tied posterior

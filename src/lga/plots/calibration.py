@@ -48,7 +48,7 @@ def build_reliability(lam: np.ndarray, labels: np.ndarray, mask: np.ndarray | No
         top.set_ylabel("accuracy (argmax = label)")
         top.legend(loc="upper left", frameon=False)
         top.set_title(title or f"expected calibration error {rel.ece:.4f}")
-        bottom.bar(centres, np.maximum(rel.count, 1), width=width * 0.9, color="0.5")
+        bottom.bar(centres[filled], rel.count[filled], width=width[filled] * 0.9, color="0.5")
         bottom.set_yscale("log")
         bottom.set_ylabel("pairs")
         bottom.set_xlabel("confidence, max_k λ_ik^t")
