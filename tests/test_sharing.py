@@ -253,7 +253,7 @@ def test_a_late_start_is_learned_as_uncommitted_steps_and_needs_no_switch():
     share = torch.full((h,), 0.01, dtype=torch.float64)
     eps = 0.05
     for _ in range(8):
-        emission, free = mixture_log_likelihood(log_lik, log_u, rate, log_self, share)
+        emission, free = mixture_log_likelihood(log_lik.clone(), log_u, rate, log_self, share)
         post = sharing_posterior(emission.view(m, h, n, k), eps, EXCLUSIVITY_CAP)
         eps = switch_rate_m_step(post.switches, m * (h - 1), post.n_states, 1000.0)
         weights, taken, steps = on_model_weights(post.lam.flatten(0, 1), emission, free, share, log_self, h)
@@ -278,7 +278,7 @@ def test_on_model_weights_split_lambda_by_the_mixture():
     log_pi = torch.tensor([[[0.5, -3.0]], [[-9.0, 1.0]]], dtype=torch.float64)  # [T=2, N=1, K=2]
     log_self = torch.tensor([[-1.0], [2.0]], dtype=torch.float64)  # [T, N]
     log_u, rate, share = -1.0, 0.1, torch.tensor([0.2], dtype=torch.float64)
-    emission, free = mixture_log_likelihood(log_pi, log_u, rate, log_self, share)
+    emission, free = mixture_log_likelihood(log_pi.clone(), log_u, rate, log_self, share)
     goal = 0.7 * log_pi.exp()
     held = 0.2 * log_self.exp()[..., None]
     total = goal + 0.1 * math.exp(log_u) + held

@@ -120,14 +120,16 @@ def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log
         mask: [T] bool, the real steps (None: all); padded steps stay 0.
 
     Returns:
-        (emission [T, N, K] in a new tensor, goal-free part [T, N]), log_lik's dtype.
+        (emission [T, N, K] in log_lik's storage, which it overwrites; goal-free part [T, N]),
+        log_lik's dtype.
     """
     s = _per_step(share, log_lik.shape[0], log_lik)  # [T, 1]
     free = torch.log(s) + log_self  # [T, N]
     if rate > 0:
         uniform = torch.tensor(math.log(rate) + log_u, dtype=free.dtype, device=free.device)
         free = torch.logaddexp(free, uniform)
-    emission = log_lik + torch.log1p(-rate - s)[..., None]
+    # in place: at many agents [T, N, K] is the E-step's largest tensor
+    emission = log_lik.add_(torch.log1p(-rate - s)[..., None])
     torch.logaddexp(emission, free[..., None], out=emission)
     if mask is not None:
         emission.mul_(mask[:, None, None])
@@ -161,10 +163,11 @@ def on_model_weights(lam: torch.Tensor, emission: torch.Tensor, free: torch.Tens
     """
     t, n, _ = emission.shape
     uncommitted = torch.log(_per_step(share, t, emission)) + log_self  # [T, N]
-    # p(uncommitted | z = k) summed under lambda, before the emission is overwritten
-    taken = (lam * torch.exp(uncommitted[..., None] - emission)).sum(-1)  # [T, N]
     weights = emission.neg_().add_(free[..., None]).exp_().neg_().add_(1.0)  # 1 - p(goal-free | k)
     weights.clamp_(0.0, 1.0).mul_(lam)
+    # p(uncommitted | k) = p(goal-free | k) s_t pi_self / (goal-free part), so under lambda it is
+    # (1 - sum_k weights_k) exp(uncommitted - free): no second [T, N, K] tensor
+    taken = (1.0 - weights.sum(-1)).clamp_min(0.0) * torch.exp(uncommitted - free)  # [T, N]
     real = torch.ones(t, dtype=torch.float64, device=emission.device) if mask is None else mask.double()
     if mask is not None:
         weights.mul_(mask[:, None, None])
