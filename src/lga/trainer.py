@@ -137,8 +137,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
     Args:
         model: the decoder, trained in place.
         opt: its optimiser (flat_adam: gradients are zeroed in place).
-        weights: [T, N, K] goal weights of the rows; padded steps and rows below MIN_WEIGHT
-            are left out.
+        weights: [T, N, K] goal weights of the rows; padded steps, agent-steps not observed
+            (data.present) and rows below MIN_WEIGHT are left out.
         data: the training data.
         kind: "nll" (eq. 8) or "mse" (behaviour cloning; -log pi for discrete actions).
         cfg: batch_size, and steps_per_iteration / step_epochs (fixed length) or tol and
@@ -151,6 +151,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
     """
     if data.mask is not None:  # padded steps are no rows
         weights = weights * data.mask[:, None, None]
+    if data.present is not None:  # nor are agent-steps nobody observed
+        weights = weights * data.present[:, :, None]
     w = weights.flatten()  # [T N K]
     keep = torch.nonzero(w > MIN_WEIGHT).squeeze(1)  # [R] flat (step, agent, goal) rows
     w = w[keep]

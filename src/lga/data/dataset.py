@@ -104,6 +104,7 @@ class Demonstrations:
     terminations: np.ndarray | None = None  # [M, H, N] bool (format 2)
     truncations: np.ndarray | None = None  # [M, H, N] bool (format 2)
     lengths: np.ndarray | None = None  # [M] int64: steps of each episode; the rest is padding
+    present: np.ndarray | None = None  # [M, H, N] bool: agent i was observed at step t (None: always)
     n_actions: int | None = None  # discrete actions: the size of the action space
     version: int = FORMAT_VERSION
 
@@ -112,7 +113,8 @@ class Demonstrations:
                     assignments: Any = None, rewards: Any = None,
                     metadata: dict[str, Any] | None = None, *, positions: Any = None,
                     features: Any = None, terminations: Any = None, truncations: Any = None,
-                    lengths: Any = None, n_actions: int | None = None) -> Demonstrations:
+                    lengths: Any = None, n_actions: int | None = None,
+                    present: Any = None) -> Demonstrations:
         """Validate plain arrays (docs/dataset-format.md) and wrap them.
 
         Args:
@@ -133,6 +135,8 @@ class Demonstrations:
             lengths: optional [M] steps of each episode, for episodes of different lengths
                 (steps from `lengths[m]` on are padding, masked out of training).
             n_actions: the number of discrete actions (required with discrete actions).
+            present: optional [M, H, N] bools: False where agent i was not observed at step t
+                (its observation and action there are placeholders: no evidence, no training).
 
         Returns:
             The validated dataset; a bad array is an InputError naming it.
@@ -152,7 +156,8 @@ class Demonstrations:
             raise InputError(f"goals: K={k} goals for N={n} agents; each agent needs its own goal "
                              "(one-goal-per-agent assignment), so give K >= N goals per step")
         extras = {"positions": positions, "features": features, "terminations": terminations,
-                  "truncations": truncations, "lengths": lengths, "n_actions": n_actions}
+                  "truncations": truncations, "lengths": lengths, "n_actions": n_actions,
+                  "present": present}
         if obs.shape[:3] == (m, h, n):  # H observations: the format-1 layout
             given = [name for name, v in extras.items() if v is not None]
             if given:
@@ -184,6 +189,8 @@ class Demonstrations:
         trunc = None if truncations is None else \
             check_flags("truncations", check_array("truncations", truncations))
         check_shape("truncations", trunc, (m, h, n), "[M, H, N]")
+        seen = None if present is None else check_flags("present", check_array("present", present))
+        check_shape("present", seen, (m, h, n), "[M, H, N], one flag per step and agent")
         term = np.zeros((m, h, n), dtype=bool) if term is None else term
         trunc = default_ends(m, h, n, length, term) if trunc is None else trunc
         check_ends(term, trunc, length)
@@ -203,11 +210,11 @@ class Demonstrations:
         rew, z, meta = cls._common(m, h, n, k, assignments, rewards, metadata)
         if length is not None:  # padding holds zeros, so equal data has equal checksums
             obs, gl, act = (zero_padding(a, length, a.shape[1] - h) for a in (obs, gl, act))
-            pos, feat, rew, z = (None if a is None else zero_padding(a, length, a.shape[1] - h)
-                                 for a in (pos, feat, rew, z))
+            pos, feat, rew, z, seen = (None if a is None else zero_padding(a, length, a.shape[1] - h)
+                                       for a in (pos, feat, rew, z, seen))
         return cls(observations=obs, actions=act, goals=gl, rewards=rew, hidden_assignments=z,
                    metadata=meta, positions=pos, features=feat, terminations=term,
-                   truncations=trunc, lengths=length, n_actions=n_actions, version=2)
+                   truncations=trunc, lengths=length, n_actions=n_actions, present=seen, version=2)
 
     @classmethod
     def _format1(cls, obs: np.ndarray, act: np.ndarray, gl: np.ndarray, assignments: Any,
@@ -341,6 +348,18 @@ class Demonstrations:
             return None
         return np.arange(self.horizon)[None, :] < self.lengths[:, None]
 
+    def agent_mask(self) -> np.ndarray | None:
+        """Which (step, agent) pairs carry evidence  [M, H, N] bool: real steps where the agent
+        was observed; None when every agent is observed at every step.
+
+        Returns:
+            `present` and `step_mask()` combined, or None when the dataset has neither.
+        """
+        steps = self.step_mask()
+        if self.present is None:
+            return None if steps is None else np.repeat(steps[..., None], self.n_agents, axis=2)
+        return self.present if steps is None else self.present & steps[..., None]
+
     def unlabeled(self) -> Demonstrations:
         """The same data without the hidden assignment: what every non-oracle learner gets.
 
@@ -410,7 +429,7 @@ class Demonstrations:
         pos = self.step_positions()
         fits = (not self.discrete and self.actions.shape[3] == 2 and self.goal_dim == 2
                 and self.observations.dtype == np.float32 and self.obs_shape == (4 + 2 * (n - 1),)
-                and self.lengths is None and self.features is None
+                and self.lengths is None and self.features is None and self.present is None
                 and pos is not None and np.array_equal(pos, obs[..., 2:4]))
         if not fits:
             raise InputError("this dataset is not in lga's own layout (2-D forces and goals, "
@@ -434,7 +453,7 @@ class Demonstrations:
         for name, value in (("positions", self.positions), ("features", self.features),
                             ("rewards", self.rewards), ("assignments", self.hidden_assignments),
                             ("terminations", self.terminations), ("truncations", self.truncations),
-                            ("lengths", self.lengths)):
+                            ("lengths", self.lengths), ("present", self.present)):
             if value is not None:
                 out[name] = value
         return out
@@ -511,7 +530,7 @@ class Demonstrations:
         extra: dict[str, Any] = {} if version == 1 else {
             "positions": arrays.get("positions"), "features": arrays.get("features"),
             "terminations": arrays.get("terminations"), "truncations": arrays.get("truncations"),
-            "lengths": arrays.get("lengths"), "n_actions": n_actions}
+            "lengths": arrays.get("lengths"), "n_actions": n_actions, "present": arrays.get("present")}
         try:
             demos = cls.from_arrays(arrays["observations"], arrays["actions"], arrays["goals"],
                                     assignments=arrays.get("assignments"), rewards=arrays.get("rewards"),
@@ -541,6 +560,9 @@ class Demonstrations:
         if self.lengths is not None:
             lines.append(f"episode lengths: {self.lengths.min()}..{self.lengths.max()} "
                          f"(mean {self.lengths.mean():.1f})")
+        if self.present is not None:
+            lines.append(f"agents observed: {self.present.mean():.1%} of (step, agent) pairs (the rest "
+                         "masked: no evidence, no training)")
         if self.rewards is not None:
             team = self.rewards.sum(axis=(1, 2))
             lines.append(f"team episodic reward: mean {team.mean():.3f}  std {team.std():.3f}")

@@ -20,7 +20,7 @@ from lga.schema import parse_json
 # The arrays a file may hold, by entry name. Float arrays are cast to float32 and then checked
 # finite; observations may instead be uint8 (images) and actions int64 (discrete indices).
 ARRAY_NAMES = ("observations", "actions", "goals", "positions", "features", "rewards", "assignments",
-               "terminations", "truncations", "lengths")
+               "terminations", "truncations", "lengths", "present")
 
 
 # Limits of what `load` reads (docs/dataset-format.md), all checked from the zip directory and

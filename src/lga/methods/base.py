@@ -48,6 +48,7 @@ class TrainingData:
     positions: torch.Tensor | None = None  # [T, N, G]: the origin of the relative goal, if known
     features: torch.Tensor | None = None  # [T, N, F] beside the observation, if any
     mask: torch.Tensor | None = None  # [T] bool: real steps (None: every step is real)
+    present: torch.Tensor | None = None  # [T, N] bool: observed agent-steps (None: all of them)
     candidates: torch.Tensor | None = None  # [M, N, C] goals scored per (episode, agent); None: all
 
     @classmethod
@@ -81,7 +82,7 @@ class TrainingData:
             actions = actions.long()
         data = cls(obs=obs, goals=goals, actions=actions, n_episodes=d.n_episodes, horizon=d.horizon,
                    positions=flat(d.step_positions()), features=flat(d.step_features()),
-                   mask=flat(d.step_mask()))
+                   mask=flat(d.step_mask()), present=flat(d.present))
         # Pruning reads where each agent is; without positions every goal is scored.
         if candidates is not None and candidates < d.n_goals and data.positions is not None:
             data.candidates = nearest_goals(data.positions, data.goals, d.horizon, candidates)
@@ -156,7 +157,7 @@ class TrainingData:
 
         return TrainingData(obs=self.obs[steps], goals=self.goals[steps], actions=self.actions[steps],
                             n_episodes=len(index), horizon=self.horizon, positions=pick(self.positions),
-                            features=pick(self.features), mask=pick(self.mask),
+                            features=pick(self.features), mask=pick(self.mask), present=pick(self.present),
                             candidates=None if self.candidates is None else self.candidates[index])
 
     def transitions(self) -> tuple[int, int]:
@@ -194,7 +195,8 @@ class TrainingData:
 @torch.no_grad()
 def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
     """log pi(a_i^t | o_i^t, g_k^t) for every step, agent and goal  [T, N, K]; zero at padded
-    steps, so they add nothing to an episode's evidence.
+    steps and at agent-steps not observed (`present`), so they add nothing to an episode's
+    evidence: the posterior there follows its prior.
 
     Streams over chunks of steps with the decoder's split first layer (no [.., N, K, E+G]
     input is built). With `data.candidates`, only those goals are scored; every other goal of
@@ -229,6 +231,8 @@ def log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
             out[s:e].scatter_(-1, cand, scores)
     if data.mask is not None:
         out = out * data.mask[:, None, None]
+    if data.present is not None:
+        out = out * data.present[:, :, None]
     return out
 
 

@@ -109,14 +109,19 @@ def uniform_action_log_density(model: GaussianPolicy, data: TrainingData) -> flo
 
     Args:
         model: the decoder (discrete or not, min_std).
-        data: the data whose real steps' actions set the range.
+        data: the data whose real, observed agent-steps' actions set the range.
 
     Returns:
         log u, a float.
     """
     if model.spec.discrete:
         return -math.log(model.spec.n_actions or 1)
-    actions = data.actions.flatten(0, 1) if data.mask is None else data.actions[data.mask].flatten(0, 1)
+    keep = torch.ones(data.actions.shape[:2], dtype=torch.bool, device=data.device)  # [T, N]
+    if data.mask is not None:
+        keep &= data.mask[:, None]
+    if data.present is not None:  # unobserved agent-steps hold placeholders, not actions
+        keep &= data.present
+    actions = data.actions[keep]  # [R, A]
     span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
     return -float(span.log().sum())
 
@@ -287,7 +292,8 @@ class LatentGoalAllocation:
         if self.cfg.outlier_rate == 0.0:
             return log_lik
         log_u = uniform_action_log_density(model, whole if whole is not None else data)
-        return robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
+        robust = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
+        return robust if data.present is None else robust.mul_(data.present[:, :, None])
 
     def state_dict(self) -> dict[str, Any]:
         """What the next E-step uses beyond the decoder.
