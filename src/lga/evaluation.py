@@ -214,6 +214,10 @@ def label_monitor(demos: Demonstrations) -> Monitor | None:
     labels = demos.hidden_assignments
     if labels is None:
         return None
+    if demos.metadata.get("labels") == "lineup-roles":  # roles, not goal indices: matched first
+        from lga.sports.roles import role_monitor
+
+        return role_monitor(demos)
     m, h, n = labels.shape
     mask = demos.step_mask()
 

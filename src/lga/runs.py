@@ -134,11 +134,13 @@ def data_info(demos: Demonstrations) -> dict[str, Any]:
 
     Returns:
         config.json's "data": episodes, n_agents, n_goals, horizon, sha256 of the unlabelled
-        arrays, and the metadata's env and expert ({} when absent: data from elsewhere).
+        arrays, and the metadata's env and expert ({} when absent: data from elsewhere) and
+        source (where it names one, e.g. "kloppy").
     """
     return {"episodes": demos.n_episodes, "n_agents": demos.n_agents, "n_goals": demos.n_goals,
             "horizon": demos.horizon, "sha256": checksum(demos.unlabeled().arrays()),
-            "env": demos.metadata.get("env", {}), "expert": demos.metadata.get("expert", {})}
+            "env": demos.metadata.get("env", {}), "expert": demos.metadata.get("expert", {}),
+            **({"source": demos.metadata["source"]} if isinstance(demos.metadata.get("source"), str) else {})}
 
 
 def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:

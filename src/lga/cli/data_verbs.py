@@ -139,7 +139,8 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_import(args: argparse.Namespace) -> None:
-    """A Minari dataset laid out as `lga export --to minari` writes it, as an lga dataset file.
+    """A Minari dataset laid out as `lga export --to minari` writes it, or one team of a kloppy
+    tracking file (lga.sports.importer_cli), as an lga dataset file.
 
     Args:
         args: the parsed options of `lga import`.
@@ -151,7 +152,12 @@ def cmd_import(args: argparse.Namespace) -> None:
 
     out = Path(args.out)
     check_new_file(out, args.force)
-    demos = from_minari(args.dataset, root=args.minari_root)
+    if args.source == "kloppy":
+        from lga.sports.importer_cli import cmd_import_kloppy
+
+        demos = cmd_import_kloppy(args)
+    else:
+        demos = from_minari(args.dataset, root=args.minari_root)
     demos.save(out, force=True)
     print(f"wrote {out}")
     print(demos.summary())

@@ -146,11 +146,15 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--force", action="store_true", help="replace an existing dataset or file")
     ex.set_defaults(func=cmd_export)
 
-    im = sub.add_parser("import", help="read a Minari dataset (as lga export writes it) into a dataset file")
-    im.add_argument("dataset", metavar="DATASET", help="the Minari dataset id")
-    im.add_argument("--from", dest="source", required=True, choices=("minari",), help="where from")
+    im = sub.add_parser("import", help="read a Minari dataset (as lga export writes it), or one team of "
+                                       "a kloppy tracking file, into a dataset file")
+    im.add_argument("dataset", metavar="DATASET", help="the Minari dataset id, or kloppy's raw tracking file")
+    im.add_argument("--from", dest="source", required=True, choices=("minari", "kloppy"), help="where from")
     im.add_argument("--minari-root", default=None,
                     help="the datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    from lga.sports.importer_cli import add_arguments as kloppy_arguments
+
+    kloppy_arguments(im)
     im.add_argument("--out", required=True, help="dataset file to write (.npz)")
     im.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     im.set_defaults(func=cmd_import)

@@ -95,6 +95,10 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
     _threads(args)
     run = load_run(args.run)
+    if run.info["data"].get("source") == "kloppy":
+        raise InputError(f"evaluate {args.run}: trained on tracking data (kloppy), which has no simulator "
+                         "to score a policy in; measure role recovery with `lga infer RUN --data DATA` "
+                         "and held-out movement with `python -m lga.sports.match` (docs/real-match.md)")
     env_config, expert_config = run_env(run, builtin=args.builtin_env)
     z, schedule = parse_retasking(args, env_config)
     check_dataset_size(args.episodes, env_config, "--episodes")  # what one rollout records
@@ -151,13 +155,24 @@ def cmd_infer(args: argparse.Namespace) -> None:
     report: dict[str, Any] = {"out": str(out), "shape": list(lam.shape), "method": cfg.method}
     if cfg.method == "lga":
         report["posterior"] = cfg.posterior
-    if demos.hidden_assignments is not None:
+    if demos.hidden_assignments is not None and demos.metadata.get("labels") == "lineup-roles":
+        from lga.sports.roles import role_recovery, seen_argmax
+
+        # the labels are lineup roles, the goals unmatched slots: roles recovered after a matching
+        present = demos.present if demos.present is not None else np.ones(lam.shape[:3], dtype=bool)
+        report["roles_recovered"] = role_recovery(seen_argmax(lam, present), demos.n_goals)["recovered"]
+        report["roles"] = demos.n_agents
+    elif demos.hidden_assignments is not None:
         report.update(assignment_accuracy(lam, demos.hidden_assignments, demos.step_mask()))
     if args.json:
         print(json.dumps(json_safe(report), indent=2, allow_nan=False))
     else:
         what = f"lga's posterior ({cfg.posterior})" if cfg.method == "lga" else f"{cfg.method}'s assignment"
         print(f"wrote {what} lambda {tuple(lam.shape)} to {out}")
+        if "roles_recovered" in report:
+            print(f"  lineup roles recovered (most frequent slot, slots matched to roles once): "
+                  f"{report['roles_recovered']} of {report['roles']}; per-step accuracy is not "
+                  "measurable (slots are not roles)")
         if "acc_step" in report:
             near = (f"   near switches {report['acc_near_switch']:.4f}" if "acc_near_switch" in report
                     else "")
