@@ -1,5 +1,6 @@
 """The pictures of docs/real-match.md: the learned slots on a pitch, each player's slot over time
-with exchanges marked, and ghost rollouts over the real paths (mplsoccer draws the pitch)."""
+with exchanges marked, and ghost rollouts over the real paths (mplsoccer draws the pitch).
+"""
 
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ def _pitch(ax: Any) -> None:
 
 def slots_on_pitch(halves: list[dict[str, Any]], path: Path) -> Path:
     """Each team-half's proposed slots (seed 0) around the team's mean reference, each named by
-    the lineup role matched to it, beside the identity template's role positions (hollow)."""
+    the lineup role matched to it, beside the identity template's role positions (hollow).
+    """
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.6))
     for ax, half in zip(axes.flat, halves, strict=True):
         _pitch(ax)
@@ -52,7 +54,8 @@ def slots_on_pitch(halves: list[dict[str, Any]], path: Path) -> Path:
 
 def slots_over_time(half: dict[str, Any], path: Path, minutes: float = 12.0) -> Path:
     """lga's slot for each column over the first `minutes` of a half; a tick marks each step at
-    which a column's slot differs from its previous observed step (an exchange)."""
+    which a column's slot differs from its previous observed step (an exchange).
+    """
     row = half["seeds"][0]
     demos, inferred = row["demos"], row["inferred"]  # [M, H, N]
     rate = demos.metadata["sports"]["rate"]
@@ -88,7 +91,8 @@ def slots_over_time(half: dict[str, Any], path: Path, minutes: float = 12.0) -> 
 
 def ghost_rollouts(result: dict[str, Any], path: Path) -> Path:
     """8 s ghost rollouts of every player from the start with the most players seen: the real
-    paths, lga's and constant velocity's."""
+    paths, lga's and constant velocity's.
+    """
     real, paths = result["real"], result["paths"]  # [S, N, steps, 2]
     seen = np.isfinite(real[..., 0]).all(-1).sum(1)  # [S] players seen throughout
     s = int(np.argmax(seen))

@@ -12,6 +12,7 @@ At step t, for a column whose player is seen at t - 1, t and t + 1:
   velocity x_i^t - x_i^{t-1}, the team's velocity r_t - r_{t-1}, the ball relative to the
   player and whether it is tracked, and the NEAREST team-mates and opponents seen at t relative
   to the player, each with a seen flag (sorted by distance, so no column order enters);
+  positions in units of OBS_UNIT metres, velocities in metres per step;
 - position p_i^t = x_i^t, so the decoder sees each goal as g - p_i.
 
 Tracking jumps: a step whose displacement into or out of t implies more than `max_speed` m/s
@@ -35,6 +36,9 @@ from lga.sports.formation import Formation
 from lga.sports.tracks import MatchTracks, TeamTracks
 
 MAX_SPEED = 12.0  # m/s: faster displacements are tracking jumps (sprinters peak near 10 m/s)
+# Positions in an observation are in units of this many metres, so the decoder's inputs are of
+# order one (velocities, in metres per step, already are); actions, positions and goals stay in metres.
+OBS_UNIT = 10.0
 NEAREST = 3  # team-mates and opponents in each observation
 OBS_LAYOUT = (["rel_x", "rel_y", "vel_x", "vel_y", "team_vel_x", "team_vel_y", "ball_x", "ball_y",
                "ball_seen"]
@@ -118,9 +122,12 @@ def observe(x: np.ndarray, velocity: np.ndarray, reference: np.ndarray, team_vel
     f, n, _ = x.shape
     ball_rel = ball[:, None, :] - x  # [F, N, 2]
     ball_seen = ~np.isnan(ball_rel[..., :1])
-    parts = [x - reference[:, None, :], velocity, np.broadcast_to(team_velocity[:, None, :], (f, n, 2)),
-             np.where(ball_seen, ball_rel, 0.0), ball_seen.astype(np.float64),
-             _nearest(x, mates, exclude_self=mates_include_self), _nearest(x, opponents, exclude_self=False)]
+    unit = np.array([1 / OBS_UNIT, 1 / OBS_UNIT, 1.0])  # (x, y, seen) of each neighbour
+    parts = [(x - reference[:, None, :]) / OBS_UNIT, velocity,
+             np.broadcast_to(team_velocity[:, None, :], (f, n, 2)),
+             np.where(ball_seen, ball_rel, 0.0) / OBS_UNIT, ball_seen.astype(np.float64),
+             _nearest(x, mates, exclude_self=mates_include_self) * np.tile(unit, NEAREST),
+             _nearest(x, opponents, exclude_self=False) * np.tile(unit, NEAREST)]
     return np.nan_to_num(np.concatenate(parts, -1), nan=0.0)
 
 

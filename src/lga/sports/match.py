@@ -77,6 +77,7 @@ def lga_config(seed: int, iterations: int, hidden: int, threads: int) -> TrainCo
 
 
 def baseline_config(method: str, seed: int, hidden: int, threads: int) -> TrainConfig:
+    """bc's or the oracle's preset with lga's decoder size."""
     base = preset_config(method)  # type: ignore[arg-type]
     return replace(base, seed=seed, threads=threads, model=replace(base.model, hidden=hidden))
 
@@ -199,7 +200,8 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         bc_maps = random_maps(m, n, k, 10_000 + seed)
         mean, _, _ = model_step_predictions(bc, test, _one_hot(bc_maps, h, k))
         scores["bc"] = step_scores(mean, act, cluster, variance=bc_var)
-        oracle = train(train_half["roles_demos"], baseline_config("oracle", seed, args.hidden, args.threads)).model
+        oracle_cfg = baseline_config("oracle", seed, args.hidden, args.threads)
+        oracle = train(train_half["roles_demos"], oracle_cfg).model
         ident = _one_hot(np.tile(np.arange(n), (train_half["roles_demos"].n_episodes, 1)),
                          train_half["roles_demos"].horizon, k)
         oracle_var = residual_variance(*model_step_predictions(oracle, train_half["roles_demos"], ident)[::2])
@@ -261,14 +263,16 @@ def movement_table(results: list[dict[str, Any]]) -> tuple[list[str], dict[str, 
               " | ".join(f"ADE {s:g} s (m) [95 % CI]" for s in HORIZONS) + " |",
               "|---|---|---|" + "---|" * len(HORIZONS)]
     for other in METHODS[1:]:
-        diffs = {"error_cm": [v * 100 for v in paired_ci(cat["lga"]["error"], cat[other]["error"], step_cluster)],
+        error = paired_ci(cat["lga"]["error"], cat[other]["error"], step_cluster)
+        diffs = {"error_cm": [v * 100 for v in error],
                  "nll": list(paired_ci(cat["lga"]["nll"], cat[other]["nll"], step_cluster))}
         for s in HORIZONS:
             diffs[f"ade_{s:g}s"] = list(paired_ci(cat["lga"][s], cat[other][s], roll_cluster))
         pooled[f"lga_minus_{other}"] = diffs
         cells = [f"{d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]" for d in diffs.values()]
         lines.append(f"| {other} | " + " | ".join(cells) + " |")
-    pooled["rows"] = {"steps": int(len(step_cluster)), "rollouts": int(np.isfinite(cat["lga"][HORIZONS[0]]).sum())}
+    pooled["rows"] = {"steps": int(len(step_cluster)),
+                      "rollouts": int(np.isfinite(cat["lga"][HORIZONS[0]]).sum())}
     return lines, pooled
 
 
@@ -287,8 +291,8 @@ def roles_table(halves: list[dict[str, Any]], seeds: int) -> tuple[list[str], di
         v = per_seed[key]
         lines.append(f"| {label} | " + " | ".join(str(x) for x in v) +
                      f" | {np.mean(v):.1f} | {min(v)}-{max(v)} |")
-    lines.append(f"| identity template (reads identities) | " + " | ".join(str(template) for _ in range(seeds))
-                 + f" | {template} | - |")
+    lines.append("| identity template (reads identities) | "
+                 + " | ".join(str(template) for _ in range(seeds)) + f" | {template} | - |")
     if "lga_actions_only" in halves[0]["seeds"][0]:
         lines.append("| lga, the paper's emission alone (seed 0) | "
                      f"{sum(h['seeds'][0]['lga_actions_only'] for h in halves)} | " + " | ".join(

@@ -19,6 +19,7 @@ frames where the real player is seen. Constant velocity extrapolates the start v
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,7 +40,7 @@ class StepScores:
     episode: np.ndarray  # [R] episode index (for clustered CIs)
 
 
-def _rows(demos: Demonstrations) -> tuple[np.ndarray, ...]:
+def _rows(demos: Demonstrations) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     assert demos.present is not None and demos.positions is not None
     present = demos.present  # [M, H, N]
     idx = np.nonzero(present)
