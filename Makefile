@@ -10,7 +10,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -c constraints.txt -e '.[test,ray,minari]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[test,ray,minari,sports]'
 	touch $(STAMP)
 
 demo: $(STAMP)
