@@ -41,9 +41,10 @@ def _player(pid: str, starting: bool, position: str | None = None) -> _Player:
 
 
 def planted_match(unseen: set[tuple[int, str]] = frozenset(), anonymous: bool = False,
-                  orientation: str = "home-away"):
+                  orientation: str = "home-away", h3_leaves: int | None = None):
     """Two teams of a keeper, three outfield starters and one substitute; 2 periods of 40
-    frames at 10 Hz. Home's starter h2 leaves after frame 25 of period 2 and h9 takes over."""
+    frames at 10 Hz. Home's starter h2 leaves after frame 25 of period 2 and h9 takes over;
+    with h3_leaves, h3 is not seen after that frame of period 2 (injured, not replaced)."""
     home = [_player("h0", True, "Goalkeeper"), _player("h1", True, "Left Back"),
             _player("h2", True, "Striker"), _player("h3", True, "Right Back"), _player("h9", False, "Striker")]
     away = [_player("a0", True), _player("a1", True), _player("a2", True), _player("a3", True)]
@@ -62,6 +63,8 @@ def planted_match(unseen: set[tuple[int, str]] = frozenset(), anonymous: bool = 
                     if p.player_id == "h9" and (period == 1 or f <= 25):
                         continue
                     if p.player_id == "h2" and period == 2 and f > 25:
+                        continue
+                    if p.player_id == "h3" and period == 2 and h3_leaves is not None and f > h3_leaves:
                         continue
                     if (f, p.player_id) in unseen:
                         continue
@@ -88,8 +91,11 @@ def _load(rate: float = 10.0, **kw):
     return load_tracks(ds, rate)
 
 
-def test_columns_follow_substitutes_and_the_keeper_is_left_out():
-    match = _load()
+@pytest.mark.parametrize("h3_leaves", [None, 10])
+def test_columns_follow_substitutes_and_the_keeper_is_left_out(h3_leaves):
+    # with h3 gone before the substitute comes on, the substitute still takes h2's column: the
+    # player last seen latest before him
+    match = _load(h3_leaves=h3_leaves)
     home = match.team("home")
     assert home.columns == ("Ph1", "Ph2", "Ph3") and home.roles == ("Left Back", "Striker", "Right Back")
     change = np.flatnonzero(np.diff(home.occupant[:, 1]))
