@@ -294,3 +294,23 @@ def test_the_paired_interval_is_the_constant_difference_when_it_does_not_vary():
     assert mean == low == high == pytest.approx(0.5)
     mean, low, high = paired_ci(np.r_[a, np.nan], np.r_[a, 1.0] - 1.0, np.arange(21))
     assert mean == pytest.approx(1.0)
+
+
+def test_the_filtered_prediction_never_reads_the_action_it_predicts():
+    from lga.models import DecoderSpec, GaussianPolicy
+
+    frames, _, _ = planted_formation(frames_=60)
+    demos = build_demonstrations(frames, fit_formation(frames.x, frames.rate, seed=0), horizon=20)
+    torch.manual_seed(0)
+    model = GaussianPolicy(DecoderSpec.from_demonstrations(demos), preset_config("lga").model)
+    method = FormationLGA(replace(preset_config("lga"), candidates=None), torch.full((4, 2), 4.0))
+    base = method.filtered(model, TrainingData.from_demonstrations(demos.unlabeled())).view(-1, 20, 4, 4)
+    assert demos.present is not None
+    m, t, i = (int(v[0]) for v in np.nonzero(demos.present[:, 5:15]))
+    t += 5
+    actions = demos.actions.copy()
+    actions[m, t, i] += 3.0
+    changed = replace(demos, actions=actions)
+    other = method.filtered(model, TrainingData.from_demonstrations(changed.unlabeled())).view(-1, 20, 4, 4)
+    assert torch.equal(base[:, : t + 1], other[:, : t + 1])
+    assert not torch.equal(base[m, t + 1:], other[m, t + 1:])
