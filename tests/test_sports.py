@@ -46,7 +46,8 @@ def planted_match(unseen: set[tuple[int, str]] = frozenset(), anonymous: bool = 
     frames at 10 Hz. Home's starter h2 leaves after frame 25 of period 2 and h9 takes over;
     with h3_leaves, h3 is not seen after that frame of period 2 (injured, not replaced)."""
     home = [_player("h0", True, "Goalkeeper"), _player("h1", True, "Left Back"),
-            _player("h2", True, "Striker"), _player("h3", True, "Right Back"), _player("h9", False, "Striker")]
+            _player("h2", True, "Striker"), _player("h3", True, "Right Back"),
+            _player("h9", False, "Striker")]
     away = [_player("a0", True), _player("a1", True), _player("a2", True), _player("a3", True)]
     teams = [SimpleNamespace(name="Home", ground="home", players=home),
              SimpleNamespace(name="Away", ground="away", players=away)]
@@ -200,7 +201,8 @@ def test_lga_import_from_kloppy_writes_a_dataset_and_evaluate_refuses_it(tmp_pat
     assert "agents observed" in done.stdout
     run = tmp_path / "run"
     done = subprocess.run(lga + ["train", "--method", "bc", "--data", str(out), "--iterations", "1",
-                                 "--steps-per-iteration", "2", "--out", str(run)], capture_output=True, text=True)
+                                 "--steps-per-iteration", "2", "--out", str(run)],
+                          capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     done = subprocess.run(lga + ["evaluate", str(run)], capture_output=True, text=True)
     assert done.returncode == 2 and "tracking data (kloppy)" in done.stderr
@@ -257,7 +259,8 @@ def test_the_proposer_and_lga_recover_a_planted_exchange_through_missing_players
     assert np.abs(proposer.slots - (slots - slots.mean(0))[to_planted]).max() < 1.0
     demos = build_demonstrations(frames, proposer, horizon=20)
     cfg = replace(preset_config("lga"), seed=0, iterations=3, max_iterations=3, candidates=None,
-                  steps_per_iteration=30, final_fit=False, model=replace(preset_config("lga").model, hidden=16))
+                  steps_per_iteration=30, final_fit=False,
+                  model=replace(preset_config("lga").model, hidden=16))
     method = FormationLGA(cfg, torch.full((4, 2), 4.0))
     model = train(demos.unlabeled(), cfg, method=method).model
     data = TrainingData.from_demonstrations(demos.unlabeled())
