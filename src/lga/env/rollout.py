@@ -39,19 +39,8 @@ def rollout(env: NavEnv, policy: Policy, seed: int | None = None,
 def rollout_stepwise(env: NavEnv, policy: Policy, seed: int | None = None,
                      options: dict[str, Any] | None = None, noise: float = 0.0,
                      noise_generator: torch.Generator | None = None) -> Trajectories:
-    """`rollout` through the public `reset` / `step` API, one step at a time (the reference).
-
-    Args:
-        env: the environment; its batch size B is the number of episodes.
-        policy: (obs [B, N, D], assigned goal [B, N, 2] absolute) -> action [B, N, 2].
-        seed: reset seed; None goes on with the env's generator.
-        options: reset options (scripted scene, assignment, schedule; NavEnv.reset).
-        noise: standard deviation of the Gaussian noise added to each action before clipping.
-        noise_generator: where the noise is drawn from; None: the env's generator.
-
-    Returns:
-        The B episodes, batch first: o^t, the executed (noisy, clipped) actions, G^t, rewards,
-        contacts, the hidden z^t, positions including the start, and the final distance.
+    """`rollout` through the public `reset` / `step` API, one step at a time (the reference):
+    the same arguments and the same result.
     """
     obs, goals = env.reset(seed=seed, options=options)
     h = env.config.horizon

@@ -323,12 +323,7 @@ def one_reset_chain_posterior(log_lik: torch.Tensor, eps: float, iters: int = SI
     weighted as in `_reset_weights` (H - 2 keeps and a reset for two pieces, H - 1 keeps for
     one); lambda_t mixes the pieces' static posteriors. O(H) Sinkhorn problems per episode.
 
-    Args:
-        log_lik: [M, H, N, K] float64 emission log-likelihoods (no theta), K >= N.
-        eps: the switch rate per step, in [0, 1 - 1/P].
-        iters: at most this many Sinkhorn iterations per segment.
-        tol: Sinkhorn stops once its log column sums are this close to zero.
-        exact_segments: enumerate the P maps per segment instead (exact; for checks, slow).
+    Arguments as `segment_chain_posterior`.
 
     Returns:
         (lambda [M, H, N, K]; log evidence [M], a lower bound on the chain's; expected
