@@ -12,12 +12,7 @@ from typing import Any
 
 import torch
 
-from lga.config import (
-    SEED_MAX,
-    EnvConfig,
-    Range,
-    default_threads,
-)
+from lga.config import SEED_MAX, EnvConfig, Range, default_threads, scenario_config
 from lga.errors import InputError
 from lga.options import given, in_range
 
@@ -211,3 +206,14 @@ def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[An
     z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
     schedule = None if args.schedule is None else parse_schedule(args.schedule, env_config)
     return z, schedule
+
+
+def scenario_env(changes: dict[str, Any]) -> EnvConfig:
+    """The environment the options describe: their scenario's recommended K and H
+    (lga.config.scenario_config) where none are given; an invalid value is an InputError.
+    """
+    changes = dict(changes)
+    try:
+        return scenario_config(changes.pop("scenario", "static"), **changes)
+    except (TypeError, ValueError) as e:
+        raise InputError(str(e)) from None

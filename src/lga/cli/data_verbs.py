@@ -6,12 +6,18 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from lga.cli.common import MAX_IMAGE_EPISODES, _threads, check_dataset_size, check_new_file, env_changes
+from lga.cli.common import (
+    MAX_IMAGE_EPISODES,
+    _threads,
+    check_dataset_size,
+    check_new_file,
+    env_changes,
+    scenario_env,
+)
 from lga.config import (
     EnvConfig,
     ExpertConfig,
     TrainConfig,
-    scenario_defaults,
 )
 from lga.env.images import ImageView
 from lga.errors import InputError
@@ -33,14 +39,8 @@ def cmd_generate(args: argparse.Namespace) -> None:
     _threads(args)
     out = Path(args.out)
     check_new_file(out, args.force)
-    changes = env_changes(args)
-    # A scenario's recommended K and H (lga.config.scenario_defaults) where none are given.
-    env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
-                                                         changes.get("n_agents", EnvConfig.n_agents)),
-                                     **changes})
+    env_config = scenario_env(env_changes(args))
     expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
-    if expert_config.noise < 0:
-        raise InputError(f"--noise {expert_config.noise}: must be >= 0 (std of the action noise)")
     check_dataset_size(args.episodes, env_config, "--episodes")
     if args.obs == "image" and args.episodes > MAX_IMAGE_EPISODES:
         raise InputError(f"--episodes {args.episodes}: image datasets hold {ImageView.size ** 2 * 2} bytes "
@@ -75,10 +75,7 @@ def cmd_record(args: argparse.Namespace) -> None:
         from lga.env.expert import PDExpert
         from lga.env.pettingzoo import ExpertPolicy, NavParallelEnv, nav_assignment, nav_goals, nav_positions
 
-        changes = given(args, EnvConfig)
-        env_config = apply(EnvConfig(), {**scenario_defaults(changes.get("scenario", "static"),
-                                                             changes.get("n_agents", EnvConfig.n_agents)),
-                                         **changes})
+        env_config = scenario_env(given(args, EnvConfig))
         expert_config = apply(ExpertConfig(), given(args, ExpertConfig))
         check_dataset_size(args.episodes, env_config, "--episodes")
         env = NavParallelEnv(env_config)
