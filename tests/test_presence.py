@@ -13,10 +13,10 @@ import torch
 from lga.config import TrainConfig
 from lga.data.dataset import Demonstrations, checksum
 from lga.errors import InputError
+from lga.m_step import flat_adam, m_step
 from lga.methods.base import TrainingData, log_likelihood
 from lga.methods.lga import LatentGoalAllocation
 from lga.models import DecoderSpec, GaussianPolicy
-from lga.trainer import flat_adam, m_step
 
 
 def _arrays(seed: int = 0, m: int = 3, h: int = 6, n: int = 3, k: int = 3) -> dict[str, np.ndarray]:

@@ -22,9 +22,8 @@ from lga.models import GaussianPolicy, Inputs
 
 CHUNK = 65536  # (step, agent, goal) rows per forward pass in an M-step's full objective
 # (step, agent, candidate) rows per chunk of a vector decoder's E-step: each chunk's [rows, hidden]
-# buffers then stay near L2, and the results do not depend on it (the rows' GEMMs are the same
-# bits). Measured (one thread, log_likelihood on 1 500 demonstrations of N = 3): 0.59 s at
-# 2 048 against 0.80 s at 8 192 and 1.10 s at 16 384; N = 20 and 50: 1.13x and 1.11x.
+# buffers then stay near the L2 cache, and the results do not depend on it (the rows' GEMMs are
+# the same bits; benchmarks/train_speed.py measures the E-step).
 SCORE_ROWS = 2048
 IMAGE_SCORE_ROWS = 8192  # the same for image decoders, whose conv encoder wants larger batches
 IMAGE_ROWS_PER_STEP = 64  # images are encoded once per (step, agent): ~1000 per pass
@@ -139,26 +138,6 @@ class TrainingData:
         x = Inputs(per_agent_step(self.obs), feats, self.goal_input(goal, pos))
         return x, per_agent_step(self.actions)
 
-
-    def episodes(self, index: torch.Tensor) -> TrainingData:
-        """The episodes `index` as data of their own (copies of their rows), e.g. to re-score
-        only some of them.
-
-        Args:
-            index: [E] long episode indices.
-
-        Returns:
-            TrainingData of E episodes of H steps, in the order of `index`.
-        """
-        steps = (index[:, None] * self.horizon + torch.arange(self.horizon, device=index.device)).flatten()
-
-        def pick(x: torch.Tensor | None) -> torch.Tensor | None:
-            return None if x is None else x[steps]
-
-        return TrainingData(obs=self.obs[steps], goals=self.goals[steps], actions=self.actions[steps],
-                            n_episodes=len(index), horizon=self.horizon, positions=pick(self.positions),
-                            features=pick(self.features), mask=pick(self.mask), present=pick(self.present),
-                            candidates=None if self.candidates is None else self.candidates[index])
 
     def transitions(self) -> tuple[int, int]:
         """(step transitions t-1 -> t between real steps, transitions into padding): what eps's
@@ -275,7 +254,6 @@ class Assignment:
     weights: torch.Tensor  # [T, N, K], rows sum to one
     log_evidence: float = math.nan  # the E-step's log p(a | o, G), or an ELBO where approximate
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the switch rate used, for metrics
-    complete: bool = True  # False: some weights are kept from an earlier E-step (TrainConfig.rescore_every)
 
 
 class Method(Protocol):

@@ -79,10 +79,9 @@ class FormationLGA(LatentGoalAllocation):
         self.variance = variance.double().clone()  # [K, 2]
         self.positions_weight = positions_weight
 
-    def log_lik(self, model: GaussianPolicy, data: TrainingData,
-                whole: TrainingData | None = None) -> torch.Tensor:
+    def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
         """The decoder's robust emission plus the positional term  [T, N, K]."""
-        actions = super().log_lik(model, data, whole)
+        actions = super().log_lik(model, data)
         if self.positions_weight == 0.0:
             return actions
         return actions.double() + self.positions_weight * position_log_likelihood(data, self.variance)
