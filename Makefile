@@ -7,17 +7,21 @@ STAMP := $(VENV)/.installed
 
 venv: $(STAMP)
 
+# The venv holds mpe2 1.2.0 (simple_spread_v4); mpe2 1.1.1 (simple_spread_v3) goes into a folder
+# of its own, $(VENV)/mpe2-1.1.1, for the tests that check v3 and v4 against each other.
+
 $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -c constraints.txt -e '.[test,ray,minari]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[test,ray,minari,tensorboard]'
+	$(BIN)/pip install -q --no-deps --target $(VENV)/mpe2-1.1.1 mpe2==1.1.1
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/lga demo --out runs/demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks setup.py
 
 types: $(STAMP)
 	$(BIN)/mypy src

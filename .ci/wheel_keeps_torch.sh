@@ -4,7 +4,7 @@
 # the package requires a compatible range, not the exact build. The fresh venv sees the
 # repository venv's packages through a .pth file (so it holds torch without a copy), and the
 # install runs with --no-index: replacing torch, or fetching anything, fails it (setuptools,
-# which torch requires, is installed first).
+# which torch requires, is installed first). Its `lga --version` names the commit it was built from.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tmp=$(mktemp -d)
@@ -18,5 +18,6 @@ before=$("$tmp/v/bin/python" -c 'import torch; print(torch.__version__)')
 "$tmp/v/bin/python" -m pip install -q --no-index "$tmp"/dist/lga-*.whl
 after=$("$tmp/v/bin/python" -c 'import torch; print(torch.__version__)')
 where=$("$tmp/v/bin/python" -c 'import lga, sys; from lga import train; print(lga.__file__)')
-echo "torch before $before, after $after; lga from $where"
-[[ "$before" == "$after" && "$where" == "$tmp/v/"* ]]
+version=$("$tmp/v/bin/python" -m lga.cli --version)  # the wheel names the commit it was built from
+echo "torch before $before, after $after; lga from $where; $version"
+[[ "$before" == "$after" && "$where" == "$tmp/v/"* && "$version" == *"$(git rev-parse HEAD)"* ]]

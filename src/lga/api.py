@@ -15,7 +15,7 @@ from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.models import GaussianPolicy
 from lga.options import apply
-from lga.runs import Run, check_data_fits, load_run
+from lga.runs import Run, check_data_fits, check_decoder_fits, check_finite, load_run
 
 RunLike = str | Path | Run
 DataLike = str | Path | Demonstrations
@@ -41,7 +41,7 @@ def _data(data: DataLike, field: str = "data") -> Demonstrations:
 
 
 def train(data: DataLike, config: MethodName | TrainConfig = "lga", *, out: str | Path | None = None,
-          resume: bool = False, progress: bool = False, **options: Any) -> Any:
+          resume: bool = False, progress: bool = False, tensorboard: bool = False, **options: Any) -> Any:
     """Train a method on demonstrations.
 
     Args:
@@ -50,6 +50,8 @@ def train(data: DataLike, config: MethodName | TrainConfig = "lga", *, out: str 
         out: a run folder to checkpoint into and write model.pt (None: nothing is written).
         resume: continue the interrupted run in `out`.
         progress: show a progress bar.
+        tensorboard: also log every EM step's metrics to OUT/tensorboard (lga.monitoring; needs
+            `out` and the tensorboard extra).
         **options: TrainConfig fields on top of `config` (e.g. seed=1, preset="paper").
 
     Returns:
@@ -67,8 +69,20 @@ def train(data: DataLike, config: MethodName | TrainConfig = "lga", *, out: str 
     else:
         raise InputError(f"config: {config!r} is neither a method ({', '.join(typing.get_args(MethodName))}) "
                          "nor a TrainConfig")
-    return run_training(demos, cfg, run_dir=out, resume=resume, progress=progress,
-                        monitor=label_monitor(demos))
+    log = None
+    if tensorboard:
+        from lga.monitoring import TensorBoardLog
+
+        if out is None:
+            raise InputError("tensorboard: the event files go into the run folder; give out=")
+        log = TensorBoardLog(out)
+    try:
+        return run_training(demos, cfg, run_dir=out, resume=resume, progress=progress,
+                            monitor=label_monitor(demos), log=log,
+                            data_path=data if isinstance(data, str | Path) else None)
+    finally:
+        if log is not None:
+            log.close()
 
 
 def evaluate(policy: RunLike | GaussianPolicy, env: EnvConfig | None = None, *, episodes: int = 100,
@@ -94,6 +108,7 @@ def evaluate(policy: RunLike | GaussianPolicy, env: EnvConfig | None = None, *, 
     from lga.runs import run_env
 
     if isinstance(policy, GaussianPolicy):
+        check_finite(policy, "policy")
         model, env_config, expert_config = policy, env or EnvConfig(), expert
     else:
         run = load(policy)
@@ -128,6 +143,7 @@ def infer(run: RunLike, data: DataLike, posterior: Posterior | None = None) -> n
             raise InputError(f"posterior: only lga has a posterior; this run is {cfg.method}")
         cfg = apply(cfg, {"posterior": posterior})
     check_data_fits(loaded.info, demos, field="data")
+    check_decoder_fits(loaded.model.spec, demos, field="data")
     return inferred_assignment(loaded.model, cfg, demos, loaded.method_state)
 
 

@@ -15,9 +15,9 @@ import re
 import secrets
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from lga.errors import InputError
 
@@ -60,10 +60,25 @@ def temp_name(path: Path) -> str:
     return f".{_stem(path.name, name_max(path.parent))}.lga-{os.getpid()}-{secrets.token_hex(4)}.tmp"
 
 
+def final_name(path: str | Path) -> Path | None:
+    """The file a temporary file of ours stands for (its stem may be cut), or None.
+
+    Args:
+        path: any path.
+
+    Returns:
+        FOLDER/<name> for FOLDER/.<name>.lga-<pid>-<random>.tmp; None for other names.
+    """
+    path = Path(path)
+    m = _TEMP.match(path.name)
+    return None if m is None else path.parent / m["stem"]
+
+
 def check_target(path: str | Path, field: str = "--out") -> None:
     """Refuse, before any work, a path the file system cannot hold: a name over its length
-    limit, or a part of the path that is a file. What the OS alone can tell (permissions, a
-    full disk) is its error at the write, after which nothing under a final name has changed.
+    limit, a part of the path that is a file, or a folder this process may not write in (a
+    temporary file of ours is made there and removed). What the OS tells only at the write
+    (a full disk) is its error then, after which nothing under a final name has changed.
 
     Args:
         path: the file or folder about to be written (it need not exist yet).
@@ -88,6 +103,14 @@ def check_target(path: str | Path, field: str = "--out") -> None:
     if not ancestor.is_dir():
         raise InputError(f"{field} {path}: {ancestor} is a file, not a folder; fix the path")
     check_names(name_max(ancestor))
+    folder = path if path.is_dir() else ancestor  # where the files (or the folder) will be made
+    probe = folder / temp_name(folder / "probe")
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600))
+    except OSError as e:
+        raise InputError(f"{field} {path}: cannot write in {folder} ({e.strerror or e}); choose a "
+                         "location you may write to") from None
+    os.unlink(probe)
 
 
 def pid_alive(pid: int) -> bool:
@@ -193,24 +216,29 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
 
 @contextlib.contextmanager
 def interrupts_deferred() -> Iterator[None]:
-    """Hold Ctrl-C (SIGINT) until the block is done, then raise KeyboardInterrupt.
+    """Hold Ctrl-C (SIGINT), and SIGTERM where lga's CLI handles it, until the block is done,
+    then let the first one act (KeyboardInterrupt, or the CLI's Terminated).
 
-    For torch.save: a KeyboardInterrupt raised inside the write callback of its C++ zip writer
-    comes out as a RuntimeError ("unexpected pos ..."), which would read as a bug in lga rather
-    than an interruption. Outside the main thread, or where SIGINT is ignored, nothing changes.
+    For torch.save: an exception raised inside the write callback of its C++ zip writer comes
+    out as a RuntimeError ("unexpected pos ..."), which would read as a bug in lga rather than
+    an interruption. Outside the main thread, or for a signal without a Python handler (ignored,
+    or SIGTERM's default, which ends the process at once), nothing changes.
 
     Yields:
-        Nothing; the block runs with SIGINT recorded instead of raised.
+        Nothing; the block runs with those signals recorded instead of acted on.
     """
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, None):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
+    handlers: dict[int, Callable[[int, Any], Any]] = {
+        int(sig): h for sig in (signal.SIGINT, signal.SIGTERM) if callable(h := signal.getsignal(sig))}
     caught: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    for sig in handlers:
+        signal.signal(sig, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
     if caught:
-        raise KeyboardInterrupt
+        handlers[caught[0]](caught[0], None)  # default_int_handler raises KeyboardInterrupt

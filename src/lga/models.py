@@ -57,6 +57,9 @@ class DecoderSpec:
     # lga's egocentric images (lga.env.images.ImageView's fields), rendered from the vector env's
     # observation when the decoder is rolled out there; None for any other data
     render: dict[str, Any] | None = None
+    # the goal input is g - p (the data had positions) rather than g; model.pt files from before
+    # this was saved were all of the relative kind
+    relative_goal: bool = True
 
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations) -> DecoderSpec:
@@ -76,7 +79,8 @@ class DecoderSpec:
         return cls(obs_shape=demos.obs_shape, goal_dim=demos.goal_dim,
                    feature_dim=0 if feats is None else int(feats.shape[-1]),
                    action_dim=0 if demos.discrete else int(demos.actions.shape[-1]),
-                   n_actions=demos.n_actions if demos.discrete else None, render=render)
+                   n_actions=demos.n_actions if demos.discrete else None, render=render,
+                   relative_goal=demos.positions is not None)
 
     @classmethod
     def lga_layout(cls, in_dim: int) -> DecoderSpec:

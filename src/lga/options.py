@@ -95,17 +95,31 @@ def _number(kind: type, flag: str, bounds: tuple[float, float, bool] | None = No
     return parse
 
 
+class _NoneGiven:
+    """An optional field set to none on the command line (None in the namespace means not given)."""
+
+    def __repr__(self) -> str:
+        return "none"
+
+
+NONE = _NoneGiven()
+
+
 def _optional(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     def parse_or_none(text: str) -> Any:
-        return None if text.lower() == "none" else parse(text)
+        return NONE if text.lower() == "none" else parse(text)
     return parse_or_none
 
 
 def _listed(parse: Callable[[str], Any], choices: tuple[Any, ...] | None, flag: str) -> Callable[[str], Any]:
     def parse_list(text: str) -> tuple[Any, ...]:
-        values = tuple(parse(v.strip()) for v in text.split(",") if v.strip())
-        if not values:
+        parts = [v.strip() for v in text.split(",")]
+        if not any(parts):
             raise argparse.ArgumentTypeError(f"{flag}: give at least one value, comma-separated")
+        if not all(parts):
+            raise argparse.ArgumentTypeError(f"{flag} {text[:60]!r}: an empty value between commas; give "
+                                             "values separated by single commas, e.g. 100,500")
+        values = tuple(parse(v) for v in parts)
         if len(values) > MAX_LIST:
             raise argparse.ArgumentTypeError(f"{flag}: at most {MAX_LIST} values, got {len(values)}")
         twice = sorted({str(v) for v in values if values.count(v) > 1})
@@ -202,8 +216,9 @@ def given(args: argparse.Namespace, cls: type, skip: tuple[str, ...] = (),
         prefix: the same dest prefix.
 
     Returns:
-        {field: value} of the options given (not None), a nested dataclass's as a dict of its
-        own given fields, absent when none was given; ready for `apply`.
+        {field: value} of the options given (not None; an optional field given as "none" is
+        None), a nested dataclass's as a dict of its own given fields, absent when none was
+        given; ready for `apply`.
     """
     out: dict[str, Any] = {}
     hints = typing.get_type_hints(cls)
@@ -217,7 +232,8 @@ def given(args: argparse.Namespace, cls: type, skip: tuple[str, ...] = (),
             if sub:
                 out[f.name] = sub
         elif getattr(args, dest, None) is not None:
-            out[f.name] = getattr(args, dest)
+            value = getattr(args, dest)
+            out[f.name] = None if value is NONE else value
     return out
 
 

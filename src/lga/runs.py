@@ -39,7 +39,8 @@ from lga.models import DecoderSpec, GaussianPolicy
 from lga.schema import of_dataclass, parse_json, require, validate
 
 CONFIG, METRICS, CHECKPOINT, MODEL = "config.json", "metrics.csv", "checkpoint.pt", "model.pt"
-RUN_FILES = (CONFIG, METRICS, CHECKPOINT, MODEL, LOCK)
+TENSORBOARD = "tensorboard"  # lga.monitoring's event files (lga train --tensorboard)
+RUN_FILES = (CONFIG, METRICS, CHECKPOINT, MODEL, LOCK, TENSORBOARD)
 EMPTY, RUNNING, INTERRUPTED, FINISHED = "empty", "running", "interrupted", "finished"
 MAX_CONFIG_BYTES = 1024**2
 MAX_CHECKPOINT_BYTES = 4 * 1024**3
@@ -48,7 +49,7 @@ RETRAIN = "retrain the run (lga train ... --force)"
 
 CONFIG_SCHEMA: dict[str, Any] = {
     "train": of_dataclass(TrainConfig),
-    "data": {"episodes": int, "n_agents": int, "n_goals": int, "horizon": int, "sha256": str,
+    "data": {"episodes": int, "n_agents": int, "n_goals": int, "horizon": int, "sha256": str, "path": str,
              "env": of_dataclass(EnvConfig), "expert": {**of_dataclass(ExpertConfig), "name": str}},
     "torch_threads": int, "versions": {"*": str},
 }
@@ -126,6 +127,26 @@ def plan_run(run: Path, resume: bool, force: bool, field: str = "--out") -> bool
                      "or --force to replace it")
 
 
+def remove_tensorboard(run: Path) -> None:
+    """Remove an earlier run's TensorBoard event files (RUN/tensorboard/*tfevents*) and the folder
+    once empty; a link there is removed itself, never followed.
+
+    Args:
+        run: the run folder.
+    """
+    folder = run / TENSORBOARD
+    if folder.is_symlink():
+        folder.unlink()
+        return
+    if not folder.is_dir():
+        return
+    for p in folder.iterdir():
+        if "tfevents" in p.name and (p.is_symlink() or p.is_file()):
+            p.unlink()
+    if not any(folder.iterdir()):
+        folder.rmdir()
+
+
 def data_info(demos: Demonstrations) -> dict[str, Any]:
     """What a run records of its dataset: shape, the unlabelled checksum and where it came from.
 
@@ -141,7 +162,8 @@ def data_info(demos: Demonstrations) -> dict[str, Any]:
             "env": demos.metadata.get("env", {}), "expert": demos.metadata.get("expert", {})}
 
 
-def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:
+def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations,
+              data_path: str | Path | None = None) -> None:
     """Make `run` a fresh run folder: the artefacts of any earlier run there go first (the model
     first, so every moment in between is a consistent state), then the new config.json, so no
     verb can read an old model under a new configuration. Call it holding the run's lock.
@@ -150,11 +172,16 @@ def start_run(run: Path, cfg: TrainConfig, demos: Demonstrations) -> None:
         run: the run folder (created if missing).
         cfg: the training configuration, written with its thread count.
         demos: the training data (data_info).
+        data_path: its file, recorded as data.path (absolute) for `lga train --resume`.
     """
     run.mkdir(parents=True, exist_ok=True)
     for name in (MODEL, CHECKPOINT, METRICS, CONFIG):
         (run / name).unlink(missing_ok=True)
-    info = {"train": cfg.to_dict(), "data": data_info(demos), "torch_threads": cfg.threads,
+    remove_tensorboard(run)
+    data = data_info(demos)
+    if data_path is not None:
+        data["path"] = str(Path(data_path).absolute())
+    info = {"train": cfg.to_dict(), "data": data, "torch_threads": cfg.threads,
             "versions": {"lga": __version__, "torch": torch.__version__, "numpy": np.__version__}}
     with atomic_write(run / CONFIG, "w") as f:
         json.dump(info, f, indent=2, sort_keys=True)
@@ -187,7 +214,15 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         state: tensors, numbers, strings, lists and dicts of them (what weights_only loads).
     """
     with atomic_write(path) as f, interrupts_deferred():  # Ctrl-C drops the write, as a kill would
-        torch.save(state, f)
+        try:
+            torch.save(state, f)
+        except RuntimeError as e:
+            # torch's zip writer reports a failed write (a full disk, a file size limit) as a
+            # RuntimeError; the OSError it came from names the errno the CLI explains.
+            cause = e.__context__
+            if isinstance(cause, OSError):
+                raise cause from None
+            raise
 
 
 def _load_torch_file(path: Path, what: str) -> dict[str, Any]:
@@ -356,6 +391,24 @@ LATER_FIELDS: dict[str, Any] = {"max_iterations": None, "settle_tol": 0.002, "st
                                 "m_step_balance": None}
 
 
+def check_run_path(run: Path) -> None:
+    """Refuse, before any lock is taken in it, a RUN that is a file (a dataset given for a run
+    folder, most often).
+
+    Args:
+        run: the path given as RUN.
+
+    Raises:
+        InputError: naming what it is and what is needed.
+    """
+    if not run.exists() or run.is_dir():
+        return  # a missing or foreign folder: read_run_info names what it lacks
+    if zipfile.is_zipfile(run):
+        raise InputError(f"RUN {run}: is a dataset file, not a run folder; train a run on it first "
+                         f"(`lga train --method lga --data {run} --out RUN`) and give RUN")
+    raise InputError(f"RUN {run}: is a file, not a run folder; give the folder `lga train --out` wrote")
+
+
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
     """RUN/config.json, checked field by field to hold a valid training configuration.
 
@@ -444,6 +497,7 @@ def load_run(run_dir: str | Path) -> Run:
         InputError: not finished, damaged, or a model that does not fit config.json.
     """
     run = Path(run_dir)
+    check_run_path(run)
     with hold(run, "reading", shared=True):
         info = read_run_info(run)
         cfg = TrainConfig.from_dict(info["train"])
@@ -475,10 +529,27 @@ def load_run(run_dir: str | Path) -> Run:
     if model.in_dim != state["in_dim"]:
         raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but its decoder "
                          f"reads {model.in_dim}; {RETRAIN}")
+    check_finite(model, f"RUN {run}: model.pt")
     method_state = state.get("method", {})
     if not isinstance(method_state, dict):
         raise InputError(f"RUN {run}: model.pt holds no valid method state; {RETRAIN}")
     return Run(path=run, model=model.eval(), config=cfg, info=info, method_state=method_state)
+
+
+def check_finite(model: torch.nn.Module, where: str) -> None:
+    """Refuse a decoder with a NaN or infinite weight: every action and score it gives is NaN.
+
+    Args:
+        model: the decoder.
+        where: what it is, for the message ("RUN r: model.pt").
+
+    Raises:
+        InputError: naming the first non-finite parameter.
+    """
+    for name, p in model.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise InputError(f"{where}: weight {name} holds NaN or infinite values (training diverged, or "
+                             "the file was damaged); retrain the run, e.g. with a smaller --lr")
 
 
 def check_data_fits(info: dict[str, Any], demos: Demonstrations, field: str = "--data") -> None:
@@ -497,6 +568,38 @@ def check_data_fits(info: dict[str, Any], demos: Demonstrations, field: str = "-
         if seen[key] != actual:
             raise InputError(f"{field}: the dataset has {key}={actual} but the run was trained with "
                              f"{seen[key]}; use data of the same shape or train a new run")
+
+
+def _kind(spec: DecoderSpec) -> str:
+    obs = f"{'images' if spec.image else 'vectors'} {tuple(spec.obs_shape)}"
+    act = f"discrete actions ({spec.n_actions})" if spec.discrete else \
+        f"continuous actions of {spec.action_dim}"
+    feats = f", features of {spec.feature_dim}" if spec.feature_dim else ""
+    goals = f"goals of {spec.goal_dim} {'relative to the agent' if spec.relative_goal else 'as given'}"
+    return f"{obs}{feats}, {goals}, {act}"
+
+
+def check_decoder_fits(spec: DecoderSpec, demos: Demonstrations, field: str = "--data") -> None:
+    """Refuse a dataset of another kind than the decoder reads: observations of another shape
+    (images for a vector decoder, or the reverse), other goal or feature widths, no positions for
+    a decoder of relative goals (or the reverse), discrete actions for a continuous decoder (or
+    the reverse, or another number of them).
+
+    Args:
+        spec: the trained decoder's DecoderSpec.
+        demos: the dataset to use with it.
+        field: the option named in the message.
+
+    Raises:
+        InputError: naming what the data holds and what the decoder reads.
+    """
+    seen = DecoderSpec.from_demonstrations(demos)
+    same = (seen.obs_shape, seen.goal_dim, seen.feature_dim, seen.discrete, seen.n_actions, seen.action_dim,
+            seen.relative_goal) == (spec.obs_shape, spec.goal_dim, spec.feature_dim, spec.discrete,
+                                    spec.n_actions, spec.action_dim, spec.relative_goal)
+    if not same:
+        raise InputError(f"{field}: the dataset holds {_kind(seen)}, but the run's decoder reads "
+                         f"{_kind(spec)}; use data of the kind the run was trained on, or train a run on it")
 
 
 def _known(cls: type, values: dict[str, Any]) -> dict[str, Any]:

@@ -11,7 +11,7 @@ import contextlib
 import copy
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,7 @@ from lga.runs import (
 )
 
 MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of an M-step
+MetricsLog = Callable[[list[dict[str, float]]], None]  # every metrics row so far, after each write
 
 
 def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -358,7 +359,8 @@ def _restore(run: Path, state: dict[str, Any], model: GaussianPolicy, opt: torch
 
 def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = None,
           resume: bool = False, monitor: Monitor | None = None, progress: bool = False,
-          stop_after: int | None = None, method: Method | None = None) -> TrainResult:
+          stop_after: int | None = None, method: Method | None = None,
+          data_path: str | Path | None = None, log: MetricsLog | None = None) -> TrainResult:
     """Train `cfg.method` (or the given `method` object) on demos, with the decoder the data
     needs (lga.models.DecoderSpec: vectors or images, continuous or discrete actions).
 
@@ -374,6 +376,10 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
         progress: show a progress bar.
         stop_after: end the loop after that many iterations, as an interruption would (tests).
         method: a method object to use instead of cfg.method's.
+        data_path: the dataset's file, recorded in run_dir's config.json (so `lga train --resume`
+            finds it).
+        log: called with every metrics row so far each time run_dir's metrics.csv is written
+            (e.g. lga.monitoring.TensorBoardLog).
 
     Returns:
         The trained decoder and one metrics row per iteration (with cfg.restarts > 1, also the
@@ -386,7 +392,7 @@ def train(demos: Demonstrations, cfg: TrainConfig, run_dir: str | Path | None = 
         method = make_method(cfg, demos)
     run = Path(run_dir) if run_dir is not None else None
     with hold(run, f"training {cfg.method}") if run is not None else contextlib.nullcontext():
-        return _train(demos, cfg, device, method, run, resume, monitor, progress, stop_after)
+        return _train(demos, cfg, device, method, run, resume, monitor, progress, stop_after, data_path, log)
 
 
 def restart_seed(seed: int, restart: int) -> int:
@@ -477,7 +483,7 @@ def _choose_start(first: _Start, demos: Demonstrations, cfg: TrainConfig, device
 
 
 def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0: float,
-               monitor: Monitor | None) -> None:
+               monitor: Monitor | None, bar: Any = None) -> None:
     """After EM stops: one more E-step under the final decoder, and an M-step of the Adam updates
     the run still lacks to iterations x steps_per_iteration (bc's and oracle's budget), so capped
     M-steps on little data do not leave the final decoder underfitted. Nothing happens when
@@ -489,13 +495,17 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
     if cfg.tol is not None or remaining <= 0:
         return
     it = len(s.metrics)
+    if bar is not None:
+        bar.set_description(f"{cfg.method} final fit ({remaining} updates)")
     top_up = replace(cfg, steps_per_iteration=remaining, step_epochs=None)
     _iteration(s, s.method.assign(s.model, data, it), data, top_up, it, restart, t0, monitor)
+    s.metrics[-1]["final_fit"] = 1  # marks the row in metrics.csv (and `lga train`'s report)
 
 
 def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method,
            run: Path | None, resume: bool, monitor: Monitor | None, progress: bool,
-           stop_after: int | None) -> TrainResult:
+           stop_after: int | None, data_path: str | Path | None = None,
+           log: MetricsLog | None = None) -> TrainResult:
     data = TrainingData.from_demonstrations(demos, device, cfg.candidate_count(demos.n_goals))
     user_cfg, cfg = cfg, replace(cfg, max_iterations=most_em_steps(cfg, data))  # as written; as run
     s = _fresh_start(demos, cfg, device, method)
@@ -523,7 +533,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
             s.previous = state.get("argmax")
             restart, evidence = int(state.get("restart", 0)), list(state.get("restart_evidence", []))
         else:
-            start_run(run, user_cfg, demos)
+            start_run(run, user_cfg, demos, data_path)
     t0 = time.perf_counter() - (s.metrics[-1]["seconds"] if s.metrics else 0.0)
     if cfg.restarts > 1 and start == 0:
         # No checkpoint is written until the choice is made: a run killed before it starts over.
@@ -532,8 +542,12 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     cap = cfg.max_iterations or cfg.iterations
     if s.metrics and settled(cfg, len(s.metrics) - 1, s.metrics[-1]["changed"]):
         start = cap  # killed after its last checkpoint, before model.pt: nothing left to train
-    bar = tqdm(range(start, cap), desc=cfg.method, unit="it", disable=not progress, initial=start, total=cap)
-    for it in bar:
+    # EM runs until the goals settle (max_iterations: at most): the bar counts to the fewest EM steps
+    # and grows one step at a time past them, so it never promises a length it does not know.
+    least = cfg.iterations if cfg.max_iterations is not None else cap
+    bar = tqdm(desc=f"{cfg.method} EM", unit="step", disable=not progress, initial=start,
+               total=max(least, start + 1 if start < cap else start))
+    for it in range(start, cap):
         # E-step (or the fixed assignment of bc / oracle), then M-step.
         if pending is not None:
             assignment, pending = pending, None
@@ -547,7 +561,11 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
             assignment = s.method.assign(s.model, data, it)
         row = _iteration(s, assignment, data, cfg, it, restart, t0, monitor)
         bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k in
-                         ("log_evidence", "objective", "acc_step", "acc_episode")})
+                         ("log_evidence", "objective", "acc_step", "acc_episode") and math.isfinite(v)})
+        bar.update(1)
+        if bar.n >= bar.total and it + 1 < cap and not settled(cfg, it, row["changed"]):
+            bar.total = bar.n + 1
+            bar.refresh()
         if run is not None:
             save_checkpoint(run / CHECKPOINT, {
                 "iteration": it + 1, "model": s.model.state_dict(), "optimizer": s.opt.state_dict(),
@@ -555,15 +573,20 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
                 "metrics": s.metrics, "argmax": s.previous, "restart": restart,
                 "restart_evidence": evidence})
             write_metrics(run / METRICS, s.metrics)
+            if log is not None:
+                log(s.metrics)
         if settled(cfg, it, row["changed"]) or (stop_after is not None and it + 1 >= stop_after):
             break
     metrics = s.metrics
     done = bool(metrics) and (len(metrics) >= cap or settled(cfg, len(metrics) - 1, metrics[-1]["changed"]))
     if done and cfg.final_fit:
-        _final_fit(s, data, cfg, restart, t0, monitor)
+        _final_fit(s, data, cfg, restart, t0, monitor, bar)
+    bar.close()
     if run is not None and (done or resumed_at == len(metrics)):
         # (a resume with nothing left to train: a kill may have left metrics a row behind)
         write_metrics(run / METRICS, metrics)
+        if log is not None:
+            log(metrics)
     if run is not None and done:
         save_model(run, s.model, s.method.state_dict())
     return TrainResult(model=s.model, metrics=metrics, restart=restart, restart_evidence=evidence)

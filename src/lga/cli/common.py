@@ -10,8 +10,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from lga.config import (
     EnvConfig,
     default_threads,
@@ -52,11 +50,25 @@ def _int_at_least(name: str, low: int, high: int = 2**31 - 1) -> Callable[[str],
     return parse
 
 
+def _positive(name: str, high: float = 1e6) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text[:40]!r}") from None
+        if not math.isfinite(value) or not 0 < value <= high:
+            raise argparse.ArgumentTypeError(f"{name} must be > 0 and <= {high:g}, got {text[:40]}")
+        return value
+    return parse
+
+
 def _seed(name: str = "--seed") -> Callable[[str], int]:
     return _int_at_least(name, 0, SEED_MAX)
 
 
 def _threads(args: argparse.Namespace) -> int:
+    import torch  # here, not at the top: parsing the command line (and --help) imports no torch
+
     threads = args.threads if args.threads is not None else default_threads()
     torch.set_num_threads(threads)
     return threads
@@ -87,9 +99,7 @@ def check_new_file(path: Path, force: bool, field: str = "--out") -> None:
 
 
 def dataset_bytes(episodes: int, env: EnvConfig) -> int:
-    """What a generated vector dataset's arrays take, exactly: observations, goals and positions
-    over H + 1 steps (float32), actions (float32) and rewards (float32), assignments (int64),
-    terminations and truncations (bool) over H.
+    """What a generated vector dataset's arrays take, exactly (episode_bytes of its env).
 
     Args:
         episodes: M.
@@ -98,9 +108,24 @@ def dataset_bytes(episodes: int, env: EnvConfig) -> int:
     Returns:
         Bytes: M ((H + 1) 4 (N D + 2 K + 2 N) + H N (2 4 + 4 + 8 + 2)).
     """
-    n, k, h = env.n_agents, env.n_goals, env.horizon
-    per_episode = (h + 1) * 4 * (n * env.obs_dim + 2 * k + 2 * n) + h * n * (2 * 4 + 4 + 8 + 2)
-    return episodes * per_episode
+    return episodes * episode_bytes(env.n_agents, env.n_goals, env.horizon, env.obs_dim)
+
+
+def episode_bytes(n: int, k: int, h: int, obs_dim: int) -> int:
+    """What one recorded episode's arrays take: observations, goals and positions over H + 1
+    steps (float32), actions (two float32 or one int64) and rewards (float32), assignments
+    (int64), terminations and truncations (bool) over H.
+
+    Args:
+        n: N agents.
+        k: K goals.
+        h: H steps.
+        obs_dim: D, the width of one agent's observation.
+
+    Returns:
+        Bytes: (H + 1) 4 (N D + 2 K + 2 N) + H N (2 4 + 4 + 8 + 2).
+    """
+    return (h + 1) * 4 * (n * obs_dim + 2 * k + 2 * n) + h * n * (2 * 4 + 4 + 8 + 2)
 
 
 def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
@@ -114,12 +139,29 @@ def check_dataset_size(episodes: int, env: EnvConfig, field: str) -> None:
     Raises:
         InputError: dataset_bytes over lga.data.dataset.MAX_DATA_BYTES.
     """
+    check_episodes_size(episodes, env.n_agents, env.n_goals, env.horizon, env.obs_dim, field)
+
+
+def check_episodes_size(episodes: int, n: int, k: int, h: int, obs_dim: int, field: str) -> None:
+    """Refuse, before any work, M episodes (episode_bytes each) larger than a dataset may hold.
+
+    Args:
+        episodes: M.
+        n: N agents.
+        k: K goals.
+        h: H steps.
+        obs_dim: D.
+        field: the option named in the message ("--episodes").
+
+    Raises:
+        InputError: over lga.data.reader.MAX_DATA_BYTES.
+    """
     from lga.data.reader import MAX_DATA_BYTES, gib
 
-    need = dataset_bytes(episodes, env)
+    need = episodes * episode_bytes(n, k, h, obs_dim)
     if need > MAX_DATA_BYTES:
-        raise InputError(f"{field} {episodes}: {episodes} episodes of {env.horizon} steps with "
-                         f"{env.n_agents} agents would take {gib(need)}, over the {gib(MAX_DATA_BYTES)} "
+        raise InputError(f"{field} {episodes}: {episodes} episodes of {h} steps with "
+                         f"{n} agents would take {gib(need)}, over the {gib(MAX_DATA_BYTES)} "
                          "a dataset may hold; use fewer episodes")
 
 

@@ -65,9 +65,13 @@ def os_error_message(e: OSError, args: argparse.Namespace) -> str:
     Returns:
         The message, for `train` with a note that finished files are intact.
     """
+    from lga.io import final_name
+
     fix = _OS_FIX.get(e.errno or 0, "")
     what = e.strerror or type(e).__name__
     name = e.filename if isinstance(e.filename, str) else None
+    if name is not None and final_name(name) is not None:  # our hidden temporary file: name the target
+        name = str(final_name(name))
     text = f"{_field_of(args, name)}{name}: {what}" if name else what
     if fix and fix.split(";")[0] not in what.lower():
         text += f"; {fix}"

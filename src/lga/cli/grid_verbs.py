@@ -10,6 +10,7 @@ from lga.cli.common import RUN_FIELDS, check_dataset_size, env_changes
 from lga.config import (
     TrainConfig,
 )
+from lga.errors import InputError
 from lga.options import apply, given
 
 
@@ -24,6 +25,12 @@ def grid_configs(args: argparse.Namespace) -> list[Any]:
     """
     from lga.experiments.grid import QUICK, SUITES, GridConfig
 
+    if args.quick and args.suite is not None:
+        raise InputError(f"--quick and --suite {args.suite}: give one (the quick grid and the suite are "
+                         "different grids)")
+    if args.address is not None and args.backend != "ray":
+        raise InputError(f"--address {args.address[:60]}: joins a Ray cluster, so it needs --backend ray "
+                         f"(the backend is {args.backend})")
     if args.suite is not None:
         return [grid_config(args, base) for base in SUITES[args.suite]]
     return [grid_config(args, QUICK if args.quick else GridConfig())]
@@ -90,7 +97,8 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
-    """`lga plot RESULTS`: the figures of a results folder (lga.plots.figures.plot_all).
+    """`lga plot RESULTS`: the figures of a results folder (lga.plots.figures.plot_all), or of
+    one run folder its learning curves (lga.plots.curves).
 
     Args:
         args: the parsed options of `lga plot`.
@@ -98,6 +106,12 @@ def cmd_plot(args: argparse.Namespace) -> None:
     Raises:
         InputError: bad options or files (main prints it on one line and exits 2).
     """
+    from lga.plots.curves import is_run_folder, plot_learning_curves
+
+    if is_run_folder(args.results):  # one training run: its learning curves
+        for path in plot_learning_curves(args.results, args.out):
+            print(f"wrote {path}")
+        return
     from lga.plots.figures import plot_all
 
     for path in plot_all(args.results, args.out):

@@ -1,14 +1,18 @@
 """The `lga` command: the parser of every verb (its options derived from the configuration
 dataclasses, lga.options) and `main`, the one error boundary: bad input of any kind is one line
 on stderr naming the field and the fix, exit code 2; Ctrl-C is one line with how to continue,
-exit code 130; `--debug` (or LGA_DEBUG=1) adds the traceback.
+exit code 130 (SIGTERM the same, exit code 143); `--debug` (or LGA_DEBUG=1) adds the traceback.
+Building the parser imports no torch, so `lga --help` and a mistyped option answer at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
+import signal
 import sys
+import threading
 import traceback
 import typing
 from collections.abc import Sequence
@@ -22,6 +26,7 @@ from lga.cli.common import (
     RUN_FIELDS,
     SCHEDULE_HELP,
     _int_at_least,
+    _positive,
     _seed,
 )
 from lga.cli.data_verbs import RECORD_ENVS, cmd_export, cmd_generate, cmd_import, cmd_inspect, cmd_record
@@ -38,21 +43,91 @@ from lga.config import (
     default_threads,
     preset_config,
 )
-from lga.env.images import ImageView
 from lga.errors import InputError
 from lga.options import add_fields
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit code 2), like every other bad-input error here."""
+    """argparse with one-line errors (exit code 2), like every other bad-input error here; an
+    option the verb does not know is named with the verb and the closest options it has.
+    """
+
+    argv: list[str] = []
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        """argparse's, remembering the arguments for `error`'s suggestions."""
+        self.argv = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
 
     def error(self, message: str) -> NoReturn:
-        """Print the usage error on one line and exit 2 (argparse's default adds the usage).
+        """Print the usage error on one line and exit 2 (argparse's default adds the usage); an
+        unknown option wins over what it caused (a mistyped required option is missing too).
 
         Args:
             message: argparse's message.
         """
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        prog, unknown = unknown_option(self)
+        if unknown:
+            message = unknown
+        self.exit(2, f"{prog}: error: {message}\n")
+
+
+def _verb_parser(parser: argparse.ArgumentParser) -> tuple[argparse.ArgumentParser, list[str]]:
+    """The parser of the verb named in parser.argv (itself for a verb's parser) and its arguments."""
+    argv = getattr(parser, "argv", [])
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for i, token in enumerate(argv):
+                if token in action.choices:
+                    return action.choices[token], argv[i + 1:]
+    return parser, argv
+
+
+def unknown_option(parser: argparse.ArgumentParser) -> tuple[str, str]:
+    """(prog, message) for the first option in the arguments that the verb does not know, with
+    the closest ones it has; (parser.prog, "") when every option is known.
+
+    Args:
+        parser: the parser that failed (the top one or a verb's), with `argv` recorded.
+
+    Returns:
+        ("lga VERB", "unrecognized option --metod (did you mean --method?)"), or (prog, "").
+    """
+    verb, argv = _verb_parser(parser)
+    if verb is parser and parser.prog == "lga":  # no verb named: a mistyped verb?
+        verbs = [c for a in parser._actions if isinstance(a, argparse._SubParsersAction) for c in a.choices]
+        first = next((t for t in argv if not t.startswith("-")), None)
+        if first is not None and first not in verbs:
+            close = difflib.get_close_matches(first, verbs, n=2, cutoff=0.6)
+            hint = f" (did you mean {' or '.join(close)}?)" if close else f"; choose from {', '.join(verbs)}"
+            return parser.prog, f"unknown command {first[:40]!r}{hint}"
+    known = [s for a in verb._actions for s in a.option_strings]
+    for token in argv:
+        if token == "--":
+            break
+        name = token.split("=", 1)[0]
+        if not name.startswith("-") or len(name) < 2 or name[1:2].isdigit() or name == "-":
+            continue  # a value (a negative number among them)
+        if name in known or (name.startswith("--") and any(k.startswith(name) for k in known)):
+            continue  # known, or one of argparse's unambiguous abbreviations
+        close = difflib.get_close_matches(name, [k for k in known if k.startswith("--")], n=2, cutoff=0.75)
+        hint = f" (did you mean {' or '.join(close)}?)" if close else f"; see `{verb.prog} --help`"
+        return verb.prog, f"unrecognized option {name[:60]}{hint}"
+    return verb.prog, ""
+
+
+class _Version(argparse.Action):
+    """--version: the version and the commit (git is asked only when the option is given)."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest=dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: Any, values: Any,
+                 option_string: str | None = None) -> None:
+        from lga.version import version_line
+
+        print(version_line())
+        parser.exit(0)
 
 
 def _threads_option(p: argparse.ArgumentParser) -> None:
@@ -96,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     """
     p = Parser(prog="lga", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     _debug_option(p)
+    p.add_argument("--version", action=_Version, help="print the version and the commit it was built from")
     p.register("action", "parsers", _Subparsers)
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
@@ -108,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.add_argument("--obs", choices=("vector", "image"), default="vector",
                    help="vector: lga's observation (default); image: each agent's egocentric "
-                        f"{ImageView.size}x{ImageView.size} view of the other agents and the arena "
+                        "view (lga.env.images.ImageView) of the other agents and the arena "
                         "edge (never the landmarks) with its velocity beside it; at most "
                         f"{MAX_IMAGE_EPISODES} episodes")
     _threads_option(g)
@@ -119,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     rc = sub.add_parser("record", help="record demonstrations from a PettingZoo env (lga.data.record)")
     rc.add_argument("--env", required=True, choices=RECORD_ENVS,
-                    help="lga: lga's env (PettingZoo adapter) with the PD expert; simple_spread_v3: mpe2's, "
-                         "discrete actions, lga.data.spread's scripted controller (needs mpe2)")
+                    help="lga: lga's env (PettingZoo adapter) with the PD expert; simple_spread_v3 / v4: "
+                         "mpe2's, discrete actions, lga.data.spread's scripted controller (needs "
+                         "lga[mpe2]; v4 mpe2 >= 1.2.0)")
     rc.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
                     help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
     rc.add_argument("--seed", type=_seed(), default=0, help="recording seed (default: 0)")
@@ -130,19 +207,36 @@ def build_parser() -> argparse.ArgumentParser:
     _threads_option(rc)
     add_fields(rc.add_argument_group("environment (lga; simple_spread_v3 reads --agents, --horizon)"),
                EnvConfig)
-    add_fields(rc.add_argument_group("expert (lga; simple_spread_v3 reads --noise: the chance of a "
+    add_fields(rc.add_argument_group("expert (lga; simple_spread reads --noise: the chance of a "
                                      "uniform action, default 0.1)"), ExpertConfig)
+    po = rc.add_argument_group("simple_spread_v4's partial observability (unobserved entities are zeros, "
+                               "so observations keep one size)")
+    po.add_argument("--radius", type=_positive("--radius"), default=None,
+                    help="agents and landmarks farther than this are not observed")
+    po.add_argument("--agent-neighbors", type=_int_at_least("--agent-neighbors", 1, 1000), default=None,
+                    help="observe only this many nearest other agents")
+    po.add_argument("--landmark-neighbors", type=_int_at_least("--landmark-neighbors", 1, 1000), default=None,
+                    help="observe only this many nearest landmarks")
+    po.add_argument("--knn-mode", choices=("compact", "masked"), default=None,
+                    help="compact: the observed ones nearest first (mpe2's default); masked: every entity "
+                         "in its own slot, the unobserved ones zero")
+    po.add_argument("--terminate-on-success", action="store_true",
+                    help="an episode ends once every landmark is covered (episodes of different lengths)")
     rc.set_defaults(func=cmd_record)
 
-    ex = sub.add_parser("export", help="write a dataset as a Minari dataset or flat per-agent trajectories")
-    ex.add_argument("data", metavar="DATA", help="dataset file (format 2)")
-    ex.add_argument("--to", required=True, choices=("minari", "flat"),
+    ex = sub.add_parser("export", help="write a dataset as a Minari dataset or flat per-agent trajectories, "
+                                       "or a run's policy for deployment without lga")
+    ex.add_argument("data", metavar="DATA_OR_RUN",
+                    help="dataset file (format 2); for --to policy a run folder")
+    ex.add_argument("--to", required=True, choices=("minari", "flat", "policy"),
                     help="minari: a Minari dataset (the joint Dict of the agents; needs lga[minari]); "
-                         "flat: one trajectory per (episode, agent) in a .npz (imitation's fields)")
+                         "flat: one trajectory per (episode, agent) in a .npz (imitation's fields); "
+                         "policy: the run's deterministic policy as a torch.export program (.pt2) that "
+                         "torch alone loads")
     ex.add_argument("--dataset-id", default=None, help="minari: the dataset id, e.g. lga/nav/expert-v0")
     ex.add_argument("--minari-root", default=None,
                     help="minari: the datasets folder (default: MINARI_DATASETS_PATH or ~/.minari/datasets)")
-    ex.add_argument("--out", default=None, help="flat: the .npz to write")
+    ex.add_argument("--out", default=None, help="flat: the .npz to write; policy: the .pt2 to write")
     ex.add_argument("--force", action="store_true", help="replace an existing dataset or file")
     ex.set_defaults(func=cmd_export)
 
@@ -160,15 +254,22 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_inspect)
 
     t = sub.add_parser("train", help="train a policy on a dataset")
-    t.add_argument("--method", required=True, choices=METHODS, help="learning method")
-    t.add_argument("--preset", default="default", choices=PRESETS,
+    t.add_argument("--method", choices=METHODS, default=None,
+                   help="learning method (required, except with --resume: the run's own)")
+    t.add_argument("--preset", default=None, choices=PRESETS,
                    help="named defaults the options below change (default: default; paper = Appendix C)")
-    t.add_argument("--data", required=True, help="dataset file (lga generate, or your own)")
+    t.add_argument("--data", default=None,
+                   help="dataset file (lga generate, or your own; required, except with --resume: "
+                        "the run's own)")
     t.add_argument("--out", required=True, help="run folder")
     how = t.add_mutually_exclusive_group()
-    how.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    how.add_argument("--resume", action="store_true",
+                     help="continue an interrupted run with its own method, data and settings")
     how.add_argument("--force", action="store_true", help="replace an existing run")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--tensorboard", action="store_true",
+                   help="also log every EM step's metrics to RUN/tensorboard (tensorboard --logdir "
+                        "RUN/tensorboard; needs lga[tensorboard])")
     _threads_option(t)
     add_fields(t.add_argument_group("training (defaults of lga's default preset)"), TrainConfig,
                defaults=preset_config("lga"), skip=("method", "preset", "threads"),
@@ -221,9 +322,12 @@ def build_parser() -> argparse.ArgumentParser:
                also=("paper preset", preset_config("lga", "paper")))
     r.set_defaults(func=cmd_reproduce)
 
-    pl = sub.add_parser("plot", help="draw Fig. 2, Fig. 3 and the assignment figure from a results folder")
-    pl.add_argument("results", help="results folder of lga reproduce")
-    pl.add_argument("--out", default=None, help="figure folder (default RESULTS/figures)")
+    pl = sub.add_parser("plot", help="draw Fig. 2, Fig. 3 and the assignment figure from a results folder, "
+                                     "or a run's learning curves")
+    pl.add_argument("results", metavar="RESULTS_OR_RUN",
+                    help="results folder of lga reproduce, or a run folder of lga train (its learning "
+                         "curves)")
+    pl.add_argument("--out", default=None, help="figure folder (default RESULTS/figures, RUN/figures)")
     pl.set_defaults(func=cmd_plot)
 
     rd = sub.add_parser("render", help="an animated GIF of one rollout of a trained run")
@@ -258,6 +362,27 @@ def cmd_demo(args: argparse.Namespace) -> None:
         ["reproduce", "--quick", "--out", args.out, "--workers", str(args.workers)]))
 
 
+def _shorten(message: str, most: int = 600) -> str:
+    """A message of at most `most` characters: its start and its end (where the fix is) kept."""
+    if len(message) <= most:
+        return message
+    return f"{message[:most // 2]} ...({len(message) - most} characters)... {message[-most // 3:]}"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is (the same cleanup, the same resume hint)."""
+
+
+def _on_sigterm(main_pid: int) -> Any:
+    def handler(signum: int, frame: Any) -> None:
+        if os.getpid() != main_pid:  # a forked worker: end as SIGTERM ends a process
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        raise Terminated
+    return handler
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The `lga` command: parse, run the verb, and turn every failure into one line on stderr.
 
@@ -266,7 +391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Returns:
         The exit code: 0, 2 for bad input (and usage errors, OS errors, out of memory), 130 for
-        Ctrl-C, 141 for a closed pipe, 1 for a bug.
+        Ctrl-C, 143 for SIGTERM, 141 for a closed pipe, 1 for a bug.
     """
     try:
         args = build_parser().parse_args(argv)
@@ -281,11 +406,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"lga {verb}: {message}", file=sys.stderr)
         return code
 
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm(os.getpid())) if main_thread else None
     try:
         args.func(args)
         sys.stdout.flush()
     except InputError as e:
-        return fail(2, f"error: {_one_line(str(e))}")
+        return fail(2, f"error: {_shorten(_one_line(str(e)))}")
+    except Terminated:
+        hint = _INTERRUPTED.get(verb, "nothing was changed")
+        return fail(128 + signal.SIGTERM, f"terminated (SIGTERM); {hint}")
     except KeyboardInterrupt:
         hint = _INTERRUPTED.get(verb, "nothing was changed")
         return fail(130, f"interrupted; {hint}")
@@ -302,6 +432,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as e:  # a bug: still one line, the traceback with --debug
         return fail(1, f"internal error ({type(e).__name__}: {_one_line(str(e))[:200]}); this is a bug "
                        "in lga: rerun with --debug for the traceback and report it")
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
     return 0
 
 

@@ -200,11 +200,20 @@ def to_minari(demos: Demonstrations, dataset_id: str, root: str | Path | None = 
             id Minari refuses.
     """
     check_dataset_id(dataset_id)
+    check_minari_root(root)
     minari = _minari()
     if demos.version == 1:
         raise InputError("DATA: a format-1 dataset has no final observation or terminations, which a "
                          "Minari dataset holds; regenerate it (format 2) or save it with H+1 observations")
     obs_space, act_space = joint_spaces(demos)
+    try:  # Minari's own rule too (a namespace of one letter is refused), before it makes folders
+        from minari.dataset.minari_dataset import parse_dataset_id
+
+        parse_dataset_id(dataset_id)
+    except ValueError as e:
+        raise InputError(f"--dataset-id {dataset_id}: Minari refuses it ({_short(e)})") from None
+    except ImportError:
+        pass
     with minari_root(root), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # Minari asks for an author, a code link, an env spec ...
         if dataset_id in minari.list_local_datasets():
@@ -231,13 +240,115 @@ def _unpad(rows: np.ndarray, steps: int) -> np.ndarray:
     return out
 
 
+def check_minari_root(root: str | Path | None, field: str = "--minari-root") -> None:
+    """Refuse a Minari datasets folder that is a file (or not a folder) before Minari sees it.
+
+    Args:
+        root: the folder given, or None (Minari's default).
+        field: the option named in the message.
+
+    Raises:
+        InputError: `root` exists and is not a folder.
+    """
+    if root is not None and Path(root).exists() and not Path(root).is_dir():
+        raise InputError(f"{field} {root}: is a file; give the folder Minari keeps its datasets in")
+
+
+EXTRA_SCHEMA: dict[str, Any] = {"metadata": {"*": Any}, "horizon": int, "final_goals": bool, "lengths": bool,
+                                "rewards": bool, "n_actions": (int, None)}
+MAX_HORIZON = 100_000  # steps per episode an import accepts (lga's own env has at most 1 000)
+EXPORT_AGAIN = "export it again with `lga export --to minari`, or fix the file"
+
+
+def _lga_extra(text: Any, where: str) -> dict[str, Any]:
+    """The `lga_metadata` entry (JSON text), parsed with bounded depth and checked field by field."""
+    from lga.schema import parse_json, validate
+
+    if text is None:
+        return {}
+    if not isinstance(text, str):
+        raise InputError(f"{where}: expected JSON text, got {type(text).__name__}; {EXPORT_AGAIN}")
+    extra = parse_json(text, where, EXPORT_AGAIN)
+    if not isinstance(extra, dict):
+        raise InputError(f"{where}: expected a JSON object, got {type(extra).__name__}; {EXPORT_AGAIN}")
+    validate(extra, EXTRA_SCHEMA, where, EXPORT_AGAIN)
+    return extra
+
+
+def _read_minari(dataset_id: str, root: str | Path | None) -> tuple[Any, Any, dict[str, Any], list[Any]]:
+    """(observation space, action space, lga's metadata, episodes) of a Minari dataset; a missing
+    or damaged one (its HDF5 file or metadata cut, edited or of another layout) is an InputError.
+    """
+    minari = _minari()
+    where = f"DATASET {dataset_id}"
+    with minari_root(root), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            dataset = minari.load_dataset(dataset_id)
+        except FileNotFoundError as e:
+            raise InputError(f"{where}: no such Minari dataset ({e}); list them with "
+                             "`minari list local`") from None
+        except ValueError as e:
+            if "not found" in str(e).lower() or "no such" in str(e).lower():
+                raise InputError(f"{where}: no such Minari dataset ({e}); list them with "
+                                 "`minari list local`") from None
+            raise InputError(f"{where}: Minari cannot read it ({_short(e)}); {EXPORT_AGAIN}") from None
+        except (OSError, KeyError, TypeError, AssertionError, AttributeError, RecursionError) as e:
+            raise InputError(f"{where}: damaged Minari dataset ({type(e).__name__}: {_short(e)}); "
+                             f"{EXPORT_AGAIN}") from None
+        extra = _lga_extra(dataset.storage.metadata.get(LGA_KEY), f"{where}: {LGA_KEY}")
+        obs_space, act_space = dataset.observation_space, dataset.action_space
+        if not isinstance(obs_space, spaces.Dict) or not isinstance(act_space, spaces.Dict):
+            raise InputError(f"{where}: observation and action spaces must be the joint Dict of the agents "
+                             "(as `lga export --to minari` writes)")
+        if list(obs_space.spaces) != list(act_space.spaces) or not obs_space.spaces:
+            raise InputError(f"{where}: the observation and action spaces must name the same agents "
+                             f"(observations: {list(obs_space.spaces)[:8]}, "
+                             f"actions: {list(act_space.spaces)[:8]})")
+        try:
+            episodes = list(dataset.iterate_episodes())
+        except (OSError, KeyError, ValueError, TypeError, AssertionError, IndexError, RecursionError) as e:
+            raise InputError(f"{where}: its episodes cannot be read ({type(e).__name__}: {_short(e)}); "
+                             f"{EXPORT_AGAIN}") from None
+    return obs_space, act_space, extra, episodes
+
+
+def _short(e: BaseException) -> str:
+    return " ".join(str(e).split())[:160]
+
+
+def _rows(ep: Any, what: str, values: Any, rows: int, names: list[str] | None, key: str | None,
+          where: str) -> list[np.ndarray]:
+    """The per-agent arrays (or one info array) of an episode, each checked to hold `rows` rows."""
+    parts = []
+    for name in names or [None]:  # type: ignore[list-item]
+        try:
+            value = values if name is None else values[name] if key is None else values[name][key]
+        except (KeyError, TypeError, IndexError):
+            raise InputError(f"{where}: episode {ep.id} has no {what} for {name}; {EXPORT_AGAIN}") from None
+        arr = np.asarray(value)
+        label = what if name is None else f"{what} of {name}"
+        if arr.ndim == 0 or len(arr) != rows:
+            per = "observation" if rows == len(ep.rewards) + 1 else "step"
+            raise InputError(f"{where}: episode {ep.id}'s {label} has {len(arr) if arr.ndim else 0} rows, "
+                             f"not {rows} (one per {per}); {EXPORT_AGAIN}")
+        parts.append(arr)
+    shapes = {p.shape[1:] for p in parts}
+    if len(shapes) > 1:
+        seen = ", ".join(f"{n}: {p.shape}" for n, p in zip(names or [], parts, strict=True))
+        raise InputError(f"{where}: episode {ep.id}'s {what} differ in shape between agents ({seen[:200]}); "
+                         f"every agent's must have the same; {EXPORT_AGAIN}")
+    return parts
+
+
 def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstrations:
     """Read a Minari dataset laid out as `to_minari` writes it back into Demonstrations.
 
     A dataset lga exported comes back identical (arrays, checksum and metadata). Another one
     needs a joint Dict observation and action space of its agents and `infos["goals"]` per step
     (`positions`, `assignments`, `agent_rewards`, `agent_terminations`, `agent_truncations`
-    where it has them).
+    where it has them), each with one row per observation. Every array is checked for its rows
+    and shapes before it is used, so a damaged or hand-edited dataset is one InputError.
 
     Args:
         dataset_id: the Minari dataset's id.
@@ -247,53 +358,53 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
         The format-2 Demonstrations.
 
     Raises:
-        InputError: Minari missing, no such dataset, spaces that are not Dicts, episodes
-            without infos["goals"], or arrays Demonstrations.from_arrays refuses.
+        InputError: Minari missing, no such dataset, a damaged file, spaces that are not Dicts,
+            episodes without infos["goals"], arrays of the wrong rows or shapes, or arrays
+            Demonstrations.from_arrays refuses.
     """
     check_dataset_id(dataset_id, "DATASET")
-    minari = _minari()
-    with minari_root(root), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            dataset = minari.load_dataset(dataset_id)
-        except (FileNotFoundError, ValueError) as e:
-            raise InputError(f"DATASET {dataset_id}: no such Minari dataset ({e}); list them with "
-                             "`minari list local`") from None
-        extra = json.loads(dataset.storage.metadata.get(LGA_KEY, "{}"))
-        episodes = list(dataset.iterate_episodes())
-    obs_space, act_space = dataset.observation_space, dataset.action_space
-    if not isinstance(obs_space, spaces.Dict) or not isinstance(act_space, spaces.Dict):
-        raise InputError(f"DATASET {dataset_id}: observation and action spaces must be the joint Dict "
-                         "of the agents (as `lga export --to minari` writes)")
+    check_minari_root(root)
+    where = f"DATASET {dataset_id}"
+    obs_space, act_space, extra, episodes = _read_minari(dataset_id, root)
     names = list(obs_space.spaces)
     if not episodes or any("goals" not in ep.infos for ep in episodes):
-        raise InputError(f"DATASET {dataset_id}: each episode needs infos['goals'] (the goal set per step)")
+        raise InputError(f"{where}: each episode needs infos['goals'] (the goal set per step)")
     lengths = np.array([len(ep.rewards) for ep in episodes])
     h = int(extra.get("horizon", lengths.max()))
-
-    def per_agent(values: Any, key: str | None = None) -> np.ndarray:
-        """[L(+1), N, ...] from a dict of agents (or of agents' dicts)."""
-        return np.stack([values[a] if key is None else values[a][key] for a in names], axis=1)
-
+    if not lengths.min() >= 1 or not lengths.max() <= h <= MAX_HORIZON:
+        raise InputError(f"{where}: {LGA_KEY} horizon {h} does not hold its episodes of "
+                         f"{lengths.min()}..{lengths.max()} steps (at most {MAX_HORIZON}); {EXPORT_AGAIN}")
     features = isinstance(obs_space[names[0]], spaces.Dict)
     obs_key = "observation" if features else None
+    final_goals = extra.get("final_goals", True)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "feat", "act", "goals", "pos", "rew", "z",
                                                          "term", "trunc")}
-    for ep in episodes:
+    for ep, length in zip(episodes, (int(x) for x in lengths), strict=True):
         info = ep.infos
-        cols["obs"].append(_unpad(per_agent(ep.observations, obs_key), h + 1))
+        obs = _rows(ep, "observations", ep.observations, length + 1, names, obs_key, where)
+        cols["obs"].append(_unpad(np.stack(obs, axis=1), h + 1))
         if features:
-            cols["feat"].append(_unpad(per_agent(ep.observations, "features"), h + 1))
-        cols["act"].append(_unpad(per_agent(ep.actions), h))
-        goals = info["goals"] if extra.get("final_goals", True) else info["goals"][:-1]
-        cols["goals"].append(_unpad(goals, h + 1 if extra.get("final_goals", True) else h))
+            feat = _rows(ep, "features", ep.observations, length + 1, names, "features", where)
+            cols["feat"].append(_unpad(np.stack(feat, axis=1), h + 1))
+        cols["act"].append(_unpad(np.stack(_rows(ep, "actions", ep.actions, length, names, None, where),
+                                           axis=1), h))
+        goals = _rows(ep, "infos['goals']", info["goals"], length + 1, None, None, where)[0]
+        cols["goals"].append(_unpad(goals if final_goals else goals[:-1], h + 1 if final_goals else h))
         for key, col, cut in (("positions", "pos", slice(None)), ("agent_rewards", "rew", slice(1, None)),
                               ("assignments", "z", slice(0, -1)),
                               ("agent_terminations", "term", slice(1, None)),
                               ("agent_truncations", "trunc", slice(1, None))):
             if key in info:
-                cols[col].append(_unpad(np.asarray(info[key])[cut], h + 1 if col == "pos" else h))
-    stacked = {k: np.stack(v) for k, v in cols.items() if v and len(v) == len(episodes)}
+                arr = _rows(ep, f"infos[{key!r}]", info[key], length + 1, None, None, where)[0]
+                cols[col].append(_unpad(arr[cut], h + 1 if col == "pos" else h))
+    for col, parts in cols.items():
+        if parts and len({p.shape for p in parts}) > 1:
+            raise InputError(f"{where}: the episodes' {col} differ in shape "
+                             f"({sorted({p.shape for p in parts})[:3]}); {EXPORT_AGAIN}")
+        if parts and len(parts) != len(episodes):
+            raise InputError(f"{where}: only {len(parts)} of {len(episodes)} episodes have {col}; "
+                             f"{EXPORT_AGAIN}")
+    stacked = {k: np.stack(v) for k, v in cols.items() if v}
     n_actions = extra.get("n_actions")
     first_action = act_space[names[0]]
     if n_actions is None and isinstance(first_action, spaces.Discrete):
@@ -307,7 +418,7 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
             positions=stacked.get("pos"), features=stacked.get("feat"), terminations=stacked.get("term"),
             truncations=stacked.get("trunc"), lengths=lengths if lengths_given else None, n_actions=n_actions)
     except InputError as e:
-        raise InputError(f"DATASET {dataset_id}: {e}") from None
+        raise InputError(f"{where}: {e}") from None
 
 
 # ------------------------------------------------------------------------------- flat export

@@ -91,6 +91,9 @@ def check_indices(name: str, arr: np.ndarray, what: str = "integer goal indices"
     """Integer indices, as int64."""
     if not np.issubdtype(arr.dtype, np.integer):
         raise InputError(f"{name}: expected {what}, got dtype {arr.dtype}")
+    if arr.dtype == np.uint64 and arr.size and arr.max() > np.iinfo(np.int64).max:  # would wrap negative
+        raise InputError(f"{name}: {what} up to {arr.max()} (dtype uint64); indices must be small "
+                         "non-negative integers")
     return np.ascontiguousarray(arr.astype(np.int64, copy=False))
 
 

@@ -170,6 +170,7 @@ def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> li
             refuses.
     """
     example = "e.g. 0:2,0,1;12:0,2,1 (agents take goals 2,0,1 from step 0 and 0,2,1 from step 12)"
+    shown = text if len(text) <= 60 else f"{text[:40]}...({len(text)} characters)"
     schedule: list[tuple[int, list[int]]] = []
     for part in text.split(";"):
         start, sep, goals = part.partition(":")
@@ -178,15 +179,15 @@ def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> li
                 raise ValueError
             schedule.append((int(start), [int(v) for v in goals.split(",")]))
         except ValueError:
-            raise InputError(f"{flag} {text!r}: write STEP:GOAL,GOAL,...;STEP:..., {example}") from None
+            raise InputError(f"{flag} {shown!r}: write STEP:GOAL,GOAL,...;STEP:..., {example}") from None
     for step, z in schedule:
         if len(z) != config.n_agents:
-            raise InputError(f"{flag} {text!r}: step {step} gives {len(z)} goal indices; give one per "
+            raise InputError(f"{flag} {shown!r}: step {step} gives {len(z)} goal indices; give one per "
                              f"agent ({config.n_agents})")
     try:
         schedule_plan(schedule, 1, config, what="the schedule")
     except ValueError as e:
-        raise InputError(f"{flag} {text!r}: {e}") from None
+        raise InputError(f"{flag} {shown!r}: {str(e)[:200]}") from None
     return schedule
 
 

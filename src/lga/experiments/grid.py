@@ -29,7 +29,6 @@ from lga.config import (
     scenario_config,
 )
 from lga.data.dataset import Demonstrations, checksum
-from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 
 PAPER_DEMOS = (500, 1500, 2500, 3500)
@@ -257,6 +256,8 @@ def seed_dataset(results: Path, grid: GridConfig, scenario: Scenario, seed: int,
             return have.subset(episodes)
     else:
         have = None
+    from lga.data.generate import generate_demonstrations  # torch: not when a parser is built
+
     demos = generate_demonstrations(episodes, seed=DATA_SEED_OFFSET + seed,
                                     env_config=grid.env_config(scenario))
     if have is not None and have.version == 1:

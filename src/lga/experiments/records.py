@@ -7,7 +7,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import subprocess
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -25,36 +24,10 @@ from lga.experiments.grid import Cell, GridConfig, _jsonable, dataset_path, reco
 from lga.io import atomic_write, sweep_temp
 from lga.lock import hold
 from lga.schema import NAN_OK, parse_json, require, validate
+from lga.version import git_commit
 
 RECORD_VERSION = 2  # records before this did not name their dataset
-
-
-def git_commit(package: Path | None = None) -> str:
-    """The commit of the lga checkout this code runs from ('-dirty' with local changes), or
-    'unknown' when lga is installed outside its own repository (`package`: the lga folder).
-
-    Args:
-        package: the lga package folder; None: this module's folder.
-
-    Returns:
-        The 40-hex commit, with "-dirty" when tracked files changed; "unknown" without git, in
-        another repository, or when git fails or takes over 5 s.
-    """
-    package = (package or Path(__file__).parent).resolve()
-
-    def git(*args: str) -> str:
-        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=5, cwd=package)
-        return out.stdout.strip() if out.returncode == 0 else ""
-
-    try:
-        top = git("rev-parse", "--show-toplevel")
-        if not top or (Path(top) / "src" / "lga").resolve() != package:
-            return "unknown"  # some other repository (or none) holds this installed copy
-        commit = git("rev-parse", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-        return (commit + ("-dirty" if dirty else "")) if commit else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+MAX_GRID_LOG_BYTES = 16 * 1024**2  # grid.json: a longer log is started afresh
 
 
 def done_cells(results: Path) -> set[str]:
@@ -227,10 +200,10 @@ def record_invocation(results: Path, grid: GridConfig) -> None:
     history: list[Any] = []
     if path.is_file():
         try:
-            loaded = json.loads(path.read_text())
+            loaded = parse_json(path.read_bytes()[:MAX_GRID_LOG_BYTES + 1], "grid.json", "")
             history = loaded if isinstance(loaded, list) else [loaded]
-        except (OSError, UnicodeDecodeError, ValueError):
-            history = []  # the log is informational; a damaged one is started afresh
+        except (OSError, InputError):
+            history = []  # the log is informational; a damaged (or huge, or deep) one is started afresh
     entry = {"grid": json.loads(json.dumps(asdict(grid), default=_jsonable)), "variant": grid.variant,
              "lga": __version__, "git_commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     with atomic_write(path, "w") as f:
