@@ -156,9 +156,12 @@ def rollout_episodes(env: NavEnv, actions: list[torch.Tensor]) -> Runner:
 
 
 def mpe2_runner(n: int, seed: int) -> Runner:
-    from mpe2 import simple_spread_v3
+    try:  # mpe2 1.1.1; 1.2.0 ships simple_spread_v4 only, the same at its defaults
+        from mpe2 import simple_spread_v3 as spread
+    except ImportError:
+        from mpe2 import simple_spread_v4 as spread
 
-    env = simple_spread_v3.parallel_env(N=n, continuous_actions=True, max_cycles=HORIZON)
+    env = spread.parallel_env(N=n, continuous_actions=True, max_cycles=HORIZON)
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     actions = [{a: rng.random(5, dtype=np.float32) for a in env.agents} for _ in range(HORIZON)]

@@ -23,8 +23,8 @@ import torch
 from hostile import dataset_with, snapshot
 
 import lga
+import lga.checkpoints
 import lga.data.generate
-import lga.runs
 from lga.cli.errors import os_error_message
 from lga.cli.main import build_parser, main
 from lga.data.dataset import Demonstrations
@@ -283,7 +283,7 @@ class _FullDisk(io.RawIOBase):
 
 
 def test_a_full_disk_inside_torch_save_is_one_line_and_resumes(tmp_path: Path, capsys, monkeypatch, base):
-    real = lga.runs.atomic_write
+    real = lga.checkpoints.atomic_write
 
     class Full:
         def __init__(self, path, mode="wb"):
@@ -296,12 +296,12 @@ def test_a_full_disk_inside_torch_save_is_one_line_and_resumes(tmp_path: Path, c
         def __exit__(self, *exc):
             return self.inner.__exit__(*exc)
 
-    monkeypatch.setattr(lga.runs, "atomic_write", Full)
+    monkeypatch.setattr(lga.checkpoints, "atomic_write", Full)
     run = tmp_path / "run"
     argv = ["train", "--method", "lga", "--data", str(base["data"]), "--out", str(run), *TINY]
     err = refuses(capsys, argv, [base["root"]], "the disk is full")
     assert "--resume" in err and "internal error" not in err and not temp_files(tmp_path)
-    monkeypatch.setattr(lga.runs, "atomic_write", real)
+    monkeypatch.setattr(lga.checkpoints, "atomic_write", real)
     assert main(["train", "--out", str(run), "--resume", "--quiet"]) == 0
     assert len(read_metrics(run)) == 2
 

@@ -10,12 +10,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from lga.config import (
-    EnvConfig,
-    default_threads,
-)
+from lga.config import SEED_MAX, EnvConfig, Range, default_threads, scenario_config
 from lga.errors import InputError
-from lga.options import SEED_MAX, given, in_range
+from lga.options import given, in_range
 
 # TrainConfig fields that are not the method's settings: set per verb, not by the grid.
 RUN_FIELDS = ("method", "preset", "seed", "threads", "device")
@@ -45,7 +42,7 @@ def _int_at_least(name: str, low: int, high: int = 2**31 - 1) -> Callable[[str],
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text[:40]!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"{name} must be at least {low}, got {value}")
-        in_range(name, value, (low, high, False))
+        in_range(name, value, Range(low, high))
         return value
     return parse
 
@@ -251,3 +248,14 @@ def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[An
     z = parse_assignment(args.assignment, env_config.n_agents, env_config.n_goals)
     schedule = None if args.schedule is None else parse_schedule(args.schedule, env_config)
     return z, schedule
+
+
+def scenario_env(changes: dict[str, Any]) -> EnvConfig:
+    """The environment the options describe: their scenario's recommended K and H
+    (lga.config.scenario_config) where none are given; an invalid value is an InputError.
+    """
+    changes = dict(changes)
+    try:
+        return scenario_config(changes.pop("scenario", "static"), **changes)
+    except (TypeError, ValueError) as e:
+        raise InputError(str(e)) from None
