@@ -57,6 +57,16 @@ def test_tensorboard_holds_the_scalars_of_metrics_csv(tmp_path: Path, data: Path
     assert "switch_rate" not in same_scalars(run)
 
 
+def test_the_library_logs_the_same_and_records_the_data_file(tmp_path: Path, data: Path):
+    import lga
+    from lga.runs import read_run_info
+
+    run = tmp_path / "run"
+    lga.train(data, "bc", out=run, tensorboard=True, iterations=2, steps_per_iteration=5, batch_size=64)
+    assert "objective" in same_scalars(run)
+    assert read_run_info(run)["data"]["path"] == str(data.absolute())  # what --resume reads
+
+
 def test_a_resumed_run_shows_each_step_once(tmp_path: Path, data: Path):
     from lga.data.dataset import Demonstrations
 
