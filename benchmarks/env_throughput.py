@@ -1,44 +1,45 @@
-"""Environment throughput: env-steps per second of the batched NavEnv against mpe2, JaxMARL, the
-previous NavEnv and a memory floor, all measured in one run.
+"""Environment throughput: env-steps per second of the batched NavEnv against the same code at a
+git ref, mpe2, JaxMARL and a memory floor, all measured in one run.
 
 One env-step is one step of one episode in which every agent acts once, so one batched step of
 B episodes counts as B env-steps. For each number of agents N (``--agents``, default 3, 10, 20)
 and batch size B, measured side by side:
 
-1. ``lga.env.navenv.NavEnv`` (float32, CPU, its default fused numba backend), through ``step``
-   (reset + 25 steps per episode, random actions drawn before timing). At B = 1 also through
-   the whole-episode entry point ``NavEnv.rollout_episode`` with a policy that replays the same
-   pre-drawn actions ("rollout_episode").
-2. The previous NavEnv (``src/lga/env/navenv.py`` of main at cf7270c, before the fused kernels, read
-   from git with ``git show`` and imported beside today's), the same way.
+1. ``lga.env.navenv.NavEnv`` (float32, CPU, its default backend), through ``step`` (reset + 25
+   steps per episode, random actions drawn before timing), and the same steps with the resets
+   untimed. At B = 1 also through the whole-episode entry point ``NavEnv.rollout_episode`` with
+   a policy that replays the same pre-drawn actions ("rollout_episode").
+2. The same rows on the source of git ref ``--against`` (default main), exported with
+   ``git archive``. Each version runs in its own child process (benchmarks/env_worker.py) with
+   its source first on PYTHONPATH, today's working tree included, so both run alike.
 3. Farama ``mpe2.simple_spread_v3.parallel_env(N, continuous_actions=True, max_cycles=25)``,
    one PettingZoo parallel env (B = 1), with pre-drawn actions.
 4. JaxMARL's ``MPE_simple_spread_v3`` (continuous) under ``jax.jit(jax.vmap(env.step))``, only
    where ``import jaxmarl`` works (a side venv; see benchmarks/README.md). It resets episodes
    itself inside ``step``, so it is timed per step; compilation is excluded. XLA runs on one
    thread unless ``--jax-default-threads``.
-5. The memory floor of a fused step at (N, B): the least bytes one step must touch (read the
-   state, the actions, the goals and the assignment; write the new state, the observation, the
-   reward, the contact counts and the goals' copy), timed as a copy of that many bytes (half
-   read, half written) in this run ("floor: copy"), and those bytes at the copy bandwidth of a
-   256 MB buffer, which no cache holds ("floor: DRAM"). NavEnv is timed against it per step,
-   resets excluded ("NavEnv steps").
+5. The memory floor of a step at (N, B): the least bytes one step must touch (read the state,
+   the actions, the goals and the assignment; write the new state, the observation, the reward,
+   the contact counts and the goals' copy), timed as a copy of that many bytes (half read, half
+   written) in this run ("floor: copy"), and those bytes at the copy bandwidth of a 256 MB
+   buffer, which no cache holds ("floor: DRAM"). NavEnv is timed against it per step, resets
+   excluded ("NavEnv steps").
 
 Every row is warmed up, then calibrated to about ``--target`` seconds per repeat; the rows are
-measured in ``--rounds`` interleaved rounds (each round runs every row once, in the same order)
-and the tables report MEDIANS over rounds, every ratio taken between rows of this run. torch runs
-on one thread (``--threads``). The 1-minute load average is printed at the start, after every
-round and at the end (all in ``--json``): a busy machine slows every row, unevenly.
+measured in ``--rounds`` interleaved rounds (each round runs every row once, in the same order,
+each version's row next to the other's) and the tables report MEDIANS over rounds, every ratio
+taken between rows of this run. torch runs on one thread (``--threads``). The 1-minute load
+average is printed at the start, after every round and at the end (all in ``--json``): a busy
+machine slows every row, unevenly.
 
     .venv/bin/python benchmarks/env_throughput.py                  # several minutes
-    .venv/bin/python benchmarks/env_throughput.py --quick --agents 3
+    .venv/bin/python benchmarks/env_throughput.py --quick --agents 3 --against none
     /tmp/jaxvenv/bin/python benchmarks/env_throughput.py --json runs/env_throughput.json
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
@@ -47,44 +48,37 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from env_worker import HORIZON, Runner, episodes, timed
 
 from lga.config import EnvConfig
-from lga.env.navenv import NavEnv
 
-HORIZON = 25
 OURS = "lga NavEnv"
 OURS_EPISODE = "lga NavEnv.rollout_episode"
 OURS_STEPS = "lga NavEnv steps (no reset)"
-PREVIOUS_REF = "cf7270c"
-PREVIOUS = f"previous NavEnv ({PREVIOUS_REF})"
+KINDS = {OURS: "episodes", OURS_EPISODE: "rollout", OURS_STEPS: "steps"}  # env_worker's kinds
 MPE2 = "mpe2 simple_spread_v3"
 JAXMARL = "JaxMARL MPE_simple_spread_v3"
 FLOOR_COPY = "floor: copy of the bytes"
 FLOOR_DRAM = "floor: bytes at DRAM bandwidth"
 
-# run(units) runs that many units (episodes, or steps for JaxMARL, or copies for a floor) and
-# returns the seconds that count (a runner may leave its own set-up out).
-Runner = Callable[[int], float]
-
-
 @dataclass
 class Row:
     """One measured row of the table."""
 
-    implementation: str
+    implementation: str  # OURS, OURS_EPISODE, OURS_STEPS for lga's rows
     n_agents: int
     batch_size: int
     env_steps_per_unit: int  # 0 for a floor row (its unit is one step's bytes)
     run: Runner = field(repr=False)
     units: int = 1
     seconds: list[float] = field(default_factory=list)  # one per round
+    source: str = "today"  # lga's rows: "today" or the git ref they ran on
 
     @property
     def per_unit(self) -> float:
@@ -101,58 +95,6 @@ class Row:
         if self.env_steps_per_unit:
             d["median_env_steps_per_s"] = self.rate
         return d
-
-
-def timed(body: Callable[[int], None]) -> Runner:
-    def run(units: int) -> float:
-        start = time.perf_counter()
-        body(units)
-        return time.perf_counter() - start
-    return run
-
-
-def random_actions(batch: int, n: int, seed: int) -> list[torch.Tensor]:
-    gen = torch.Generator().manual_seed(seed)
-    return [torch.rand(batch, n, 2, generator=gen) * 2 - 1 for _ in range(HORIZON)]
-
-
-def episodes(env: Any, actions: list[torch.Tensor]) -> Runner:
-    """Whole episodes through reset / step (for both NavEnv versions)."""
-    def body(units: int) -> None:
-        for _ in range(units):
-            env.reset()
-            for a in actions:
-                env.step(a)
-    return timed(body)
-
-
-def steps_only(env: NavEnv, actions: list[torch.Tensor]) -> Runner:
-    """HORIZON steps per unit, each unit after an untimed reset."""
-    def run(units: int) -> float:
-        total = 0.0
-        for _ in range(units):
-            env.reset()
-            start = time.perf_counter()
-            for a in actions:
-                env.step(a)
-            total += time.perf_counter() - start
-        return total
-    return run
-
-
-def rollout_episodes(env: NavEnv, actions: list[torch.Tensor]) -> Runner:
-    """Whole episodes through NavEnv.rollout_episode, the policy replaying the actions."""
-    t = [0]
-
-    def replay(obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        a = actions[t[0] % HORIZON]
-        t[0] += 1
-        return a
-
-    def body(units: int) -> None:
-        for _ in range(units):
-            env.rollout_episode(replay)
-    return timed(body)
 
 
 def mpe2_runner(n: int, seed: int) -> Runner:
@@ -199,7 +141,7 @@ def jaxmarl_runner(n: int, batch: int, seed: int) -> Runner:
 
 
 def step_bytes(n: int, batch: int, itemsize: int = 4) -> int:
-    """The least bytes one fused step touches at N = K agents: read pos, vel, action [B, N, 2],
+    """The least bytes one step touches at N = K agents: read pos, vel, action [B, N, 2],
     goals [B, K, 2] and the assignment [B, N] (int64); write pos, vel, the observation
     [B, N, D], the reward [B, N], the contact counts [B, N] (int64) and the goals' copy.
     """
@@ -242,46 +184,64 @@ def jaxmarl_available() -> bool:
     return True
 
 
-def previous_navenv() -> type | None:
-    """The NavEnv of main at PREVIOUS_REF, read from this repository's git history and imported as
-    the module `navenv_previous` (it needs only lga.config.EnvConfig, whose fields it reads are
-    unchanged); None where git or the history is missing (an sdist, a shallow clone).
+class Worker:
+    """A child process (env_worker.py) running lga's rows on one version's source."""
+
+    def __init__(self, src: Path, threads: int) -> None:
+        env = {**os.environ, "PYTHONPATH": str(src)}
+        script = Path(__file__).resolve().parent / "env_worker.py"
+        self.process = subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, text=True, env=env)
+        self.threads = threads
+
+    def ask(self, request: dict[str, Any]) -> dict[str, Any]:
+        assert self.process.stdin is not None and self.process.stdout is not None
+        self.process.stdin.write(json.dumps(request) + "\n")
+        self.process.stdin.flush()
+        line = self.process.stdout.readline()
+        if not line:
+            raise RuntimeError(f"env_worker.py exited with {self.process.wait()}")
+        answer: dict[str, Any] = json.loads(line)
+        return answer
+
+    def runner(self, implementation: str, n: int, batch: int, seed: int) -> Runner:
+        index = self.ask({"build": [KINDS[implementation], n, batch, seed, self.threads]})["row"]
+        return lambda units: float(self.ask({"run": index, "units": units})["seconds"])
+
+    def close(self) -> None:
+        if self.process.stdin is not None:
+            self.process.stdin.close()
+        self.process.wait()
+
+
+def exported_source(ref: str) -> Path | None:
+    """The src folder of git ref `ref` of this repository, exported with git archive into a
+    temporary folder; None where git or the ref is missing (an sdist, a shallow clone).
     """
     repo = Path(__file__).resolve().parent.parent
-    shown = subprocess.run(["git", "-C", str(repo), "show", f"{PREVIOUS_REF}:src/lga/env/navenv.py"],
-                           capture_output=True, text=True)
-    if shown.returncode != 0:
+    archive = subprocess.run(["git", "-C", str(repo), "archive", ref, "src"], capture_output=True)
+    if archive.returncode != 0:
         return None
-    path = Path(tempfile.mkdtemp(prefix="navenv-previous-")) / "navenv_previous.py"
-    path.write_text(shown.stdout)
-    spec = importlib.util.spec_from_file_location("navenv_previous", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["navenv_previous"] = module  # its dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module.NavEnv
+    out = Path(tempfile.mkdtemp(prefix=f"env-throughput-{ref.replace('/', '_')}-"))
+    subprocess.run(["tar", "-x", "-C", str(out)], input=archive.stdout, check=True)
+    return out / "src"
 
 
-def build_rows(agents: list[int], batches: dict[int, list[int]], seed: int,
-               with_jax: bool, with_previous: bool) -> list[Row]:
+def build_rows(agents: list[int], batches: dict[int, list[int]], seed: int, with_jax: bool,
+               workers: dict[str, Worker]) -> list[Row]:
+    """Every row, in the order of a round; each lga row once per version (workers), adjacent."""
     rows: list[Row] = []
-    previous = previous_navenv() if with_previous else None
-    if with_previous and previous is None:
-        print(f"note: no git history of {PREVIOUS_REF} here; the previous NavEnv is skipped")
+
+    def ours(implementation: str, n: int, b: int, per_unit: int) -> None:
+        for source, worker in workers.items():
+            rows.append(Row(implementation, n, b, per_unit, worker.runner(implementation, n, b, seed),
+                            source=source))
+
     for n in agents:
-        cfg = EnvConfig(n_agents=n, n_goals=n, horizon=HORIZON)
         rows.append(Row(MPE2, n, 1, HORIZON, mpe2_runner(n, seed)))
         for b in batches[n]:
-            actions = random_actions(b, n, seed)
-            ours = NavEnv(cfg, batch_size=b)
-            rows.append(Row(OURS, n, b, HORIZON * b, episodes(ours, actions)))
-            if b == 1:
-                rows.append(Row(OURS_EPISODE, n, b, HORIZON,
-                                rollout_episodes(NavEnv(cfg, batch_size=1), actions)))
-            else:
-                rows.append(Row(OURS_STEPS, n, b, HORIZON * b, steps_only(ours, actions)))
-            if previous is not None:
-                rows.append(Row(PREVIOUS, n, b, HORIZON * b, episodes(previous(cfg, batch_size=b), actions)))
+            ours(OURS, n, b, HORIZON * b)
+            ours(OURS_EPISODE if b == 1 else OURS_STEPS, n, b, HORIZON if b == 1 else HORIZON * b)
             if with_jax:
                 rows.append(Row(JAXMARL, n, b, b, jaxmarl_runner(n, b, seed)))
             if b > 1:
@@ -299,36 +259,34 @@ def fmt_rate(x: float) -> str:
     return f"{x:>14,.0f}"
 
 
-def report(rows: list[Row], dram_bw: float) -> dict[str, Any]:
-    """Print the tables; return the acceptance ratios."""
+def report(rows: list[Row], dram_bw: float, against: str | None) -> dict[str, Any]:
+    """Print the tables; return the ratios (today's lga rows against mpe2, JaxMARL and `against`)."""
     ratios: dict[str, Any] = {}
     for n in sorted({r.n_agents for r in rows}):
         mine = [r for r in rows if r.n_agents == n]
         mpe2 = next((r.rate for r in mine if r.implementation == MPE2), None)
         jax_at = {r.batch_size: r.rate for r in mine if r.implementation == JAXMARL}
-        prev_at = {r.batch_size: r.rate for r in mine if r.implementation == PREVIOUS}
-        header = (f"{'N=' + str(n):<6}{'implementation':<32} {'B':>6} {'env-steps/s':>14} "
-                  f"{'vs mpe2':>9} {'vs JaxMARL':>11} {'vs previous':>12}")
+        ref_at = {(r.implementation, r.batch_size): r.rate for r in mine if r.source == against}
+        header = (f"{'N=' + str(n):<6}{'implementation':<40} {'B':>6} {'env-steps/s':>14} "
+                  f"{'vs mpe2':>9} {'vs JaxMARL':>11} {'vs ' + (against or '-'):>12}")
         print("\n" + header + "\n" + "-" * len(header))
         for r in mine:
             if not r.env_steps_per_unit:
                 continue
-            vs_jax = (f"{r.rate / jax_at[r.batch_size]:>10.1f}x"
-                      if r.implementation in (OURS, OURS_EPISODE, OURS_STEPS) and r.batch_size in jax_at
-                      else f"{'':>11}")
-            vs_prev = (f"{r.rate / prev_at[r.batch_size]:>11.1f}x"
-                       if r.implementation in (OURS, OURS_EPISODE, OURS_STEPS) and r.batch_size in prev_at
-                       else f"{'':>12}")
-            vs_mpe2 = f"{r.rate / mpe2:>8.1f}x" if mpe2 else f"{'':>9}"
-            print(f"{'':<6}{r.implementation:<32} {r.batch_size:>6} {fmt_rate(r.rate)} {vs_mpe2} "
-                  f"{vs_jax} {vs_prev}")
-            key = f"N={n},B={r.batch_size},{r.implementation}"
-            ratios[key] = {"env_steps_per_s": r.rate,
-                           "vs_mpe2": r.rate / mpe2 if mpe2 else None,
-                           "vs_jaxmarl": r.rate / jax_at[r.batch_size] if r.batch_size in jax_at else None,
-                           "vs_previous": r.rate / prev_at[r.batch_size] if r.batch_size in prev_at else None}
+            today = r.implementation in KINDS and r.source == "today"
+            vs_jax = r.rate / jax_at[r.batch_size] if today and r.batch_size in jax_at else None
+            vs_ref = r.rate / ref_at[r.implementation, r.batch_size] if today and against else None
+            vs_mpe2 = r.rate / mpe2 if mpe2 else None
+            name = r.implementation if r.source == "today" else f"{r.implementation} ({r.source})"
+            cells = [f"{v:>{w - 1}.{d}f}x" if v is not None else " " * w
+                     for v, w, d in ((vs_mpe2, 9, 1), (vs_jax, 11, 1), (vs_ref, 12, 3))]
+            print(f"{'':<6}{name:<40} {r.batch_size:>6} {fmt_rate(r.rate)} {' '.join(cells)}")
+            if r.source == "today":
+                ratios[f"N={n},B={r.batch_size},{r.implementation}"] = {
+                    "env_steps_per_s": r.rate, "vs_mpe2": vs_mpe2, "vs_jaxmarl": vs_jax,
+                    f"vs_{against}": vs_ref}
         for b in sorted({r.batch_size for r in mine if r.implementation == FLOOR_COPY}):
-            at_b = {r.implementation: r.per_unit for r in mine if r.batch_size == b}
+            at_b = {r.implementation: r.per_unit for r in mine if r.batch_size == b and r.source == "today"}
             step_t, copy_t = at_b[OURS_STEPS] / HORIZON, at_b[FLOOR_COPY]
             nbytes = step_bytes(n, b)
             dram_t = nbytes / dram_bw
@@ -354,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--target", type=float, default=None, help="seconds per repeat (0.5; 0.2 quick)")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (5; 3 quick)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
-    parser.add_argument("--no-previous", action="store_true", help="skip the previous NavEnv")
+    parser.add_argument("--against", default="main", metavar="REF",
+                        help="also run lga's rows on git ref REF's source (default main; none: skip)")
     parser.add_argument("--no-jax", action="store_true", help="skip JaxMARL even if installed")
     parser.add_argument("--jax-default-threads", action="store_true",
                         help="let XLA use its default thread pool (default: one thread)")
@@ -373,13 +332,24 @@ def main(argv: list[str] | None = None) -> int:
     else:
         batches = {n: [1, 1024, 16384] if n <= 3 else [1024, 16384] for n in agents}
     with_jax = not args.no_jax and jaxmarl_available()
+    against = None if args.against == "none" else args.against
+    sources = {"today": Path(__file__).resolve().parent.parent / "src"}
+    if against is not None:
+        exported = exported_source(against)
+        if exported is None:
+            print(f"note: git ref {against} not found here; only today's code runs")
+            against = None
+        else:
+            sources[against] = exported
+    workers = {name: Worker(src, args.threads) for name, src in sources.items()}
 
     loads = [os.getloadavg()[0]]
     start = time.perf_counter()
     print(f"torch {torch.__version__} on {torch.get_num_threads()} thread(s), {os.cpu_count()} CPUs, "
           f"1-min load average {loads[0]:.2f}; {HORIZON}-step episodes; ~{target:g} s per repeat, "
-          f"{rounds} interleaved rounds" + ("" if with_jax else "; JaxMARL not installed"))
-    rows = build_rows(agents, batches, args.seed, with_jax, not args.no_previous)
+          f"{rounds} interleaved rounds" + ("" if with_jax else "; JaxMARL not installed")
+          + (f"; against git ref {against}" if against else ""))
+    rows = build_rows(agents, batches, args.seed, with_jax, workers)
     for row in rows:
         calibrate(row, target)
     dram_bw = dram_bandwidth()
@@ -388,7 +358,9 @@ def main(argv: list[str] | None = None) -> int:
             row.seconds.append(row.run(row.units))
         loads.append(os.getloadavg()[0])
         print(f"  round {k + 1}/{rounds} done, load average {loads[-1]:.2f}", flush=True)
-    ratios = report(rows, dram_bw)
+    ratios = report(rows, dram_bw, against)
+    for worker in workers.values():
+        worker.close()
     loads.append(os.getloadavg()[0])
     print(f"total wall time {time.perf_counter() - start:.0f} s; load average at the end {loads[-1]:.2f}")
     if args.json is not None:
@@ -399,6 +371,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpu_capability": torch.backends.cpu.get_cpu_capability(), "rounds": rounds,
             "target_s": target, "horizon": HORIZON, "statistic": "median over rounds",
             "load_average_1min": loads, "dram_copy_bandwidth_bytes_per_s": dram_bw,
+            "against": against,
         }
         if with_jax:
             import jax
