@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from lga.env.navenv import all_goal_inputs
+from lga.env.policy_inputs import all_goal_inputs
 from lga.models import GaussianPolicy
 
 CHUNK = 65536

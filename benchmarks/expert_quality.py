@@ -15,7 +15,7 @@ agent that arrives turns to its next landmark, so only an arrival in the very la
 
 With --vs-agents: success and collisions of the expert (noise 0.1) against N = K in three
 settings of the static task: the paper's fixed arena [-1, 1]^2 with 25 steps; the arena scaled
-as sqrt(N / 3) with 25 steps; and `lga.env.navenv.scaled_env_config` (arena and horizon scaled).
+as sqrt(N / 3) with 25 steps; and `lga.env.arenas.scaled_env_config` (arena and horizon scaled).
 Colliding pairs are summed over an episode's steps; per agent-step they compare across horizons.
 
     .venv/bin/python benchmarks/expert_quality.py [--episodes 20000] [--noise 0.1] [--scenario swap]
@@ -32,8 +32,9 @@ from dataclasses import replace
 import torch
 
 from lga.config import SCENARIOS, EnvConfig, ModelConfig, scenario_config
+from lga.env.arenas import scaled_env_config
 from lga.env.expert import PDExpert
-from lga.env.navenv import NavEnv, scaled_env_config
+from lga.env.navenv import NavEnv
 from lga.env.rollout import Policy, rollout
 from lga.evaluation import random_network
 

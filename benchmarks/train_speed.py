@@ -2,7 +2,7 @@ r"""Training cost: E-step and M-step time per EM iteration against the previous 
 and a matmul rate, and time per iteration and peak memory against N, all in one run.
 
 For each number of agents N (``--agents``, default 3, 10, 20; N > 3 in the scaled arena,
-``lga.env.navenv.scaled_env_config``) on ``--episodes`` expert demonstrations (500), measured side by side
+``lga.env.arenas.scaled_env_config``) on ``--episodes`` expert demonstrations (500), measured side by side
 in ``--rounds`` interleaved rounds (medians reported, every ratio between rows of this run):
 
 1. **E-step decoder**: ``lga.methods.base.log_likelihood`` (split first layer, fused bias and
@@ -56,7 +56,7 @@ import decoder_previous  # noqa: E402
 from lga.config import EnvConfig, preset_config  # noqa: E402
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations  # noqa: E402
-from lga.env.navenv import scaled_env_config  # noqa: E402
+from lga.env.arenas import scaled_env_config  # noqa: E402
 from lga.methods.base import SCORE_ROWS, TrainingData, log_likelihood, uniform_weights  # noqa: E402
 from lga.methods.chain import chain_route  # noqa: E402
 from lga.methods.lga import chain_e_step, e_step, uniform_log_prior  # noqa: E402

@@ -17,7 +17,8 @@ from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations, checksum
 from lga.data.generate import CHUNK, chunk_seeds, generate_demonstrations
 from lga.env.expert import PDExpert
-from lga.env.navenv import NavEnv, observe
+from lga.env.navenv import NavEnv
+from lga.env.physics import observe
 from lga.env.rollout import rollout_stepwise
 from lga.errors import InputError
 from lga.trainer import train

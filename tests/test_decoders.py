@@ -14,7 +14,7 @@ from lga.api import infer
 from lga.config import ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
-from lga.env.navenv import all_goal_inputs
+from lga.env.policy_inputs import all_goal_inputs
 from lga.evaluation import assignment_accuracy
 from lga.methods import inferred_assignment
 from lga.methods.base import TrainingData, log_likelihood

@@ -1,7 +1,7 @@
 """Our batched physics against Farama mpe2 simple_spread_v3, step by step, in float64.
 
-For N = 2, 3 and 5 agents and both step implementations (the fused numba kernels and the torch
-formulation): positions and velocities to 1e-9, contact indicators exactly.
+For N = 2, 3 and 5 agents and both backends (the compiled numba step and the torch reference,
+lga.env.physics): positions and velocities to 1e-9, contact indicators exactly.
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ import torch
 from mpe2 import simple_spread_v3
 
 from lga.config import EnvConfig
-from lga.env.navenv import NavEnv, to_mpe2_action
+from lga.env.navenv import NavEnv
+from lga.env.physics import to_mpe2_action
 
 HORIZON = 25
 EPISODES = {2: 80, 3: 100, 5: 40}  # per N; crowded halves make every N collide often

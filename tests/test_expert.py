@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import torch
 
+from lga.env.arenas import scaled_env_config
 from lga.env.expert import PDExpert
-from lga.env.navenv import NavEnv, scaled_env_config
+from lga.env.navenv import NavEnv
 from lga.env.rollout import rollout
 
 

@@ -19,7 +19,8 @@ from lga.cli.main import build_parser, main
 from lga.config import EnvConfig, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
-from lga.env.navenv import all_goal_inputs, scaled_arena, scaled_env_config
+from lga.env.arenas import scaled_arena, scaled_env_config
+from lga.env.policy_inputs import all_goal_inputs
 from lga.methods import chain
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.methods.candidates import coverage, nearest_goals

@@ -8,7 +8,7 @@ import pytest
 from pettingzoo.test import api_test, parallel_api_test
 
 from lga import nav_v0
-from lga.env.navenv import assigned_goal
+from lga.env.physics import assigned_goal
 
 
 @pytest.mark.parametrize("goal_in_obs", [False, True])

@@ -16,7 +16,8 @@ from lga.config import SCENARIOS, EnvConfig, scenario_config
 from lga.data.dataset import Demonstrations, checksum
 from lga.data.generate import generate_demonstrations
 from lga.env.expert import PDExpert
-from lga.env.navenv import NavEnv, assigned_goal
+from lga.env.navenv import NavEnv
+from lga.env.physics import assigned_goal
 from lga.env.rollout import Trajectories, rollout
 
 

@@ -27,7 +27,7 @@ from torch.distributions import MultivariateNormal
 
 from lga.config import ModelConfig
 from lga.data.dataset import Demonstrations
-from lga.env.navenv import policy_input
+from lga.env.policy_inputs import policy_input
 
 ACT_DIM = 2
 IMAGE_FEATURES = 64  # width of the convolutional encoder's output

@@ -143,7 +143,7 @@ def json_safe(value: Any) -> Any:
 
 def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     """The EnvConfig fields the user gave; with --scaled-arena, the scaled arena's half-side and
-    horizon for the given N (lga.env.navenv.scaled_arena) where --arena / --horizon are not given.
+    horizon for the given N (lga.env.arenas.scaled_arena) where --arena / --horizon are not given.
 
     Args:
         args: parsed options with EnvConfig's fields and --scaled-arena.
@@ -152,7 +152,7 @@ def env_changes(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[st
     Returns:
         {field: value} for lga.options.apply.
     """
-    from lga.env.navenv import scaled_arena
+    from lga.env.arenas import scaled_arena
 
     changes = given(args, EnvConfig, skip=skip)
     if args.scaled_arena:

@@ -13,7 +13,8 @@ from lga.config import EnvConfig, ExpertConfig
 from lga.data.dataset import Demonstrations
 from lga.env.expert import PDExpert
 from lga.env.images import ImageView, render_dataset
-from lga.env.navenv import NavEnv, observe
+from lga.env.navenv import NavEnv
+from lga.env.physics import observe
 from lga.env.rollout import rollout
 from lga.models import EGOCENTRIC
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from lga.config import ExpertConfig
-from lga.env.navenv import obs_position
+from lga.env.policy_inputs import obs_position
 
 
 class PDExpert:

@@ -40,7 +40,8 @@ from pettingzoo import ParallelEnv
 from PIL import Image, ImageDraw
 
 from lga.config import EnvConfig
-from lga.env.navenv import NavEnv, StepResult, assigned_goal
+from lga.env.navenv import NavEnv, StepResult
+from lga.env.physics import assigned_goal
 from lga.env.scenarios import SCENARIO_OPTIONS
 
 RESET_OPTIONS = ("agent_pos", "landmark_pos", "assignment", *SCENARIO_OPTIONS)

@@ -6,7 +6,8 @@ from typing import Any
 
 import torch
 
-from lga.env.navenv import NavEnv, Policy, Trajectories, assigned_goal
+from lga.env.navenv import NavEnv, Policy, Trajectories
+from lga.env.physics import assigned_goal
 
 __all__ = ["Policy", "Trajectories", "rollout", "rollout_stepwise"]
 

@@ -99,7 +99,7 @@ def check_assignment(z: torch.Tensor, n_goals: int, name: str) -> None:
         raise ValueError(f"{name} must give each agent a distinct goal index in [0, {n_goals})")
 
 
-def _batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) -> torch.Tensor:
+def batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) -> torch.Tensor:
     """`value` as a tensor of `shape`, broadcast from shape[1:] (one value for every episode)."""
     t = torch.as_tensor(np.asarray(value), dtype=dtype)
     if tuple(t.shape) == shape[1:]:
@@ -147,7 +147,7 @@ def schedule_plan(schedule: Schedule, batch: int, config: EnvConfig,
     ends = [*steps[1:], h]
     for (step, z), end in zip(entries, ends, strict=True):
         name = f"{what} at step {step}"
-        z_b = _batched(z, (batch, n), name, torch.long)
+        z_b = batched(z, (batch, n), name, torch.long)
         check_assignment(z_b, k, name)
         plan[step:end] = z_b
     return plan
@@ -302,7 +302,7 @@ class Moving(Dynamics):
         angle = 2 * math.pi * torch.rand(b, k, generator=g, dtype=torch.float64)
         vel = speed[..., None] * torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1)  # [B, K, 2]
         if options.get("landmark_vel") is not None:
-            vel = _batched(options["landmark_vel"], (b, k, 2), "options['landmark_vel']", torch.float64)
+            vel = batched(options["landmark_vel"], (b, k, 2), "options['landmark_vel']", torch.float64)
         self.velocity = vel.to(device=self.device, dtype=self.dtype)  # [B, K, 2] units/s
 
     def _move(self, goals: torch.Tensor) -> torch.Tensor:
