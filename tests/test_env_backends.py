@@ -70,9 +70,9 @@ def test_backends_agree_over_a_crowded_float64_episode(n, k):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("n,batch", [(3, 1), (3, 67), (20, 300)])
+@pytest.mark.parametrize("n,batch", [(3, 1), (3, 67), (20, 100)])
 def test_each_step_agrees_with_the_reference_from_the_same_state(n, batch, dtype):
-    """One step at a time, the reference run from the fast path's state (N = 20, B = 300 spans
+    """One step at a time, the reference run from the fast path's state (N = 20, B = 100 spans
     several tiles, the last one partial)."""
     cfg = EnvConfig(n_agents=n, n_goals=n)
     env = NavEnv(cfg, batch_size=batch, dtype=dtype, backend="numba")

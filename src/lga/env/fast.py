@@ -8,14 +8,25 @@ do not check shapes: `NavEnv` does, before every call.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
 from lga.config import EnvConfig
 from lga.env import kernels
 from lga.env.backend import Record, RecordStep
-from lga.env.buffers import numpy_backed
 from lga.env.physics import Step
+
+
+def new_buffer(shape: tuple[int, ...], dtype: np.dtype[Any]) -> tuple[torch.Tensor, np.ndarray]:
+    """A new CPU tensor and its numpy view, from numpy's allocator: at small sizes cheaper than
+    torch.empty and its numpy view, and from 4 MiB on numpy asks Linux for transparent huge pages
+    (madvise), so a fresh observation larger than glibc keeps for reuse does not fault once per
+    4 KiB page as the kernel writes it (benchmarks/huge_pages.py).
+    """
+    a: np.ndarray = np.empty(shape, dtype)
+    return torch.from_numpy(a), a
 
 
 class NumbaPhysics:
@@ -35,7 +46,7 @@ class NumbaPhysics:
     def observe(self, pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
         """`lga.env.physics.observe`."""
         b, n = pos.shape[:2]
-        obs, obs_np = numpy_backed((b, n, self.config.obs_dim), self.np_dtype)
+        obs, obs_np = new_buffer((b, n, self.config.obs_dim), self.np_dtype)
         kernels.observe_kernel(pos.numpy(), vel.numpy(), obs_np)
         return obs
 
@@ -43,9 +54,9 @@ class NumbaPhysics:
              goals: torch.Tensor, assignment: torch.Tensor) -> Step:
         """`lga.env.physics.step`, into new tensors."""
         b, n = pos.shape[:2]
-        (p, p_np), (v, v_np), (o, o_np), (r, r_np) = (
-            numpy_backed((b, n, *tail), self.np_dtype) for tail in ((2,), (2,), (self.config.obs_dim,), ()))
-        hits, hits_np = numpy_backed((b, n), np.dtype(np.int64))
+        shapes = ((b, n, 2), (b, n, 2), (b, n, self.config.obs_dim), (b, n))
+        (p, p_np), (v, v_np), (o, o_np), (r, r_np) = (new_buffer(s, self.np_dtype) for s in shapes)
+        hits, hits_np = new_buffer((b, n), np.dtype(np.int64))
         clipped = np.empty((b, n, 2), self.np_dtype)  # written, not returned (`recorder` keeps it)
         kernels.step_kernel(pos.numpy(), vel.numpy(), action.numpy(), goals.numpy(),
                             assignment.numpy(), self.params, self.tile, p_np, v_np, clipped, o_np,

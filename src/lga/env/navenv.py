@@ -27,7 +27,6 @@ import numpy as np
 import torch
 
 from lga.config import EnvConfig
-from lga.env import buffers
 from lga.env.backend import Physics, Record, TorchPhysics
 from lga.env.fast import NumbaPhysics
 from lga.env.physics import assigned_goal, contacts, goal_distance
@@ -276,7 +275,7 @@ class NavEnv:
         b, n, k, h, d = self.batch_size, cfg.n_agents, cfg.n_goals, cfg.horizon, cfg.obs_dim
 
         def empty(*shape: int, dtype: torch.dtype = self.dtype) -> torch.Tensor:
-            return buffers.empty(shape, dtype, self.device)  # huge pages for large records
+            return torch.empty(shape, dtype=dtype, device=self.device)
 
         record = Record(obs=empty(h + 1, b, n, d), action=empty(h, b, n, 2),
                         pos=empty(h + 1, b, n, 2), vel=s.vel.clone(), reward=empty(h, b, n),
