@@ -12,15 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import lga.methods.chain as chain
-from lga.methods.chain import (
-    EPS_FLOOR,
-    chain_log_joint,
-    chain_posterior,
-    chain_viterbi,
-    segment_chain_posterior,
-    switch_rate_m_step,
-)
+import lga.methods.segments as segments
+from lga.methods.chain import EPS_FLOOR, chain_log_joint, chain_posterior, chain_viterbi, switch_rate_m_step
 from lga.methods.lga import assignment_posterior, injective_maps, sinkhorn_posterior
+from lga.methods.segments import segment_chain_posterior
 
 TINY = [(2, 2, 4), (2, 3, 3), (3, 3, 3)]  # (N, K, H): 16, 216 and 216 whole chains
 
@@ -224,46 +219,6 @@ def test_ragged_episodes_learn_eps_from_their_real_steps_only(method, monkeypatc
     assert learner.eps == pytest.approx(switches / (lengths - 1).sum(), rel=1e-5)
 
 
-def test_rescore_every_scores_settled_episodes_only_every_few_e_steps(monkeypatch):
-    # 20 episodes: 14 with a clear planted map (they settle), 6 ambiguous ones (they never do).
-    import lga.methods.lga as lga_module
-    from lga.config import preset_config
-    from lga.methods import make_method
-    from lga.methods.base import TrainingData
-
-    m, h, n, k, eps = 20, 6, 3, 3, 0.01
-    paths = simulate_paths(m, h, n, k, 0.0, seed=1)
-    log_lik = planted(paths, k, sep=8.0, noise=0.3, seed=2)
-    log_lik[14:] = planted(paths[14:], k, sep=0.2, noise=0.3, seed=3)
-    data = TrainingData(obs=torch.zeros(m * h, n, 4), goals=torch.zeros(m * h, k, 2),
-                        actions=torch.zeros(m * h, n, 2), n_episodes=m, horizon=h)
-    scored: list[int] = []
-
-    def fake_log_likelihood(model, d):
-        scored.append(d.n_episodes)
-        return (log_lik if d.n_episodes == m else log_lik[~settled_before]).flatten(0, 1).float()
-
-    monkeypatch.setattr(lga_module, "log_likelihood", fake_log_likelihood)
-    learner = make_method(preset_config("lga", switch_rate=eps, learn_switch_rate=False, rescore_every=3,
-                                        outlier_rate=0.0), None)  # type: ignore[arg-type]
-    settled_before = torch.zeros(m, dtype=torch.bool)
-    full = chain_posterior(log_lik.float().double(), eps)  # what the E-step sees: float32 log pi
-    out = [learner.assign(None, data, 1)]  # full: nothing has settled yet
-    settled_before = learner.settled.clone()
-    out.append(learner.assign(None, data, 2))  # the unchanged sure ones settle here ...
-    settled_before = learner.settled.clone()
-    assert settled_before[:14].all() and not settled_before[14:].any()
-    out.append(learner.assign(None, data, 3))  # ... and are left out of this E-step
-    assert scored == [m, m, 6]
-    assert [a.complete for a in out] == [True, True, False] and out[2].extras["rescored"] == 6 / m
-    lam = out[2].weights.view(m, h, n, k).double()
-    assert torch.equal(lam[:14], torch.nn.functional.one_hot(full.lam[:14].argmax(-1), k).double())
-    assert torch.allclose(lam[14:], full.lam[14:], atol=1e-7)  # scored afresh (float32 weights)
-    assert out[2].log_evidence == pytest.approx(full.log_evidence, rel=1e-12)
-    learner.assign(None, data, 4)  # every rescore_every-th E-step scores them all again
-    assert scored[-1] == m
-
-
 def test_em_on_static_data_drives_eps_to_the_floor_and_the_tied_posterior():
     m, h, n, k = 50, 10, 3, 3
     paths = simulate_paths(m, h, n, k, 0.0, seed=9)
@@ -346,16 +301,16 @@ def test_segment_route_agrees_with_the_exact_chain_on_planted_switches(n, k):
 def test_scaled_sinkhorn_is_log_space_sinkhorn_and_falls_back_where_a_column_underflows():
     price = torch.zeros(30, 5, dtype=torch.float64)
     log_a = random_log_lik((30, 5, 5), seed=17)
-    scaled = chain._sinkhorn_scaled(log_a, price, 30, 1e-6)  # no underflow: no fallback
-    reference = chain._sinkhorn_log(log_a, price, 30, 1e-6)
+    scaled = segments._sinkhorn_scaled(log_a, price, 30, 1e-6)  # no underflow: no fallback
+    reference = segments._sinkhorn_log(log_a, price, 30, 1e-6)
     assert torch.isfinite(scaled).all()
     assert torch.allclose(torch.softmax(log_a + scaled[:, None], -1),
                           torch.softmax(log_a + reference[:, None], -1), atol=1e-6)
     extreme = random_log_lik((30, 5, 5), seed=17, scale=1e4)  # whole columns of exp underflow
-    assert not torch.isfinite(chain._sinkhorn_scaled(extreme, price, 30, 1e-6)).all()
-    fitted, log_perm = chain._sinkhorn_bethe(extreme, price, 30, 1e-6)
+    assert not torch.isfinite(segments._sinkhorn_scaled(extreme, price, 30, 1e-6)).all()
+    fitted, log_perm = segments._sinkhorn_bethe(extreme, price, 30, 1e-6)
     assert torch.isfinite(fitted).all() and torch.isfinite(log_perm).all()
-    reference = chain._sinkhorn_log(extreme, price, 30, 1e-6)
+    reference = segments._sinkhorn_log(extreme, price, 30, 1e-6)
     assert torch.allclose(torch.softmax(extreme + fitted[:, None], -1),
                           torch.softmax(extreme + reference[:, None], -1), atol=1e-6)
 

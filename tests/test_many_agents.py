@@ -21,11 +21,12 @@ from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.env.arenas import scaled_arena, scaled_env_config
 from lga.env.policy_inputs import all_goal_inputs
-from lga.methods import chain
+from lga.m_step import fixed_updates
+from lga.methods import chain, segments
 from lga.methods.base import TrainingData, log_likelihood, uniform_weights
 from lga.methods.candidates import coverage, nearest_goals
 from lga.models import GaussianPolicy
-from lga.trainer import fixed_updates, most_em_steps, train
+from lga.trainer import most_em_steps, train
 
 
 def weights_bytes(model: torch.nn.Module) -> bytes:
@@ -158,7 +159,7 @@ def brute_force_one_reset(log_lik: torch.Tensor, eps: float) -> tuple[torch.Tens
 def test_one_reset_chain_is_the_chain_restricted_to_one_reset():
     torch.manual_seed(3)
     log_lik = torch.randn(3, 4, 2, 3, dtype=torch.float64)  # [M, H, N, K]
-    lam, log_evidence, switches = chain.one_reset_chain_posterior(log_lik, 0.2, exact_segments=True)
+    lam, log_evidence, switches = segments.one_reset_chain_posterior(log_lik, 0.2, exact_segments=True)
     for e in range(3):
         ref_lam, ref_ev, ref_sw = brute_force_one_reset(log_lik[e], 0.2)
         assert torch.allclose(lam[e], ref_lam, atol=1e-12)
@@ -168,7 +169,7 @@ def test_one_reset_chain_is_the_chain_restricted_to_one_reset():
 def test_one_reset_chain_with_two_steps_is_the_exact_chain():
     torch.manual_seed(4)
     log_lik = torch.randn(5, 2, 3, 4, dtype=torch.float64) * 2
-    for ours, exact in zip(chain.one_reset_chain_posterior(log_lik, 0.1, exact_segments=True),
+    for ours, exact in zip(segments.one_reset_chain_posterior(log_lik, 0.1, exact_segments=True),
                            chain.exact_chain_posterior(log_lik, 0.1), strict=True):
         assert torch.allclose(ours, exact, atol=1e-12)
 
@@ -227,11 +228,11 @@ def test_more_goals_than_agents_train_and_evaluate_end_to_end(tmp_path):
     assert main(["evaluate", str(run), "--episodes", "3"]) == 0
 
 
-def test_up_to_prune_above_goals_every_goal_is_scored_beyond_it_the_nearest_c(many):
+def test_up_to_eight_goals_every_goal_is_scored_beyond_it_the_nearest_c(many):
     cfg = preset_config("lga")
     assert (cfg.candidate_count(8), cfg.candidate_count(9), cfg.candidates) == (None, 4, 4)
     small = dict(iterations=2, max_iterations=2, steps_per_iteration=20, model=ModelConfig(hidden=16))
-    exact = train(many, preset_config("lga", prune_above=9, **small))  # K = 9: every goal
+    exact = train(many, preset_config("lga", candidates=9, **small))  # all 9 of K = 9
     pruned = train(many, preset_config("lga", **small))  # K = 9 > 8: the 4 nearest
     unpruned = train(many, preset_config("lga", candidates=None, **small))
     assert weights_bytes(exact.model) == weights_bytes(unpruned.model) != weights_bytes(pruned.model)
