@@ -2,10 +2,10 @@
 versions lga records: v4 (mpe2 1.2.0, the venv's) in this process and v3 (mpe2 1.1.1, which
 `make venv` installs into .venv/mpe2-1.1.1) in a child process.
 
-For N = 2, 3 and 5 agents and both step implementations (the fused numba kernels and the torch
-formulation): positions and velocities to 1e-9, contact indicators exactly. v3 and v4 at v4's
-defaults agree bit for bit, on scripted scenes and on the envs' own seeded scenes with discrete
-actions (observations, rewards, terminations, truncations): what lets `lga record --env
+For N = 2, 3 and 5 agents and both backends (the compiled numba step and the torch reference,
+lga.env.physics): positions and velocities to 1e-9, contact indicators exactly. v3 and v4 at
+v4's defaults agree bit for bit, on scripted scenes and on the envs' own seeded scenes with
+discrete actions (observations, rewards, terminations, truncations): what lets `lga record --env
 simple_spread_v3` build v3 from v4 on mpe2 1.2.0 (lga.data.spread).
 """
 
@@ -23,7 +23,8 @@ import pytest
 import torch
 
 from lga.config import EnvConfig
-from lga.env.navenv import NavEnv, to_mpe2_action
+from lga.env.navenv import NavEnv
+from lga.env.physics import to_mpe2_action
 
 HORIZON = 25
 EPISODES = {2: 80, 3: 100, 5: 40}  # per N; crowded halves make every N collide often
