@@ -32,7 +32,15 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         state: tensors, numbers, strings, lists and dicts of them (what weights_only loads).
     """
     with atomic_write(path) as f, interrupts_deferred():  # Ctrl-C drops the write, as a kill would
-        torch.save(state, f)
+        try:
+            torch.save(state, f)
+        except RuntimeError as e:
+            # torch's zip writer reports a failed write (a full disk, a file size limit) as a
+            # RuntimeError; the OSError it came from names the errno the CLI explains.
+            cause = e.__context__
+            if isinstance(cause, OSError):
+                raise cause from None
+            raise
 
 
 def _load_torch_file(path: Path, what: str) -> dict[str, Any]:

@@ -99,7 +99,7 @@ def check_assignment(z: torch.Tensor, n_goals: int, name: str) -> None:
         raise ValueError(f"{name} must give each agent a distinct goal index in [0, {n_goals})")
 
 
-def _batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) -> torch.Tensor:
+def batched(value: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype) -> torch.Tensor:
     """`value` as a tensor of `shape`, broadcast from shape[1:] (one value for every episode)."""
     t = torch.as_tensor(np.asarray(value), dtype=dtype)
     if tuple(t.shape) == shape[1:]:
@@ -147,7 +147,7 @@ def schedule_plan(schedule: Schedule, batch: int, config: EnvConfig,
     ends = [*steps[1:], h]
     for (step, z), end in zip(entries, ends, strict=True):
         name = f"{what} at step {step}"
-        z_b = _batched(z, (batch, n), name, torch.long)
+        z_b = batched(z, (batch, n), name, torch.long)
         check_assignment(z_b, k, name)
         plan[step:end] = z_b
     return plan
@@ -170,6 +170,7 @@ def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> li
             refuses.
     """
     example = "e.g. 0:2,0,1;12:0,2,1 (agents take goals 2,0,1 from step 0 and 0,2,1 from step 12)"
+    shown = text if len(text) <= 60 else f"{text[:40]}...({len(text)} characters)"
     schedule: list[tuple[int, list[int]]] = []
     for part in text.split(";"):
         start, sep, goals = part.partition(":")
@@ -178,15 +179,15 @@ def parse_schedule(text: str, config: EnvConfig, flag: str = "--schedule") -> li
                 raise ValueError
             schedule.append((int(start), [int(v) for v in goals.split(",")]))
         except ValueError:
-            raise InputError(f"{flag} {text!r}: write STEP:GOAL,GOAL,...;STEP:..., {example}") from None
+            raise InputError(f"{flag} {shown!r}: write STEP:GOAL,GOAL,...;STEP:..., {example}") from None
     for step, z in schedule:
         if len(z) != config.n_agents:
-            raise InputError(f"{flag} {text!r}: step {step} gives {len(z)} goal indices; give one per "
+            raise InputError(f"{flag} {shown!r}: step {step} gives {len(z)} goal indices; give one per "
                              f"agent ({config.n_agents})")
     try:
         schedule_plan(schedule, 1, config, what="the schedule")
     except ValueError as e:
-        raise InputError(f"{flag} {text!r}: {e}") from None
+        raise InputError(f"{flag} {shown!r}: {str(e)[:200]}") from None
     return schedule
 
 
@@ -302,7 +303,7 @@ class Moving(Dynamics):
         angle = 2 * math.pi * torch.rand(b, k, generator=g, dtype=torch.float64)
         vel = speed[..., None] * torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1)  # [B, K, 2]
         if options.get("landmark_vel") is not None:
-            vel = _batched(options["landmark_vel"], (b, k, 2), "options['landmark_vel']", torch.float64)
+            vel = batched(options["landmark_vel"], (b, k, 2), "options['landmark_vel']", torch.float64)
         self.velocity = vel.to(device=self.device, dtype=self.dtype)  # [B, K, 2] units/s
 
     def _move(self, goals: torch.Tensor) -> torch.Tensor:
