@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from lga.data.dataset import ZIP_DATE, checksum
+from lga.data.format import ZIP_DATE, checksum
 
 # ------------------------------------------------------------------------------------ CRC-32 math
 

@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from lga.config import EnvConfig, ModelConfig, preset_config
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.data.generate import CHUNK, chunk_seeds, generate_demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv

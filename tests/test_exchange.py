@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from lga.cli.main import main
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
 from lga.data.exchange import from_minari, per_agent_trajectories, save_flat, to_minari
+from lga.data.format import checksum
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 

@@ -16,7 +16,7 @@ import torch
 
 from lga.cli.main import main
 from lga.config import ModelConfig
-from lga.data.dataset import checksum
+from lga.data.format import checksum
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.experiments.grid import DATA_SEED_OFFSET, GridConfig

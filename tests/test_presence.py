@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from lga.config import TrainConfig
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.errors import InputError
 from lga.m_step import flat_adam, m_step
 from lga.methods.base import TrainingData, log_likelihood

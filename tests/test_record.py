@@ -11,7 +11,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from lga.config import EnvConfig
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.data.record import episode_seeds, record
 from lga.data.spread import SpreadController, agent_positions, landmarks, make_env
 from lga.env.expert import PDExpert

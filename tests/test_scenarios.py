@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from lga.config import SCENARIOS, EnvConfig, scenario_config
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.data.generate import generate_demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from lga.cli.main import main
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 
 V3_PATH = Path(sys.prefix) / mpe2_reference.MPE2_V3
 TINY = ["--iterations", "2", "--max-iterations", "none", "--steps-per-iteration", "10", "--hidden", "8",

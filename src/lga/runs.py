@@ -30,7 +30,8 @@ import torch
 from lga import __version__
 from lga.checkpoints import RETRAIN, load_model_state
 from lga.config import EnvConfig, ExpertConfig, ModelConfig, TrainConfig
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.data.reader import gib
 from lga.errors import InputError
 from lga.io import atomic_write, temp_files

@@ -22,7 +22,8 @@ from tqdm import tqdm
 
 from lga.checkpoints import load_checkpoint, save_checkpoint, save_model
 from lga.config import Device, TrainConfig
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.errors import InputError
 from lga.io import sweep_temp
 from lga.lock import hold

@@ -12,7 +12,8 @@ from dataclasses import replace
 import torch
 
 from lga.config import ModelConfig, preset_config
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.data.generate import generate_demonstrations
 from lga.trainer import train
 

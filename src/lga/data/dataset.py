@@ -11,17 +11,13 @@ for evaluation only, and every learner receives `unlabeled()` data, a copy witho
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
-import zipfile
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lga.data.reader import read_archive
+from lga.data.format import FILE_KEYS, FORMAT_VERSION, read_file, write_file
 from lga.data.validation import (
     MAX_ACTIONS,
     check_actions,
@@ -38,50 +34,10 @@ from lga.data.validation import (
     zero_padding,
 )
 from lga.errors import InputError
-from lga.io import atomic_write
-
-FORMAT_VERSION = 2  # what `save` writes; format-1 files are read, never written
-
-
-READABLE_VERSIONS = (1, 2)
-
-
-V1_ARRAYS = ("observations", "actions", "goals", "rewards", "assignments")
-
-
-REQUIRED = ("observations", "actions", "goals")
-
-
-EVALUATION_ONLY = ("assignments",)
-
-
-ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same data gives the same bytes
-
 
 # What a format-1 dataset lacks, for the note `lga inspect`, `train` and `export` print.
 V1_LACKS = ("the final observation", "terminations and truncations", "agent positions (read from "
             "observations[..., 2:4], lga's layout)", "episode lengths")
-
-
-def checksum(arrays: dict[str, np.ndarray]) -> str:
-    """SHA-256 over every array's name, dtype, shape and bytes, in name order.
-
-    Args:
-        arrays: {entry name: array}, as `Demonstrations.arrays()` gives them.
-
-    Returns:
-        The hex digest (64 characters); the same arrays give the same digest on any machine.
-    """
-    h = hashlib.sha256()
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        try:  # the bytes of a.tobytes(), without the copy
-            raw: Any = a.reshape(-1).view(np.uint8)
-        except (TypeError, ValueError):  # object arrays (hostile input): copy
-            raw = a.tobytes()
-        h.update(raw)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -446,19 +402,10 @@ class Demonstrations:
                              "which lga reads but no longer writes; train on its file as it is, or "
                              "regenerate the data")
         arrays = self.arrays()
-        meta = {**self.metadata, "format_version": self.version, "sha256": checksum(arrays),
-                "arrays": {k: {"shape": list(v.shape), "dtype": v.dtype.str} for k, v in arrays.items()},
-                "evaluation_only": list(EVALUATION_ONLY)}
+        meta = {**self.metadata, "format_version": self.version}
         if self.n_actions is not None:
             meta["n_actions"] = self.n_actions
-        with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as zf:
-            for name, arr in arrays.items():
-                buf = io.BytesIO()
-                np.lib.format.write_array(buf, arr, allow_pickle=False)
-                zf.writestr(zipfile.ZipInfo(f"{name}.npy", ZIP_DATE), buf.getvalue(),
-                            compress_type=zipfile.ZIP_DEFLATED)
-            zf.writestr(zipfile.ZipInfo("metadata.json", ZIP_DATE),
-                        json.dumps(meta, indent=2, sort_keys=True), compress_type=zipfile.ZIP_DEFLATED)
+        write_file(path, arrays, meta)
         return path
 
     @classmethod
@@ -475,32 +422,11 @@ class Demonstrations:
         Returns:
             The dataset (format 1 or 2, as written).
         """
-        path = Path(path)
-        if not path.exists():
-            raise InputError(f"{field} {path}: no such file; create one with `lga generate --out {path}`")
-        if path.is_dir():
-            raise InputError(f"{field} {path}: is a folder; give the dataset file (.npz)")
-        if not path.is_file():
-            raise InputError(f"{field} {path}: not a regular file; give the dataset file (.npz)")
+        meta, arrays = read_file(path, field)
+        version = meta["format_version"]
         where = f"{field} {path}"
-        with open(path, "rb") as fp:
-            meta, arrays = read_archive(fp, where)
-        version = meta.get("format_version")
-        if version not in READABLE_VERSIONS or isinstance(version, bool):
-            raise InputError(f"{where}: format_version {version!r}, this lga reads "
-                             f"{' and '.join(map(str, READABLE_VERSIONS))}; regenerate the file with "
-                             "this lga")
-        if version == 1:  # entries format 1 did not know are never read, as before
-            arrays = {k: v for k, v in arrays.items() if k in V1_ARRAYS}
-        for name in REQUIRED:
-            if name not in arrays:
-                raise InputError(f"{where}: array {name!r} missing; see docs/dataset-format.md")
-        if checksum(arrays) != meta.get("sha256"):
-            raise InputError(f"{where}: checksum mismatch, the arrays were altered or corrupted; "
-                             "regenerate the file")
         n_actions = meta.get("n_actions") if version == 2 else None
-        meta = {k: v for k, v in meta.items() if k not in ("sha256", "arrays", "format_version",
-                                                           "evaluation_only", "n_actions")}
+        meta = {k: v for k, v in meta.items() if k not in FILE_KEYS}
         extra: dict[str, Any] = {} if version == 1 else {
             "positions": arrays.get("positions"), "features": arrays.get("features"),
             "terminations": arrays.get("terminations"), "truncations": arrays.get("truncations"),

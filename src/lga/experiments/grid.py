@@ -31,7 +31,8 @@ from lga.config import (
     preset_config,
     scenario_config,
 )
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.errors import InputError
 
 PAPER_DEMOS = (500, 1500, 2500, 3500)

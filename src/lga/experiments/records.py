@@ -18,7 +18,8 @@ from lga.config import (
     PRESETS,
     Scenario,
 )
-from lga.data.dataset import Demonstrations, checksum
+from lga.data.dataset import Demonstrations
+from lga.data.format import checksum
 from lga.errors import InputError
 from lga.experiments.grid import Cell, GridConfig, _jsonable, dataset_path, record_path
 from lga.io import atomic_write, sweep_temp
