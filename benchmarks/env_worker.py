@@ -83,7 +83,11 @@ def rollout_episodes(env: Any, actions: list[torch.Tensor]) -> Runner:
 
 def build(kind: str, n: int, batch: int, seed: int) -> Runner:
     from lga.config import EnvConfig
-    from lga.env.navenv import NavEnv
+
+    try:
+        from lga.env.navenv import NavEnv
+    except ImportError:  # a ref from before lga.env was a package
+        from lga.env import NavEnv  # type: ignore[no-redef]
 
     env = NavEnv(EnvConfig(n_agents=n, n_goals=n, horizon=HORIZON), batch_size=batch)
     actions = random_actions(batch, n, seed)
