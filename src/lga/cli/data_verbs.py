@@ -28,12 +28,6 @@ from lga.options import apply, given
 def cmd_generate(args: argparse.Namespace) -> None:
     """`lga generate`: expert demonstrations in lga's env (a scenario's recommended K and H where
     not given), written to --out and summarised.
-
-    Args:
-        args: the parsed options of `lga generate`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.data.generate import generate_demonstrations
 
@@ -66,12 +60,6 @@ def cmd_record(args: argparse.Namespace) -> None:
     """Record demonstrations from a PettingZoo env through `lga.data.record`: lga's own env with the
     PD expert, or mpe2's simple_spread (v3, or v4 with its partial observability; discrete
     actions) with lga.data.spread's controller.
-
-    Args:
-        args: the parsed options of `lga record`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga import __version__
     from lga.data.record import record
@@ -126,14 +114,7 @@ def cmd_record(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
-    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.data.exchange).
-
-    Args:
-        args: the parsed options of `lga export`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
-    """
+    """A dataset as a Minari dataset, or as flat per-agent trajectories (lga.data.exchange)."""
     from lga.data.dataset import Demonstrations
     from lga.data.exchange import check_minari_root, save_flat, to_minari
 
@@ -188,12 +169,6 @@ def export_run_policy(args: argparse.Namespace) -> None:
 def cmd_import(args: argparse.Namespace) -> None:
     """A Minari dataset laid out as `lga export --to minari` writes it, or one team of a kloppy
     tracking file (lga.sports.importer_cli), as an lga dataset file.
-
-    Args:
-        args: the parsed options of `lga import`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.data.exchange import check_minari_root, from_minari
 
@@ -212,14 +187,7 @@ def cmd_import(args: argparse.Namespace) -> None:
 
 
 def cmd_inspect(args: argparse.Namespace) -> None:
-    """`lga inspect FILE`: a dataset's summary, or a run folder's state (describe_run).
-
-    Args:
-        args: the parsed options of `lga inspect`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
-    """
+    """`lga inspect FILE`: a dataset's summary, or a run folder's state (describe_run)."""
     from lga.data.dataset import Demonstrations
 
     path = Path(args.file)

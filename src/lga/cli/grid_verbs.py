@@ -68,12 +68,6 @@ def grid_config(args: argparse.Namespace, base: Any) -> Any:
 def cmd_reproduce(args: argparse.Namespace) -> None:
     """`lga reproduce`: run the grid(s) into --out, print the summary table and, unless
     --no-plot, write the figures.
-
-    Args:
-        args: the parsed options of `lga reproduce`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.experiments.runner import reproduce
     from lga.experiments.tables import markdown_table, summarise
@@ -99,12 +93,6 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
 def cmd_plot(args: argparse.Namespace) -> None:
     """`lga plot RESULTS`: the figures of a results folder (lga.plots.figures.plot_all), or of
     one run folder its learning curves (lga.plots.curves).
-
-    Args:
-        args: the parsed options of `lga plot`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.plots.curves import is_run_folder, plot_learning_curves
 

@@ -354,14 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    """The main job on its embedded default: the quick grid, its table and the figures.
-
-    Args:
-        args: the parsed options of `lga demo` (--out and --workers).
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
-    """
+    """The main job on its embedded default: the quick grid, its table and the figures."""
     cmd_reproduce(build_parser().parse_args(
         ["reproduce", "--quick", "--out", args.out, "--workers", str(args.workers)]))
 

@@ -91,12 +91,6 @@ def resumed_arguments(args: argparse.Namespace, out: Path) -> TrainConfig | None
 def cmd_train(args: argparse.Namespace) -> None:
     """`lga train`: train a method on --data into the run folder --out (resuming or replacing it
     as --resume / --force say), holding the folder's lock, and print what it reached.
-
-    Args:
-        args: the parsed options of `lga train`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.data.dataset import Demonstrations
     from lga.evaluation import label_monitor
@@ -220,12 +214,6 @@ def training_report(result: Any, cfg: TrainConfig, out: Path) -> list[str]:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """`lga evaluate RUN`: Section 4's protocol in the run's environment (or --builtin-env),
     printed or as --json.
-
-    Args:
-        args: the parsed options of `lga evaluate`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     from lga.evaluation import evaluate
     from lga.runs import load_run, run_env
@@ -267,12 +255,6 @@ def _shown(text: str, most: int = 60) -> str:
 def cmd_infer(args: argparse.Namespace) -> None:
     """`lga infer RUN`: the run's goal weights lambda [M, H, N, K] on --data, saved as
     --out (.npz, key "posterior"), with the accuracy where the data has labels.
-
-    Args:
-        args: the parsed options of `lga infer`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
     """
     import numpy as np
 
@@ -324,14 +306,7 @@ def cmd_infer(args: argparse.Namespace) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> None:
-    """`lga render RUN`: a GIF of one episode of the run's decoder in its environment.
-
-    Args:
-        args: the parsed options of `lga render`.
-
-    Raises:
-        InputError: bad options or files (main prints it on one line and exits 2).
-    """
+    """`lga render RUN`: a GIF of one episode of the run's decoder in its environment."""
     from lga.plots.render import render_gif
     from lga.runs import load_run, run_env
 
