@@ -162,6 +162,16 @@ def _debug_option(p: argparse.ArgumentParser) -> None:
                    help="show the traceback of an error (also: LGA_DEBUG=1)")
 
 
+def _dataset_output_options(p: argparse.ArgumentParser, seed_help: str) -> None:
+    """The options of a verb that writes demonstrations: --episodes, --seed, --out, --force, --quiet."""
+    p.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
+                   help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
+    p.add_argument("--seed", type=_seed(), default=0, help=f"{seed_help} (default: 0)")
+    p.add_argument("--out", required=True, help="dataset file to write (.npz)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The `lga` parser: one subcommand per verb, each with its options (many derived from the
     config dataclasses) and `func` set to its cmd_* function.
@@ -176,12 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     g = sub.add_parser("generate", help="write expert demonstrations to a dataset file")
-    g.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
-                   help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
-    g.add_argument("--seed", type=_seed(), default=0, help="dataset seed (default: 0)")
-    g.add_argument("--out", required=True, help="dataset file to write (.npz)")
-    g.add_argument("--force", action="store_true", help="overwrite an existing --out file")
-    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    _dataset_output_options(g, "dataset seed")
     g.add_argument("--obs", choices=("vector", "image"), default="vector",
                    help="vector: lga's observation (default); image: each agent's egocentric "
                         "view (lga.env.images.ImageView) of the other agents and the arena "
@@ -198,12 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lga: lga's env (PettingZoo adapter) with the PD expert; simple_spread_v3 / v4: "
                          "mpe2's, discrete actions, lga.data.spread's scripted controller (needs "
                          "lga[mpe2]; v4 mpe2 >= 1.2.0)")
-    rc.add_argument("--episodes", type=_int_at_least("--episodes", 1, MAX_GENERATE), default=500,
-                    help=f"number of demonstrations M, at most {MAX_GENERATE} (default: 500)")
-    rc.add_argument("--seed", type=_seed(), default=0, help="recording seed (default: 0)")
-    rc.add_argument("--out", required=True, help="dataset file to write (.npz)")
-    rc.add_argument("--force", action="store_true", help="overwrite an existing --out file")
-    rc.add_argument("--quiet", action="store_true", help="no progress bar")
+    _dataset_output_options(rc, "recording seed")
     _threads_option(rc)
     add_fields(rc.add_argument_group("environment (lga; simple_spread_v3 reads --agents, --horizon)"),
                EnvConfig)

@@ -113,30 +113,12 @@ def assigned_landmarks(env: Any, assignment: dict[str, int] | list[int]) -> Any:
 
 
 def landmarks(env: Any, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """The goal set G^t: every landmark's position  [K, 2].
-
-    Args:
-        env: an mpe2 spread env (read through env.unwrapped.world).
-        observations: not read.
-        infos: not read.
-
-    Returns:
-        [K, 2] float64 landmark positions.
-    """
+    """The goal set G^t: every landmark's position  [K, 2]."""
     return np.stack([lm.state.p_pos for lm in env.unwrapped.world.landmarks])
 
 
 def agent_positions(env: Any, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """Each agent's position, in the landmarks' coordinates  [N, 2].
-
-    Args:
-        env: an mpe2 spread env (read through env.unwrapped.world).
-        observations: not read.
-        infos: not read.
-
-    Returns:
-        [N, 2] float64 agent positions.
-    """
+    """Each agent's position, in the landmarks' coordinates  [N, 2]."""
     return np.stack([ag.state.p_pos for ag in env.unwrapped.world.agents])
 
 

@@ -287,44 +287,17 @@ class NavParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
 
 
 def nav_goals(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.data.record`).
-
-    Args:
-        env: the adapter being recorded.
-        observations: the observations just returned (not read: read from the simulator).
-        infos: the infos just returned (not read).
-
-    Returns:
-        [K, 2] copy of the landmark positions.
-    """
+    """The goal set G^t of the env now  [K, 2] (a `goals_fn` for `lga.data.record`)."""
     return env._numpy(env.core.state.goals[0])
 
 
 def nav_positions(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.data.record`).
-
-    Args:
-        env: the adapter being recorded.
-        observations: the observations just returned (not read: read from the simulator).
-        infos: the infos just returned (not read).
-
-    Returns:
-        [N, 2] copy of the positions.
-    """
+    """Every agent's position now  [N, 2] (a `positions_fn` for `lga.data.record`)."""
     return env._numpy(env.core.state.pos[0])
 
 
 def nav_assignment(env: NavParallelEnv, observations: dict[str, Any], infos: dict[str, Any]) -> np.ndarray:
-    """z^t, read from the simulator by the recorder that runs it (the hidden label).
-
-    Args:
-        env: the adapter being recorded.
-        observations: the observations just returned (not read: read from the simulator).
-        infos: the infos just returned (not read).
-
-    Returns:
-        [N] int64 copy of the assignment (evaluation only).
-    """
+    """z^t, read from the simulator by the recorder that runs it (the hidden label)."""
     return env.core.state.assignment[0].cpu().numpy().copy()
 
 
