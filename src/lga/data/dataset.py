@@ -11,17 +11,13 @@ for evaluation only, and every learner receives `unlabeled()` data, a copy witho
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
-import zipfile
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lga.data.reader import read_archive
+from lga.data.format import FILE_KEYS, FORMAT_VERSION, read_file, write_file
 from lga.data.validation import (
     MAX_ACTIONS,
     check_actions,
@@ -38,50 +34,10 @@ from lga.data.validation import (
     zero_padding,
 )
 from lga.errors import InputError
-from lga.io import atomic_write
-
-FORMAT_VERSION = 2  # what `save` writes; format-1 files are read, never written
-
-
-READABLE_VERSIONS = (1, 2)
-
-
-V1_ARRAYS = ("observations", "actions", "goals", "rewards", "assignments")
-
-
-REQUIRED = ("observations", "actions", "goals")
-
-
-EVALUATION_ONLY = ("assignments",)
-
-
-ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same data gives the same bytes
-
 
 # What a format-1 dataset lacks, for the note `lga inspect`, `train` and `export` print.
 V1_LACKS = ("the final observation", "terminations and truncations", "agent positions (read from "
             "observations[..., 2:4], lga's layout)", "episode lengths")
-
-
-def checksum(arrays: dict[str, np.ndarray]) -> str:
-    """SHA-256 over every array's name, dtype, shape and bytes, in name order.
-
-    Args:
-        arrays: {entry name: array}, as `Demonstrations.arrays()` gives them.
-
-    Returns:
-        The hex digest (64 characters); the same arrays give the same digest on any machine.
-    """
-    h = hashlib.sha256()
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        try:  # the bytes of a.tobytes(), without the copy
-            raw: Any = a.reshape(-1).view(np.uint8)
-        except (TypeError, ValueError):  # object arrays (hostile input): copy
-            raw = a.tobytes()
-        h.update(raw)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -104,6 +60,7 @@ class Demonstrations:
     terminations: np.ndarray | None = None  # [M, H, N] bool (format 2)
     truncations: np.ndarray | None = None  # [M, H, N] bool (format 2)
     lengths: np.ndarray | None = None  # [M] int64: steps of each episode; the rest is padding
+    present: np.ndarray | None = None  # [M, H, N] bool: agent i was observed at step t (None: always)
     n_actions: int | None = None  # discrete actions: the size of the action space
     version: int = FORMAT_VERSION
 
@@ -112,7 +69,8 @@ class Demonstrations:
                     assignments: Any = None, rewards: Any = None,
                     metadata: dict[str, Any] | None = None, *, positions: Any = None,
                     features: Any = None, terminations: Any = None, truncations: Any = None,
-                    lengths: Any = None, n_actions: int | None = None) -> Demonstrations:
+                    lengths: Any = None, n_actions: int | None = None,
+                    present: Any = None) -> Demonstrations:
         """Validate plain arrays (docs/dataset-format.md) and wrap them.
 
         Args:
@@ -133,6 +91,8 @@ class Demonstrations:
             lengths: optional [M] steps of each episode, for episodes of different lengths
                 (steps from `lengths[m]` on are padding, masked out of training).
             n_actions: the number of discrete actions (required with discrete actions).
+            present: optional [M, H, N] bools: False where agent i was not observed at step t
+                (its observation and action there are placeholders: no evidence, no training).
 
         Returns:
             The validated dataset; a bad array is an InputError naming it.
@@ -149,7 +109,8 @@ class Demonstrations:
         if k < 1:
             raise InputError(f"goals: K={k}; need at least one goal per step")
         extras = {"positions": positions, "features": features, "terminations": terminations,
-                  "truncations": truncations, "lengths": lengths, "n_actions": n_actions}
+                  "truncations": truncations, "lengths": lengths, "n_actions": n_actions,
+                  "present": present}
         if obs.shape[:3] == (m, h, n):  # H observations: the format-1 layout
             given = [name for name, v in extras.items() if v is not None]
             if given:
@@ -181,6 +142,8 @@ class Demonstrations:
         trunc = None if truncations is None else \
             check_flags("truncations", check_array("truncations", truncations))
         check_shape("truncations", trunc, (m, h, n), "[M, H, N]")
+        seen = None if present is None else check_flags("present", check_array("present", present))
+        check_shape("present", seen, (m, h, n), "[M, H, N], one flag per step and agent")
         term = np.zeros((m, h, n), dtype=bool) if term is None else term
         trunc = default_ends(m, h, n, length, term) if trunc is None else trunc
         check_ends(term, trunc, length)
@@ -200,11 +163,11 @@ class Demonstrations:
         rew, z, meta = cls._common(m, h, n, k, assignments, rewards, metadata)
         if length is not None:  # padding holds zeros, so equal data has equal checksums
             obs, gl, act = (zero_padding(a, length, a.shape[1] - h) for a in (obs, gl, act))
-            pos, feat, rew, z = (None if a is None else zero_padding(a, length, a.shape[1] - h)
-                                 for a in (pos, feat, rew, z))
+            pos, feat, rew, z, seen = (None if a is None else zero_padding(a, length, a.shape[1] - h)
+                                       for a in (pos, feat, rew, z, seen))
         return cls(observations=obs, actions=act, goals=gl, rewards=rew, hidden_assignments=z,
                    metadata=meta, positions=pos, features=feat, terminations=term,
-                   truncations=trunc, lengths=length, n_actions=n_actions, version=2)
+                   truncations=trunc, lengths=length, n_actions=n_actions, present=seen, version=2)
 
     @classmethod
     def _format1(cls, obs: np.ndarray, act: np.ndarray, gl: np.ndarray, assignments: Any,
@@ -338,6 +301,18 @@ class Demonstrations:
             return None
         return np.arange(self.horizon)[None, :] < self.lengths[:, None]
 
+    def agent_mask(self) -> np.ndarray | None:
+        """Which (step, agent) pairs carry evidence  [M, H, N] bool: real steps where the agent
+        was observed; None when every agent is observed at every step.
+
+        Returns:
+            `present` and `step_mask()` combined, or None when the dataset has neither.
+        """
+        steps = self.step_mask()
+        if self.present is None:
+            return None if steps is None else np.repeat(steps[..., None], self.n_agents, axis=2)
+        return self.present if steps is None else self.present & steps[..., None]
+
     def unlabeled(self) -> Demonstrations:
         """The same data without the hidden assignment: what every non-oracle learner gets.
 
@@ -401,7 +376,7 @@ class Demonstrations:
         for name, value in (("positions", self.positions), ("features", self.features),
                             ("rewards", self.rewards), ("assignments", self.hidden_assignments),
                             ("terminations", self.terminations), ("truncations", self.truncations),
-                            ("lengths", self.lengths)):
+                            ("lengths", self.lengths), ("present", self.present)):
             if value is not None:
                 out[name] = value
         return out
@@ -424,19 +399,10 @@ class Demonstrations:
                              "which lga reads but no longer writes; train on its file as it is, or "
                              "regenerate the data")
         arrays = self.arrays()
-        meta = {**self.metadata, "format_version": self.version, "sha256": checksum(arrays),
-                "arrays": {k: {"shape": list(v.shape), "dtype": v.dtype.str} for k, v in arrays.items()},
-                "evaluation_only": list(EVALUATION_ONLY)}
+        meta = {**self.metadata, "format_version": self.version}
         if self.n_actions is not None:
             meta["n_actions"] = self.n_actions
-        with atomic_write(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as zf:
-            for name, arr in arrays.items():
-                buf = io.BytesIO()
-                np.lib.format.write_array(buf, arr, allow_pickle=False)
-                zf.writestr(zipfile.ZipInfo(f"{name}.npy", ZIP_DATE), buf.getvalue(),
-                            compress_type=zipfile.ZIP_DEFLATED)
-            zf.writestr(zipfile.ZipInfo("metadata.json", ZIP_DATE),
-                        json.dumps(meta, indent=2, sort_keys=True), compress_type=zipfile.ZIP_DEFLATED)
+        write_file(path, arrays, meta)
         return path
 
     @classmethod
@@ -453,36 +419,15 @@ class Demonstrations:
         Returns:
             The dataset (format 1 or 2, as written).
         """
-        path = Path(path)
-        if not path.exists():
-            raise InputError(f"{field} {path}: no such file; create one with `lga generate --out {path}`")
-        if path.is_dir():
-            raise InputError(f"{field} {path}: is a folder; give the dataset file (.npz)")
-        if not path.is_file():
-            raise InputError(f"{field} {path}: not a regular file; give the dataset file (.npz)")
+        meta, arrays = read_file(path, field)
+        version = meta["format_version"]
         where = f"{field} {path}"
-        with open(path, "rb") as fp:
-            meta, arrays = read_archive(fp, where)
-        version = meta.get("format_version")
-        if version not in READABLE_VERSIONS or isinstance(version, bool):
-            raise InputError(f"{where}: format_version {version!r}, this lga reads "
-                             f"{' and '.join(map(str, READABLE_VERSIONS))}; regenerate the file with "
-                             "this lga")
-        if version == 1:  # entries format 1 did not know are never read, as before
-            arrays = {k: v for k, v in arrays.items() if k in V1_ARRAYS}
-        for name in REQUIRED:
-            if name not in arrays:
-                raise InputError(f"{where}: array {name!r} missing; see docs/dataset-format.md")
-        if checksum(arrays) != meta.get("sha256"):
-            raise InputError(f"{where}: checksum mismatch, the arrays were altered or corrupted; "
-                             "regenerate the file")
         n_actions = meta.get("n_actions") if version == 2 else None
-        meta = {k: v for k, v in meta.items() if k not in ("sha256", "arrays", "format_version",
-                                                           "evaluation_only", "n_actions")}
+        meta = {k: v for k, v in meta.items() if k not in FILE_KEYS}
         extra: dict[str, Any] = {} if version == 1 else {
             "positions": arrays.get("positions"), "features": arrays.get("features"),
             "terminations": arrays.get("terminations"), "truncations": arrays.get("truncations"),
-            "lengths": arrays.get("lengths"), "n_actions": n_actions}
+            "lengths": arrays.get("lengths"), "n_actions": n_actions, "present": arrays.get("present")}
         try:
             demos = cls.from_arrays(arrays["observations"], arrays["actions"], arrays["goals"],
                                     assignments=arrays.get("assignments"), rewards=arrays.get("rewards"),
@@ -512,6 +457,9 @@ class Demonstrations:
         if self.lengths is not None:
             lines.append(f"episode lengths: {self.lengths.min()}..{self.lengths.max()} "
                          f"(mean {self.lengths.mean():.1f})")
+        if self.present is not None:
+            lines.append(f"agents observed: {self.present.mean():.1%} of (step, agent) pairs (the rest "
+                         "masked: no evidence, no training)")
         if self.rewards is not None:
             team = self.rewards.sum(axis=(1, 2))
             lines.append(f"team episodic reward: mean {team.mean():.3f}  std {team.std():.3f}")

@@ -14,7 +14,7 @@ import math
 import torch
 
 from lga.config import ExpertConfig
-from lga.env.navenv import obs_position
+from lga.env.policy_inputs import obs_position
 
 
 class PDExpert:

@@ -156,19 +156,22 @@ class LatentGoalAllocation:
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
         cfg = self.cfg
-        emission, parts = self._emission(model, data)  # [T, N, K]
+        emission, parts = self._emission(model, data)  # [T, N, K] the actions' part
+        shared = self.extra_log_lik(data)  # what every part of the emission has in common
+        scored = emission if shared is None else emission.double() + shared
         extras: dict[str, float] = {}
         if cfg.posterior != "chain":
-            lam, log_evidence = e_step(emission, uniform_log_prior(data.shape[2], data.device), data.horizon,
+            lam, log_evidence = e_step(scored, uniform_log_prior(data.shape[2], data.device), data.horizon,
                                        cfg.posterior, cfg.one_goal_per_agent)
         else:
-            lam, log_evidence, extras = self._chain(emission, data)
+            lam, log_evidence, extras = self._chain(scored, data)
+        lam = lam.to(emission.dtype)
         fit = None
         if parts is not None:
             free, log_self, share = parts
             extras["uncommitted"] = float(share.mean())
             fit, taken, agent_steps = on_model_weights(lam, emission, free, share, log_self, data.horizon,
-                                                       data.mask)
+                                                       data.mask, data.present)
             self.share = uncommitted_m_step(taken, agent_steps, cfg.outlier_rate)
         return Assignment(lam, log_evidence, extras, fit_weights=fit)
 
@@ -223,15 +226,27 @@ class LatentGoalAllocation:
         log_lik = log_likelihood(model, data)
         log_self = self_log_likelihood(model, data) if self.cfg.uncommitted else None
         if log_self is None:
-            return robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask), None
+            robust = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
+            # an agent-step nobody observed says nothing (robust is a new tensor unless rate is 0,
+            # and log_likelihood already zeroes those agent-steps)
+            return (robust if data.present is None or robust is log_lik
+                    else robust.mul_(data.present[:, :, None])), None
         share = self._shares(data.horizon)
         emission, free = mixture_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, log_self, share,
-                                                data.mask)
+                                                data.mask, data.present)
         return emission, (free, log_self, share)
+
+    def extra_log_lik(self, data: TrainingData) -> torch.Tensor | None:
+        """log-likelihood terms [T, N, K] beside the actions' that every part of the emission
+        shares (a subclass's, e.g. where each agent stands given its goal); None here.
+        """
+        return None
 
     def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
         """The E-step's emission log-likelihoods [T, N, K] under the current shares."""
-        return self._emission(model, data)[0]
+        emission = self._emission(model, data)[0]
+        shared = self.extra_log_lik(data)
+        return emission if shared is None else emission.double() + shared
 
     def state_dict(self) -> dict[str, Any]:
         """What the next E-step uses beyond the decoder: the switch rate, the exclusivity and

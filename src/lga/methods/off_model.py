@@ -44,16 +44,27 @@ def uniform_action_log_density(model: GaussianPolicy, data: TrainingData) -> flo
 
     Args:
         model: the decoder (discrete or not, min_std).
-        data: the data whose real steps' actions set the range.
+        data: the data whose real, observed agent-steps' actions set the range.
 
     Returns:
         log u, a float.
     """
     if model.spec.discrete:
         return -math.log(model.spec.n_actions or 1)
-    actions = data.actions.flatten(0, 1) if data.mask is None else data.actions[data.mask].flatten(0, 1)
+    keep = _observed(data)  # [T, N]
+    actions = data.actions[keep]  # [R, A]
     span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
     return -float(span.log().sum())
+
+
+def _observed(data: TrainingData) -> torch.Tensor:
+    """The real, observed agent-steps [T, N] bool (unobserved ones hold placeholders)."""
+    keep = torch.ones(data.actions.shape[:2], dtype=torch.bool, device=data.device)  # [T, N]
+    if data.mask is not None:
+        keep &= data.mask[:, None]
+    if data.present is not None:
+        keep &= data.present
+    return keep
 
 
 def _per_step(rate: torch.Tensor, t: int, like: torch.Tensor) -> torch.Tensor:
@@ -102,12 +113,12 @@ def self_log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tens
         feats = None if data.features is None else data.features[s:e]
         out[s:e] = model.score_goals(data.obs[s:e], feats, pos, pos, data.actions[s:e],
                                      own.expand(e - s, n, 1))[..., 0]
-    return out if data.mask is None else out.mul_(data.mask[:, None])
+    return out.mul_(_observed(data))
 
 
 def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log_self: torch.Tensor,
-                           share: torch.Tensor, mask: torch.Tensor | None = None
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+                           share: torch.Tensor, mask: torch.Tensor | None = None,
+                           present: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The emission log((1 - r - s_t) pi_k + r u + s_t pi_self) [T, N, K] and its goal-free part
     log(r u + s_t pi_self) [T, N] (module docstring).
 
@@ -118,6 +129,7 @@ def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log
         log_self: [T, N] log pi(a | o, g = p) (self_log_likelihood).
         share: [H] s_t, each in (0, 1 - r).
         mask: [T] bool, the real steps (None: all); padded steps stay 0.
+        present: [T, N] bool, the observed agent-steps (None: all); the others stay 0.
 
     Returns:
         (emission [T, N, K] in log_lik's storage, which it overwrites; goal-free part [T, N]),
@@ -134,12 +146,15 @@ def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log
     if mask is not None:
         emission.mul_(mask[:, None, None])
         free = free * mask[:, None]
+    if present is not None:
+        emission.mul_(present[:, :, None])
+        free = free * present
     return emission, free
 
 
 def on_model_weights(lam: torch.Tensor, emission: torch.Tensor, free: torch.Tensor, share: torch.Tensor,
-                     log_self: torch.Tensor, horizon: int, mask: torch.Tensor | None = None
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     log_self: torch.Tensor, horizon: int, mask: torch.Tensor | None = None,
+                     present: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The decoder's weights lambda_ik (goal part of the emission) / emission_k and, per step of
     the episode, the expected uncommitted agent-steps sum_m,i sum_k lambda_ik s_t pi_self /
     emission_k and the real agent-steps.
@@ -156,9 +171,10 @@ def on_model_weights(lam: torch.Tensor, emission: torch.Tensor, free: torch.Tens
         log_self: [T, N] log pi(a | o, g = p).
         horizon: H.
         mask: [T] bool, the real steps (None: all); padded steps get weight 0 and count nothing.
+        present: [T, N] bool, the observed agent-steps (None: all); the others likewise.
 
     Returns:
-        (weights [T, N, K] in emission's storage; uncommitted agent-steps [H] and real
+        (weights [T, N, K] in emission's storage; uncommitted agent-steps [H] and real, observed
         agent-steps [H], float64 on the CPU).
     """
     t, n, _ = emission.shape
@@ -168,12 +184,15 @@ def on_model_weights(lam: torch.Tensor, emission: torch.Tensor, free: torch.Tens
     # p(uncommitted | k) = p(goal-free | k) s_t pi_self / (goal-free part), so under lambda it is
     # (1 - sum_k weights_k) exp(uncommitted - free): no second [T, N, K] tensor
     taken = (1.0 - weights.sum(-1)).clamp_min(0.0) * torch.exp(uncommitted - free)  # [T, N]
-    real = torch.ones(t, dtype=torch.float64, device=emission.device) if mask is None else mask.double()
+    real = torch.ones(t, n, dtype=torch.float64, device=emission.device)  # [T, N] what counts
     if mask is not None:
-        weights.mul_(mask[:, None, None])
-        taken = taken * mask[:, None]
+        real = real * mask[:, None]
+    if present is not None:
+        real = real * present
+    weights.mul_(real[..., None].to(weights.dtype))
+    taken = taken * real
     per_step = taken.sum(1, dtype=torch.float64).view(-1, horizon).sum(0)  # [H]
-    agent_steps = n * real.view(-1, horizon).sum(0)  # [H]
+    agent_steps = real.sum(1).view(-1, horizon).sum(0)  # [H]
     return weights, per_step.cpu(), agent_steps.cpu()
 
 
