@@ -81,7 +81,7 @@ def test_masking_an_agent_step_removes_exactly_its_evidence():
     # the chain E-step on the masked data is the E-step on the full log-likelihoods with those
     # rows removed (zeroed), whatever the masked placeholders hold
     cfg = TrainConfig(outlier_rate=0.05)
-    lga = LatentGoalAllocation(cfg)
+    lga = LatentGoalAllocation(cfg, demos.horizon)
     other = Demonstrations.from_arrays(**_garbage(arrays, present), present=present)
     lam = lga.posterior(model, TrainingData.from_demonstrations(demos))[0]
     lam_garbage = lga.posterior(model, TrainingData.from_demonstrations(other))[0]
