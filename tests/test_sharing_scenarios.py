@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from lga.config import EnvConfig, scenario_config
+from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.env.expert import PDExpert
 from lga.env.navenv import NavEnv, assigned_goal
@@ -161,3 +162,31 @@ def test_infer_reports_the_calibration_and_draws_the_reliability_diagram(tmp_pat
     assert report["ece"] == pytest.approx(reliability(lam, labels).ece)
     assert report["ece"] == pytest.approx(1 - report["acc_step"])  # bc's one-hot labels: confidence 1
     assert sorted(p.name for p in figs.iterdir()) == ["fig_reliability.pdf", "fig_reliability.png"]
+    # lga plot RUN --data D: the learning curves and the same diagram
+    plots = tmp_path / "plots"
+    assert main(["plot", str(run), "--data", str(data), "--out", str(plots)]) == 0
+    assert sorted(p.name for p in plots.iterdir()) == ["fig_reliability.pdf", "fig_reliability.png",
+                                                       "learning_curves.pdf", "learning_curves.png"]
+    unlabelled = tmp_path / "u.npz"
+    Demonstrations.load(data).unlabeled().save(unlabelled)
+    assert main(["plot", str(run), "--data", str(unlabelled), "--out", str(tmp_path / "p2")]) == 2
+    assert "needs the hidden labels" in capsys.readouterr().err
+
+
+def test_on_a_late_start_lga_labels_the_waiting_steps_and_its_agents_still_set_off():
+    # Agents wait 6 steps before heading to their landmarks. lga's chain carries each agent's goal
+    # over the wait (its uncommitted share takes the standing steps), and its decoder, fitted to
+    # lambda, still sets off from rest in rollouts; fitted to the goal part of the weights alone,
+    # it learned "at rest, stay" and its agents stood still (below bc; docs/decisions/sharing.md).
+    from lga.config import ModelConfig, preset_config
+    from lga.evaluation import evaluate, label_monitor
+    from lga.trainer import train
+
+    cfg = scenario_config("late")
+    demos = generate_demonstrations(150, seed=8, env_config=cfg)
+    tiny = dict(iterations=8, max_iterations=None, steps_per_iteration=150, batch_size=256,
+                model=ModelConfig(hidden=64))
+    runs = {m: train(demos, preset_config(m, **tiny), monitor=label_monitor(demos)) for m in ("lga", "bc")}
+    assert runs["lga"].metrics[-1]["acc_step"] > 0.95
+    reward = {m: evaluate(r.model, cfg, episodes=60, seed=1)["normalised_reward"] for m, r in runs.items()}
+    assert reward["lga"] > reward["bc"] + 0.1

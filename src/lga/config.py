@@ -218,6 +218,9 @@ def default_threads() -> int:
 
 # K up to which the E-step scores every goal exactly; beyond, TrainConfig.candidates per agent.
 SCORE_ALL_GOALS_UP_TO = 8
+# EM restarts by default on data this small (50 demonstrations of 3 agents over 25 steps: 3 750).
+SMALL_DATA_AGENT_STEPS = 5_000
+SMALL_DATA_RESTARTS = 3
 
 
 @dataclass(frozen=True)
@@ -274,7 +277,7 @@ class TrainConfig:
     uncommitted: bool = opt(True, "lga: agents may pursue no goal yet: a share per step of the episode, "
                                   "learned, of actions scored by the decoder with the agent's own "
                                   "position as its goal (waiting, drifting before it commits); the "
-                                  "decoder is fitted to the goal part of each weight")
+                                  "decoder is fitted to lambda as ever (eq. 8)")
     uncommitted_rate: float = opt(0.01, "lga: that share at every step, to start from", bounds=SHARE)
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from",
                              bounds=SHARE)
@@ -284,9 +287,11 @@ class TrainConfig:
                                       "switch, so eps = expected switches / (transitions + this): "
                                       "switches the data does not support are not invented (0: maximum "
                                       "likelihood)", bounds=Range(0, 1e9))
-    restarts: int = opt(1, "EM: initialisations tried, each for restart_iterations EM steps; training "
-                           "goes on from the one of highest log evidence (labels are never read)",
-                        bounds=Range(1, 1000))
+    restarts: int | None = opt(None, "EM: initialisations tried, each for restart_iterations EM steps; "
+                                     "training goes on from the one of highest log evidence (labels are "
+                                     f"never read); unset: {SMALL_DATA_RESTARTS} where the data has at most "
+                                     f"{SMALL_DATA_AGENT_STEPS} agent-steps (where they cost seconds and "
+                                     "EM's start decides most), else 1", bounds=Range(1, 1000))
     restart_iterations: int = opt(5, "EM: steps each restart runs before the choice", bounds=Range(1, 10_000))
     seed: int = opt(0, "seed of initialisation and minibatch order", bounds=Range(0, SEED_MAX))
     threads: int = opt(1, "torch CPU threads (results are bit-identical only at equal threads)",
@@ -303,6 +308,14 @@ class TrainConfig:
         if self.max_iterations is not None and self.max_iterations < self.iterations:
             raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
                              "give a cap of at least iterations, or none")
+
+    def restart_count(self, agent_steps: int) -> int:
+        """EM initialisations for data of T N agent-steps: `restarts`, or where it is unset
+        SMALL_DATA_RESTARTS on at most SMALL_DATA_AGENT_STEPS of them (docs/decisions/restarts.md), else 1.
+        """
+        if self.restarts is not None:
+            return self.restarts
+        return SMALL_DATA_RESTARTS if agent_steps <= SMALL_DATA_AGENT_STEPS else 1
 
     def candidate_count(self, n_goals: int) -> int | None:
         """How many goals the E-step scores per (episode, agent) on data with K goals: `candidates`,

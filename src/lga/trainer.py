@@ -265,14 +265,13 @@ def _fresh_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, 
 def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: TrainConfig, it: int,
                restart: int, t0: float, monitor: Monitor | None) -> dict[str, float]:
     """The M-step on an E-step's assignment, and the iteration's metrics row (appended to s)."""
-    fit = assignment.weights if assignment.fit_weights is None else assignment.fit_weights
-    objective, steps = m_step(s.model, s.opt, fit, data, s.method.loss, cfg, s.generator)
+    objective, steps = m_step(s.model, s.opt, assignment.weights, data, s.method.loss, cfg, s.generator)
     argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
     changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
     s.previous = argmax
     row = {"iteration": it + 1, "log_evidence": assignment.log_evidence, "objective": objective,
            "m_steps": steps, **assignment.extras, "changed": changed,
-           **({"restart": restart} if cfg.restarts > 1 else {}),
+           **({"restart": restart} if (cfg.restarts or 1) > 1 else {}),
            "seconds": round(time.perf_counter() - t0, 3)}
     if monitor is not None:
         row.update(monitor(it, assignment.weights))
@@ -296,7 +295,7 @@ def _choose_start(first: _Start, demos: Demonstrations, cfg: TrainConfig, device
     warmup = min(cfg.restart_iterations, cfg.max_iterations or cfg.iterations)
     best: tuple[_Start, Assignment | None, int] | None = None
     evidence: list[float] = []
-    for r in range(cfg.restarts):
+    for r in range(cfg.restarts or 1):
         s = first if r == 0 else \
             _fresh_start(demos, replace(cfg, seed=restart_seed(cfg.seed, r)), device, copy.deepcopy(pristine))
         for it in range(warmup):
@@ -340,7 +339,8 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
            stop_after: int | None, data_path: str | Path | None = None,
            log: MetricsLog | None = None) -> TrainResult:
     data = TrainingData.from_demonstrations(demos, device, cfg.candidate_count(demos.n_goals))
-    user_cfg, cfg = cfg, replace(cfg, max_iterations=most_em_steps(cfg, data))  # as written; as run
+    user_cfg, cfg = cfg, replace(cfg, max_iterations=most_em_steps(cfg, data),  # as written; as run
+                                 restarts=cfg.restart_count(data.shape[0] * data.shape[1]))
     s = _fresh_start(demos, cfg, device, method)
     restart, evidence = 0, []
     pending: Assignment | None = None  # the next iteration's E-step, when the restarts made it
@@ -368,7 +368,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
         else:
             start_run(run, user_cfg, demos, data_path)
     t0 = time.perf_counter() - (s.metrics[-1]["seconds"] if s.metrics else 0.0)
-    if cfg.restarts > 1 and start == 0:
+    if (cfg.restarts or 1) > 1 and start == 0:
         # No checkpoint is written until the choice is made: a run killed before it starts over.
         s, pending, restart, evidence = _choose_start(s, demos, cfg, device, data, t0, monitor)
         start = len(s.metrics)

@@ -92,15 +92,43 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
 
 def cmd_plot(args: argparse.Namespace) -> None:
     """`lga plot RESULTS`: the figures of a results folder (lga.plots.figures.plot_all), or of
-    one run folder its learning curves (lga.plots.curves).
+    one run folder its learning curves (lga.plots.curves) and, with --data, the reliability
+    diagram of its posterior on that labelled dataset (lga.plots.calibration).
     """
     from lga.plots.curves import is_run_folder, plot_learning_curves
 
     if is_run_folder(args.results):  # one training run: its learning curves
-        for path in plot_learning_curves(args.results, args.out):
+        paths = plot_learning_curves(args.results, args.out)
+        if args.data is not None:
+            paths += _reliability(args.results, args.data, args.out)
+        for path in paths:
             print(f"wrote {path}")
         return
+    if args.data is not None:
+        raise InputError(f"--data {args.data}: the reliability diagram is drawn for one run folder, and "
+                         f"{args.results} is a results folder; give a run folder of lga train")
     from lga.plots.figures import plot_all
 
     for path in plot_all(args.results, args.out):
         print(f"wrote {path}")
+
+
+def _reliability(run_dir: str, data: str, out: str | None) -> list[Any]:
+    """The reliability diagram of the run's posterior on a labelled dataset, in out (RUN/figures)."""
+    from pathlib import Path
+
+    from lga.api import infer
+    from lga.data.dataset import Demonstrations
+    from lga.plots.calibration import fig_reliability
+    from lga.runs import check_data_fits, check_decoder_fits, load_run
+
+    run = load_run(run_dir)
+    demos = Demonstrations.load(data)
+    if demos.hidden_assignments is None:
+        raise InputError(f"--data {data}: the reliability diagram needs the hidden labels and this "
+                         "dataset has none; give a generated (labelled) dataset")
+    check_data_fits(run.info, demos)
+    check_decoder_fits(run.model.spec, demos)
+    lam = infer(run, demos)  # [M, H, N, K]
+    return fig_reliability(lam, demos.hidden_assignments, Path(out) if out else Path(run_dir) / "figures",
+                           demos.step_mask())

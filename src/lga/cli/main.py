@@ -336,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="results folder of lga reproduce, or a run folder of lga train (its learning "
                          "curves)")
     pl.add_argument("--out", default=None, help="figure folder (default RESULTS/figures, RUN/figures)")
+    pl.add_argument("--data", default=None, help="a run folder: also the reliability diagram of its "
+                                                 "posterior on this labelled dataset (how far lambda is a "
+                                                 "probability)")
     pl.set_defaults(func=cmd_plot)
 
     rd = sub.add_parser("render", help="an animated GIF of one rollout of a trained run")

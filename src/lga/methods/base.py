@@ -254,7 +254,6 @@ class Assignment:
     weights: torch.Tensor  # [T, N, K], rows sum to one
     log_evidence: float = math.nan  # the E-step's log p(a | o, G), or an ELBO where approximate
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the switch rate used, for metrics
-    fit_weights: torch.Tensor | None = None  # [T, N, K] what the M-step fits, if not `weights`
 
 
 class Method(Protocol):

@@ -9,8 +9,8 @@ from an exclusivity prior pi_beta(z) ∝ exp(-beta C(z)), C the pairs of agents 
 (lga.methods.sharing). EM learns eps (expected switches, under a Beta prior that does not
 invent switches on little data), beta (large where goals are never shared, small where they
 are) and, per step of the episode, the share of agents that pursue no goal yet
-(lga.methods.off_model: waiting before they commit), the decoder fitted to the goal part of
-each weight. Kept for comparison: the same chain over
+(lga.methods.off_model: waiting before they commit); the M-step fits the decoder to lambda,
+eq. (8). Kept for comparison: the same chain over
 one-goal-per-agent maps (`one_goal_per_agent=True`, lga.methods.chain), the posterior tied
 over an episode or per step (the paper's mean field), with or without one goal per agent
 (lga.methods.posteriors).
@@ -146,8 +146,7 @@ class LatentGoalAllocation:
             iteration: the 0-based EM iteration; 0 gives uniform weights (no E-step).
 
         Returns:
-            lambda [T, N, K] and the log evidence; with the uncommitted share, the goal part of
-            the weights, which the M-step fits; extras for the metrics: the values used
+            lambda [T, N, K] and the log evidence; extras for the metrics: the values used
             ("switch_rate", "exclusivity", "uncommitted": the mean share) and the expected
             "switches" of real transitions.
         """
@@ -166,14 +165,13 @@ class LatentGoalAllocation:
         else:
             lam, log_evidence, extras = self._chain(scored, data)
         lam = lam.to(emission.dtype)
-        fit = None
         if parts is not None:
             free, log_self, share = parts
             extras["uncommitted"] = float(share.mean())
-            fit, taken, agent_steps = on_model_weights(lam, emission, free, share, log_self, data.horizon,
-                                                       data.mask, data.present)
+            _, taken, agent_steps = on_model_weights(lam, emission, free, share, log_self, data.horizon,
+                                                     data.mask, data.present)
             self.share = uncommitted_m_step(taken, agent_steps, cfg.outlier_rate)
-        return Assignment(lam, log_evidence, extras, fit_weights=fit)
+        return Assignment(lam, log_evidence, extras)
 
     def _chain(self, robust: torch.Tensor, data: TrainingData
                ) -> tuple[torch.Tensor, float, dict[str, float]]:

@@ -16,8 +16,10 @@ Each action is scored as a mixture (`mixture_log_likelihood`)
 
 The M-step of s_t is each step's expected uncommitted share over the real agent-steps, pooled
 toward the share over all steps by a Beta prior of UNCOMMITTED_PRIOR pseudo agent-steps
-(`uncommitted_m_step`); the decoder is fitted to the goal part of each row's weight
-(`on_model_weights`), so such steps train it no more than off-model ones.
+(`uncommitted_m_step`), from the split of lambda by the mixture (`on_model_weights`). The
+decoder itself is fitted to lambda (eq. 8), every part of each weight: fitted to the goal part
+alone, a late start left its first, standing steps to one goal-conditioned rule ("at rest,
+stay") that held agents still in rollouts (docs/decisions/sharing.md).
 """
 
 from __future__ import annotations
