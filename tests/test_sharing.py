@@ -293,18 +293,19 @@ def test_on_model_weights_split_lambda_by_the_mixture():
 # --- calibration -------------------------------------------------------------------------------------
 
 def test_expected_calibration_error_of_planted_confidences():
-    # 100 pairs at confidence 0.95 of which 95 are right (calibrated), 100 at 0.65 of which 45 are
-    # right (20 points overconfident): ECE = 0.5 * 0 + 0.5 * 0.2 = 0.1.
-    lam = np.zeros((1, 200, 1, 2))
-    lam[0, :100, 0] = [0.95, 0.05]
-    lam[0, 100:, 0] = [0.65, 0.35]
-    labels = np.zeros((1, 200, 1), dtype=np.int64)
-    labels[0, 95:100] = 1
-    labels[0, 145:200] = 1
+    # 300 pairs at confidence 0.95 of which 285 are right (calibrated), 100 at 0.65 of which 45
+    # are right (20 points overconfident): ECE = 0.75 * 0 + 0.25 * 0.2 = 0.05, each bin weighted
+    # by its pairs (unweighted, the two bins would give 0.1).
+    lam = np.zeros((1, 400, 1, 2))
+    lam[0, :300, 0] = [0.95, 0.05]
+    lam[0, 300:, 0] = [0.65, 0.35]
+    labels = np.zeros((1, 400, 1), dtype=np.int64)
+    labels[0, 285:300] = 1
+    labels[0, 345:400] = 1
     rel = reliability(lam, labels)
-    assert rel.ece == pytest.approx(0.1, abs=1e-12)
-    assert rel.count[9] == 100 and rel.count[6] == 100 and rel.count.sum() == 200
+    assert rel.ece == pytest.approx(0.05, abs=1e-12)
+    assert rel.count[9] == 300 and rel.count[6] == 100 and rel.count.sum() == 400
     assert rel.accuracy[9] == pytest.approx(0.95) and rel.accuracy[6] == pytest.approx(0.45)
-    mask = np.zeros((1, 200), dtype=bool)
-    mask[0, :100] = True  # only the calibrated half is real
+    mask = np.zeros((1, 400), dtype=bool)
+    mask[0, :300] = True  # only the calibrated pairs are real
     assert reliability(lam, labels, mask).ece == pytest.approx(0.0, abs=1e-12)

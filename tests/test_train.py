@@ -293,3 +293,16 @@ def test_final_fit_changes_nothing_where_the_cap_did_not_bind(demos):
     cfg = tiny("hard-em", iterations=2, step_epochs=7.0)  # 80 demos: 164 updates allowed, 80 made
     a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))
     assert len(a.metrics) == 2 and weights_bytes(a.model) == weights_bytes(b.model)
+
+
+def test_restarts_by_default_only_on_small_data():
+    from lga.config import SMALL_DATA_AGENT_STEPS, SMALL_DATA_RESTARTS
+
+    cfg = tiny("lga", iterations=2, restart_iterations=1)
+    assert cfg.restarts is None
+    assert cfg.restart_count(SMALL_DATA_AGENT_STEPS) == SMALL_DATA_RESTARTS
+    assert cfg.restart_count(SMALL_DATA_AGENT_STEPS + 1) == 1
+    assert dataclasses.replace(cfg, restarts=1).restart_count(10) == 1  # a given count is kept
+    small = generate_demonstrations(12, seed=2, env_config=EnvConfig(horizon=10))  # 360 agent-steps
+    assert len(train(small, cfg).restart_evidence) == SMALL_DATA_RESTARTS  # chosen by evidence
+    assert len(train(small, dataclasses.replace(cfg, restarts=1)).restart_evidence) <= 1
