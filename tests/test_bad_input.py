@@ -33,8 +33,10 @@ from lga.errors import InputError
 from lga.io import temp_files, temp_name
 from lga.runs import read_metrics
 
+# One EM start (--restarts 1): these tests count checkpoints and writes of the plain run; small
+# data would otherwise get three (restarts are resumed in tests/test_train.py).
 TINY = ["--iterations", "2", "--max-iterations", "none", "--steps-per-iteration", "10", "--hidden", "8",
-        "--batch-size", "64", "--quiet"]
+        "--batch-size", "64", "--restarts", "1", "--quiet"]
 CASES: list[str] = []  # every bad input of this file, by id
 
 
@@ -360,7 +362,8 @@ def test_uint64_action_indices_print_as_they_are(tmp_path: Path, capsys, base):
 def test_sigterm_is_one_line_exit_143_and_resumes(tmp_path: Path, base):
     run = tmp_path / "run"
     argv = ["train", "--method", "lga", "--data", str(base["data"]), "--out", str(run), "--iterations", "4",
-            "--max-iterations", "none", "--steps-per-iteration", "10", "--hidden", "8", "--quiet"]
+            "--max-iterations", "none", "--steps-per-iteration", "10", "--hidden", "8", "--restarts", "1",
+            "--quiet"]
     proc = lga_child.start(argv, tmp_path, "term", pause_at=(6, 60.0))  # in its 3rd checkpoint's write
     metrics = run / "metrics.csv"
     deadline = 600

@@ -26,7 +26,7 @@ from lga.version import COMMIT_FILE, build_commit, git_commit
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--iterations", "2", "--max-iterations", "none", "--steps-per-iteration", "10", "--hidden", "8",
-        "--batch-size", "64", "--quiet"]
+        "--batch-size", "64", "--restarts", "1", "--quiet"]  # one EM start: the plain run's checkpoints
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_abbreviations_and_negative_numbers_are_not_typos(capsys):
 def test_resume_reads_method_data_and_settings_from_the_run(tmp_path: Path, data: Path, capsys):
     demos = Demonstrations.load(data)
     cfg = preset_config("lga", iterations=4, max_iterations=None, steps_per_iteration=10, batch_size=64,
-                        threads=1)
+                        threads=1, restarts=1)  # one EM start, so stop_after=2 leaves a checkpoint
     train(demos, cfg, run_dir=tmp_path / "whole", data_path=data, monitor=label_monitor(demos))
     run = tmp_path / "run"
     train(demos, cfg, run_dir=run, stop_after=2, data_path=data, monitor=label_monitor(demos))  # interrupted

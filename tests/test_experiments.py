@@ -136,8 +136,8 @@ def test_a_grid_with_no_cells_is_refused(tmp_path: Path, capsys):
 
 
 TINY_CLI = ["--methods", "lga", "--demos", "30", "--seeds", "0", "--iterations", "6",
-            "--steps-per-iteration", "40", "--batch-size", "256", "--hidden", "32",
-            "--eval-episodes", "10", "--no-plot", "--quiet"]
+            "--steps-per-iteration", "40", "--batch-size", "256", "--hidden", "32",  # one EM start:
+            "--eval-episodes", "10", "--restarts", "1", "--no-plot", "--quiet"]  # its checkpoints
 
 
 def lga(*args: str) -> subprocess.Popen:

@@ -65,8 +65,10 @@ from lga.lock import owner
 from lga.runs import EMPTY, FINISHED, INTERRUPTED, read_metrics, read_run_info, run_state
 from lga.trainer import train
 
+# One EM start (--restarts 1): the kill points count the plain run's checkpoints and writes; small
+# data would otherwise get three (restarts are resumed in tests/test_train.py).
 TINY = ["--iterations", "2", "--steps-per-iteration", "10", "--hidden", "16", "--batch-size", "128",
-        "--quiet"]
+        "--restarts", "1", "--quiet"]
 GRID = ["--methods", "bc", "--demos", "12", "--seeds", "0", "--eval-episodes", "5", "--no-plot", *TINY]
 CATALOGUE: list[str] = []  # ids of every distinct bad input (the count is asserted below)
 
@@ -1057,10 +1059,10 @@ def test_a_checkpoint_bomb_is_refused_before_torch_reads_it(tmp_path: Path, base
 
 GEN = ["generate", "--episodes", "600", "--seed", "7", "--quiet"]
 TRAIN = ["train", "--method", "lga", "--iterations", "6", "--max-iterations", "6", "--steps-per-iteration",
-         "10", "--hidden", "16", "--batch-size", "128", "--quiet"]
+         "10", "--hidden", "16", "--batch-size", "128", "--restarts", "1", "--quiet"]
 REPRO = ["reproduce", "--methods", "bc,lga", "--demos", "12", "--seeds", "0", "--iterations", "2",
          "--steps-per-iteration", "10", "--hidden", "16", "--batch-size", "128", "--eval-episodes", "3",
-         "--no-plot", "--quiet"]
+         "--restarts", "1", "--no-plot", "--quiet"]
 VOLATILE = {"train_seconds", "git_commit"}
 
 

@@ -23,7 +23,7 @@ pytest.importorskip("tensorboard")  # the optional extra: make venv installs it,
 from lga.monitoring import TensorBoardLog, read_scalars  # noqa: E402
 
 TINY = ["--iterations", "3", "--max-iterations", "none", "--steps-per-iteration", "10", "--hidden", "8",
-        "--batch-size", "64"]
+        "--batch-size", "64", "--restarts", "1"]  # one EM start: the steps the bar and the log count
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,8 @@ def test_a_resumed_run_shows_each_step_once(tmp_path: Path, data: Path):
 
     demos = Demonstrations.load(data)
     run = tmp_path / "run"
-    cfg = preset_config("lga", iterations=5, max_iterations=None, steps_per_iteration=10, batch_size=64)
+    cfg = preset_config("lga", iterations=5, max_iterations=None, steps_per_iteration=10, batch_size=64,
+                        restarts=1)  # one EM start, so stop_after=3 leaves three checkpointed steps
     log = TensorBoardLog(run)
     train(demos, cfg, run_dir=run, monitor=label_monitor(demos), stop_after=3, log=log)
     log.close()
