@@ -240,7 +240,7 @@ def parse_retasking(args: argparse.Namespace, env_config: EnvConfig) -> tuple[An
     Raises:
         InputError: both given, or either invalid.
     """
-    from lga.env.scenarios import parse_schedule
+    from lga.env.schedules import parse_schedule
 
     if args.assignment is not None and args.schedule is not None:
         raise InputError("--assignment and --schedule: give one (a schedule's first entry is the "

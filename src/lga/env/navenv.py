@@ -30,7 +30,8 @@ from lga.config import EnvConfig
 from lga.env.backend import Physics, Record, TorchPhysics
 from lga.env.fast import NumbaPhysics
 from lga.env.physics import assigned_goal, contacts, goal_distance
-from lga.env.scenarios import SCENARIO_OPTIONS, Dynamics, batched, check_assignment, make_dynamics
+from lga.env.scenarios import SCENARIO_OPTIONS, Dynamics, make_dynamics
+from lga.env.schedules import batched, check_assignment
 
 BACKENDS = ("auto", "numba", "torch")
 
