@@ -111,3 +111,21 @@ def test_a_masked_agent_step_is_no_m_step_row():
            torch.Generator().manual_seed(0))
     assert torch.equal(results[0], results[1])
     assert not torch.equal(results[0], torch.cat([p.detach().flatten() for p in model.parameters()]))
+
+
+def test_candidate_goals_ignore_where_unseen_agents_are_said_to_be():
+    # 10 goals, 2 candidates per (episode, agent): every unseen agent-step's placeholder position
+    # is moved onto goal 9 of its step, which changes nothing while the mask is read
+    arrays, present = _arrays(k=10), _present()
+    moved = {key: v.copy() for key, v in arrays.items()}
+    on_goal_9 = np.repeat(arrays["goals"][:, :, 9][:, :, None], 3, axis=2)  # [M, H, N, 2]
+    moved["positions"][:, :-1][~present] = on_goal_9[~present]
+
+    def candidates(values: dict[str, np.ndarray], mask: np.ndarray | None) -> torch.Tensor:
+        demos = Demonstrations.from_arrays(**values, present=mask)
+        out = TrainingData.from_demonstrations(demos, candidates=2).candidates
+        assert out is not None
+        return out
+
+    assert torch.equal(candidates(arrays, present), candidates(moved, present))
+    assert not torch.equal(candidates(arrays, None), candidates(moved, None))  # unmasked, they count

@@ -82,9 +82,11 @@ class TrainingData:
         data = cls(obs=obs, goals=goals, actions=actions, n_episodes=d.n_episodes, horizon=d.horizon,
                    positions=flat(d.step_positions()), features=flat(d.step_features()),
                    mask=flat(d.step_mask()), present=flat(d.present))
-        # Pruning reads where each agent is; without positions every goal is scored.
+        # Pruning reads where each agent is, at the agent-steps it was seen; without positions
+        # every goal is scored.
         if candidates is not None and candidates < d.n_goals and data.positions is not None:
-            data.candidates = nearest_goals(data.positions, data.goals, d.horizon, candidates)
+            data.candidates = nearest_goals(data.positions, data.goals, d.horizon, candidates,
+                                            data.observed())
         return data
 
     @property
@@ -138,6 +140,15 @@ class TrainingData:
         x = Inputs(per_agent_step(self.obs), feats, self.goal_input(goal, pos))
         return x, per_agent_step(self.actions)
 
+
+    def observed(self) -> torch.Tensor:
+        """The real, observed agent-steps [T, N] bool: not padding (mask) and seen (present)."""
+        keep = torch.ones(self.actions.shape[:2], dtype=torch.bool, device=self.device)  # [T, N]
+        if self.mask is not None:
+            keep &= self.mask[:, None]
+        if self.present is not None:
+            keep &= self.present
+        return keep
 
     def transitions(self) -> tuple[int, int]:
         """(step transitions t-1 -> t between real steps, transitions into padding): what eps's

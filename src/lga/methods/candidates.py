@@ -20,22 +20,27 @@ Nothing here reads the hidden assignment; `TrainingData` holds only the unlabell
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 EPISODES_PER_CHUNK = 256
 
 
-def nearest_goals(positions: torch.Tensor, goals: torch.Tensor, horizon: int, count: int) -> torch.Tensor:
+def nearest_goals(positions: torch.Tensor, goals: torch.Tensor, horizon: int, count: int,
+                  observed: torch.Tensor | None = None) -> torch.Tensor:
     """Per episode and agent, the `count` goals the agent comes nearest to  [M, N, C].
 
-    min over t of |p_i^t - G_k^t|, with positions p [T, N, G] and goals [T, K, G], T = M H
-    steps; ordered nearest first (ties by goal index).
+    min over the observed t of |p_i^t - G_k^t|, with positions p [T, N, G] and goals [T, K, G],
+    T = M H steps; ordered nearest first (ties by goal index). An agent-step nobody observed holds
+    a placeholder position and does not count.
 
     Args:
         positions: [T, N, G] agent positions, T = M H.
         goals: [T, K, G] goals per step.
         horizon: H, the steps of each episode in the flat layout.
         count: C, how many goals to keep (min(C, K) are returned).
+        observed: [T, N] bool, the real, observed agent-steps (None: all).
 
     Returns:
         [M, N, min(C, K)] long goal indices.
@@ -47,6 +52,8 @@ def nearest_goals(positions: torch.Tensor, goals: torch.Tensor, horizon: int, co
     for e in range(0, m, EPISODES_PER_CHUNK):
         steps = slice(e * horizon, min(e + EPISODES_PER_CHUNK, m) * horizon)
         dist = torch.cdist(positions[steps].double(), goals[steps].double())  # [c H, N, K]
+        if observed is not None:
+            dist = dist.masked_fill(~observed[steps, :, None], math.inf)
         closest = dist.view(-1, horizon, n, k).amin(1)  # [c, N, K]
         parts.append(torch.sort(closest, dim=-1, stable=True).indices[..., :min(count, k)])
     return torch.cat(parts)

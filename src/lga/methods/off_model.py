@@ -53,20 +53,10 @@ def uniform_action_log_density(model: GaussianPolicy, data: TrainingData) -> flo
     """
     if model.spec.discrete:
         return -math.log(model.spec.n_actions or 1)
-    keep = _observed(data)  # [T, N]
+    keep = data.observed()  # [T, N]
     actions = data.actions[keep]  # [R, A]
     span = (actions.amax(0) - actions.amin(0)).double().clamp_min(2 * model.config.min_std)  # [A]
     return -float(span.log().sum())
-
-
-def _observed(data: TrainingData) -> torch.Tensor:
-    """The real, observed agent-steps [T, N] bool (unobserved ones hold placeholders)."""
-    keep = torch.ones(data.actions.shape[:2], dtype=torch.bool, device=data.device)  # [T, N]
-    if data.mask is not None:
-        keep &= data.mask[:, None]
-    if data.present is not None:
-        keep &= data.present
-    return keep
 
 
 def _per_step(rate: torch.Tensor, t: int, like: torch.Tensor) -> torch.Tensor:
@@ -115,7 +105,7 @@ def self_log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tens
         feats = None if data.features is None else data.features[s:e]
         out[s:e] = model.score_goals(data.obs[s:e], feats, pos, pos, data.actions[s:e],
                                      own.expand(e - s, n, 1))[..., 0]
-    return out.mul_(_observed(data))
+    return out.mul_(data.observed())
 
 
 def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log_self: torch.Tensor,
