@@ -19,7 +19,7 @@ over an episode or per step (the paper's mean field), with or without one goal p
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -115,6 +115,16 @@ def chain_e_step(log_lik: torch.Tensor, horizon: int, eps: float) -> tuple[torch
     return lam, chain.log_evidence, chain.expected_switches
 
 
+class _ChainStats(NamedTuple):
+    """What the chain E-step hands the M-steps of eps and beta."""
+
+    switches: float  # expected switches, padded transitions included
+    route: str  # "one-goal", "joint" or "agents" (lga.methods.sharing)
+    states: int  # states one chain ranges over
+    draws: float  # draws from the exclusivity prior (first maps and jumps)
+    pairs: float  # expected shared pairs over those draws
+
+
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
@@ -156,14 +166,8 @@ class LatentGoalAllocation:
             return Assignment(uniform_weights(data))
         cfg = self.cfg
         emission, parts = self._emission(model, data)  # [T, N, K] the actions' part
-        shared = self.extra_log_lik(data)  # what every part of the emission has in common
-        scored = emission if shared is None else emission.double() + shared
-        extras: dict[str, float] = {}
-        if cfg.posterior != "chain":
-            lam, log_evidence = e_step(scored, uniform_log_prior(data.shape[2], data.device), data.horizon,
-                                       cfg.posterior, cfg.one_goal_per_agent)
-        else:
-            lam, log_evidence, extras = self._chain(scored, data)
+        lam, log_evidence, stats = self._infer(self._with_extra(emission, data), data)
+        extras = {} if stats is None else self._prior_m_steps(stats, data)
         lam = lam.to(emission.dtype)
         if parts is not None:
             free, log_self, share = parts
@@ -173,32 +177,44 @@ class LatentGoalAllocation:
             self.share = uncommitted_m_step(taken, agent_steps, cfg.outlier_rate)
         return Assignment(lam, log_evidence, extras)
 
-    def _chain(self, robust: torch.Tensor, data: TrainingData
-               ) -> tuple[torch.Tensor, float, dict[str, float]]:
-        """The chain E-step and the M-steps of eps and beta: (lambda, log evidence, extras)."""
+    def _infer(self, scored: torch.Tensor, data: TrainingData
+               ) -> tuple[torch.Tensor, float, _ChainStats | None]:
+        """The posterior cfg.posterior names under the current eps and beta, from the emission
+        [T, N, K]: (lambda, log evidence, what the prior's M-steps read; None off the chain).
+        """
         cfg = self.cfg
         _, n, k = data.shape
         m, h = data.n_episodes, data.horizon
+        if cfg.posterior != "chain":
+            lam, log_evidence = e_step(scored, uniform_log_prior(k, data.device), h, cfg.posterior,
+                                       cfg.one_goal_per_agent)
+            return lam, log_evidence, None
+        if cfg.one_goal_per_agent:
+            lam, log_evidence, switches = chain_e_step(scored, h, self.eps)
+            return lam, log_evidence, _ChainStats(switches, "one-goal", math.perm(k, n), 0.0, 0.0)
+        post = sharing_posterior(scored.view(m, h, n, k), self.eps, self.beta, dtype=scored.dtype)
+        lam = post.lam.view(-1, n, k).to(device=scored.device)
+        return lam, post.log_evidence, _ChainStats(post.switches, post.route, post.n_states, post.draws,
+                                                   post.pairs)
+
+    def _prior_m_steps(self, stats: _ChainStats, data: TrainingData) -> dict[str, float]:
+        """The M-steps of eps and beta from the chain E-step's statistics; returns the extras
+        for the metrics (the values the E-step used, and the expected switches of real transitions).
+        """
+        cfg = self.cfg
+        _, n, k = data.shape
         real, padded = data.transitions()
         used_eps, used_beta = self.eps, self.beta
-        if cfg.one_goal_per_agent:
-            lam, log_evidence, switches = chain_e_step(robust, h, used_eps)
-            route, states, draws, pairs = "one-goal", math.perm(k, n), 0.0, 0.0
-        else:
-            post = sharing_posterior(robust.view(m, h, n, k), used_eps, used_beta, dtype=robust.dtype)
-            lam = post.lam.view(-1, n, k).to(device=robust.device)
-            log_evidence, switches = post.log_evidence, post.switches
-            route, states = post.route, post.n_states
-            draws, pairs = post.draws, post.pairs
+        route, draws, pairs = stats.route, stats.draws, stats.pairs
         chains = n if route == "agents" else 1  # the per-agent route's eps is per agent
         # A padded step's log-likelihood is 0, so the chain crosses ragged episodes' padding on
         # its prior alone: eps expected switches per padded transition, none of them data, and
         # their jump targets drawn from the prior.
         prior_switches = used_eps * padded * chains
-        switches = max(switches - prior_switches, 0.0)
+        switches = max(stats.switches - prior_switches, 0.0)
         if cfg.learn_switch_rate:
             # M-step for the switch rate: eps = expected switches / (transitions + prior's stays).
-            self.eps = switch_rate_m_step(switches, real * chains, states, cfg.switch_prior)
+            self.eps = switch_rate_m_step(switches, real * chains, stats.states, cfg.switch_prior)
         if cfg.learn_exclusivity and not cfg.one_goal_per_agent and route != "one-goal":
             draws -= prior_switches if route == "joint" else 0.0
             pairs -= prior_switches * expected_shared_pairs(used_beta, n, k) if route == "joint" else 0.0
@@ -206,7 +222,7 @@ class LatentGoalAllocation:
         extras = {"switch_rate": used_eps, "switches": switches}
         if not cfg.one_goal_per_agent:
             extras["exclusivity"] = used_beta
-        return lam, log_evidence, extras
+        return extras
 
     def _shares(self, horizon: int) -> torch.Tensor:
         """s_t for the H steps of this data [H]: the learned ones, the last repeated past them."""
@@ -240,11 +256,14 @@ class LatentGoalAllocation:
         """
         return None
 
-    def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
-        """The E-step's emission log-likelihoods [T, N, K] under the current shares."""
-        emission = self._emission(model, data)[0]
+    def _with_extra(self, emission: torch.Tensor, data: TrainingData) -> torch.Tensor:
+        """The emission [T, N, K] plus extra_log_lik's terms, where a subclass has them."""
         shared = self.extra_log_lik(data)
         return emission if shared is None else emission.double() + shared
+
+    def log_lik(self, model: GaussianPolicy, data: TrainingData) -> torch.Tensor:
+        """The E-step's emission log-likelihoods [T, N, K] under the current shares."""
+        return self._with_extra(self._emission(model, data)[0], data)
 
     def state_dict(self) -> dict[str, Any]:
         """What the next E-step uses beyond the decoder: the switch rate, the exclusivity and
@@ -263,14 +282,5 @@ class LatentGoalAllocation:
         """The E-step under the current decoder, eps, beta and r, without updating anything:
         (lambda [T, N, K], log evidence) under cfg.posterior with a uniform prior theta.
         """
-        _, n, k = data.shape
-        robust = self.log_lik(model, data)
-        if self.cfg.posterior == "chain" and self.cfg.one_goal_per_agent:
-            lam, log_evidence, _ = chain_e_step(robust, data.horizon, self.eps)
-            return lam, log_evidence
-        if self.cfg.posterior == "chain":
-            post = sharing_posterior(robust.view(data.n_episodes, data.horizon, n, k), self.eps, self.beta,
-                                     dtype=robust.dtype)
-            return post.lam.view(-1, n, k).to(device=robust.device), post.log_evidence
-        return e_step(robust, uniform_log_prior(k, data.device), data.horizon,
-                      self.cfg.posterior, self.cfg.one_goal_per_agent)
+        lam, log_evidence, _ = self._infer(self.log_lik(model, data), data)
+        return lam, log_evidence
