@@ -61,6 +61,22 @@ def test_minari_round_trip_of_discrete_ragged_images_with_features(tmp_path: Pat
     assert from_minari("mine-v1", root=tmp_path).n_episodes == 2
 
 
+def test_the_observed_flags_travel_through_minari_and_the_flat_export(tmp_path: Path):
+    demos = ragged_discrete_images()
+    rng = np.random.default_rng(5)
+    present = rng.random((3, 5, 2)) > 0.4
+    present[np.arange(5)[None, :] >= demos.lengths[:, None]] = False  # none past an episode's end
+    demos = Demonstrations.from_arrays(**{**demos.arrays(), "present": present},  # type: ignore[arg-type]
+                                       metadata=demos.metadata, n_actions=4)
+    to_minari(demos, "seen-v0", root=tmp_path)
+    back = from_minari("seen-v0", root=tmp_path)
+    assert back.present is not None and np.array_equal(back.present, present)
+    same(back, demos)
+    flat = np.load(save_flat(demos, tmp_path / "flat.npz"))
+    np.testing.assert_array_equal(flat["present"][1 * 2 + 1, :2], present[1, :2, 1])
+    assert not flat["present"][2:4, 2:].any()  # padding is unseen
+
+
 def test_format1_and_missing_datasets_are_refused(tmp_path: Path):
     with pytest.raises(InputError, match="format-1 dataset has no final observation"):
         to_minari(Demonstrations.load(Path(__file__).parent / "data" / "v1_seed7.npz"), "x-v0", root=tmp_path)

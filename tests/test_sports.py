@@ -291,6 +291,33 @@ def test_constant_velocity_ghosts_follow_a_straight_line_exactly():
     assert np.isfinite(err[1:]).all() and np.abs(err[1:]).max() < 1e-9
 
 
+class HeadForTheGoal:
+    """A planted decoder: each step covers a tenth of the way to the goal it is given."""
+
+    def mean_action(self, x):
+        return 0.1 * x.goal
+
+
+@pytest.mark.parametrize("switch_rate", [0.0, 0.2, 1.0])
+def test_ghosts_head_for_the_slots_the_chain_expects_after_j_steps(switch_rate):
+    frames, _, _ = planted_formation(hide=0.0)
+    f = frames.x.shape[0]
+    slots = np.array([[-15.0, 10.0], [-15.0, -10.0], [10.0, 10.0], [10.0, -10.0]])
+    goals = np.broadcast_to(slots, (f, 4, 2)).copy()
+    reference = np.zeros((f, 2))
+    demos = build_demonstrations(frames, fit_formation(frames.x, frames.rate, seed=0), horizon=20)
+    starts = rollout_starts(demos, frames, 5)
+    start_slot = np.tile([2, 3, 0, 1], (len(starts.frame), 1))  # [S, N]
+    paths, _ = ghost_rollouts(frames, reference, goals, starts, np.eye(4)[start_slot],
+                              HeadForTheGoal(), 8, switch_rate)  # type: ignore[arg-type]
+    pos = frames.x[starts.frame]  # [S, N, 2]
+    for j in range(8):  # after j steps: in the start slot w.p. (1 - eps)^j, else one of the K at random
+        stay = (1 - switch_rate) ** j
+        target = stay * slots[start_slot] + (1 - stay) * slots.mean(0)
+        pos = pos + 0.1 * (target - pos)
+        assert np.abs(paths[:, :, j] - pos).max() < 1e-5  # float32 inputs
+
+
 def test_the_paired_interval_is_the_constant_difference_when_it_does_not_vary():
     a = np.arange(20, dtype=float)
     mean, low, high = paired_ci(a + 0.5, a, np.repeat(np.arange(5), 4))

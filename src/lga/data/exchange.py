@@ -158,6 +158,9 @@ def _episode_buffers(demos: Demonstrations) -> list[Any]:
         if demos.hidden_assignments is not None:
             z = demos.hidden_assignments[m, steps]
             infos["assignments"] = np.concatenate([z, z[-1:]])  # row t: z^t; the last row repeats
+        if demos.present is not None:
+            seen = demos.present[m, steps]
+            infos["present"] = np.concatenate([seen, seen[-1:]])  # row t: step t; the last repeats
         buffers.append(EpisodeBuffer(
             id=m, observations=obs, actions={a: demos.actions[m, steps, i] for i, a in enumerate(names)},
             rewards=rewards.sum(-1).astype(np.float64), terminations=demos.terminations[m, steps].any(-1),
@@ -346,9 +349,10 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
 
     A dataset lga exported comes back identical (arrays, checksum and metadata). Another one
     needs a joint Dict observation and action space of its agents and `infos["goals"]` per step
-    (`positions`, `assignments`, `agent_rewards`, `agent_terminations`, `agent_truncations`
-    where it has them), each with one row per observation. Every array is checked for its rows
-    and shapes before it is used, so a damaged or hand-edited dataset is one InputError.
+    (`positions`, `assignments`, `present`, `agent_rewards`, `agent_terminations`,
+    `agent_truncations` where it has them), each with one row per observation. Every array is
+    checked for its rows and shapes before it is used, so a damaged or hand-edited dataset is
+    one InputError.
 
     Args:
         dataset_id: the Minari dataset's id.
@@ -378,7 +382,7 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
     obs_key = "observation" if features else None
     final_goals = extra.get("final_goals", True)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "feat", "act", "goals", "pos", "rew", "z",
-                                                         "term", "trunc")}
+                                                         "term", "trunc", "seen")}
     for ep, length in zip(episodes, (int(x) for x in lengths), strict=True):
         info = ep.infos
         obs = _rows(ep, "observations", ep.observations, length + 1, names, obs_key, where)
@@ -391,7 +395,7 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
         goals = _rows(ep, "infos['goals']", info["goals"], length + 1, None, None, where)[0]
         cols["goals"].append(_unpad(goals if final_goals else goals[:-1], h + 1 if final_goals else h))
         for key, col, cut in (("positions", "pos", slice(None)), ("agent_rewards", "rew", slice(1, None)),
-                              ("assignments", "z", slice(0, -1)),
+                              ("assignments", "z", slice(0, -1)), ("present", "seen", slice(0, -1)),
                               ("agent_terminations", "term", slice(1, None)),
                               ("agent_truncations", "trunc", slice(1, None))):
             if key in info:
@@ -416,7 +420,8 @@ def from_minari(dataset_id: str, root: str | Path | None = None) -> Demonstratio
             rewards=stacked.get("rew") if extra.get("rewards", True) else None,
             metadata=extra.get("metadata", {"source": {"imported_from": f"minari:{dataset_id}"}}),
             positions=stacked.get("pos"), features=stacked.get("feat"), terminations=stacked.get("term"),
-            truncations=stacked.get("trunc"), lengths=lengths if lengths_given else None, n_actions=n_actions)
+            truncations=stacked.get("trunc"), lengths=lengths if lengths_given else None, n_actions=n_actions,
+            present=stacked.get("seen"))
     except InputError as e:
         raise InputError(f"{where}: {e}") from None
 
@@ -428,7 +433,9 @@ def per_agent_trajectories(demos: Demonstrations) -> list[dict[str, Any]]:
     """One trajectory per (episode, agent), in imitation's `Trajectory` fields: `obs` [L + 1, ...]
     (the final observation included), `acts` [L, ...], `infos` None, `terminal` (whether it
     ended in a terminal state rather than a cut); `goals` [L + 1, K, G] beside them ([L, K, G]
-    where the dataset holds no final goal set). The hidden assignment is never included.
+    where the dataset holds no final goal set), and `present` [L] (the agent was observed at
+    step t; unseen steps hold zeros, not positions) where the dataset has it. The hidden
+    assignment is never included.
 
     Args:
         demos: a format-2 dataset.
@@ -452,12 +459,15 @@ def per_agent_trajectories(demos: Demonstrations) -> list[dict[str, Any]]:
             out.append({"obs": demos.observations[m, :length + 1, i], "acts": demos.actions[m, :length, i],
                         "infos": None, "terminal": bool(demos.terminations[m, length - 1, i]),
                         "goals": goals})
+            if demos.present is not None:
+                out[-1]["present"] = demos.present[m, :length, i]
     return out
 
 
 def save_flat(demos: Demonstrations, path: str | Path) -> Path:
     """`per_agent_trajectories` as one .npz: `obs` [M N, H + 1, ...], `acts` [M N, H, ...],
-    `lengths` [M N], `terminal` [M N], `goals` [M N, H(+1), K, G], zero-padded; trajectory j
+    `lengths` [M N], `terminal` [M N], `goals` [M N, H(+1), K, G] (and `present` [M N, H] where
+    the dataset has it), zero-padded; trajectory j
     is `Trajectory(obs=obs[j, :L + 1], acts=acts[j, :L], infos=None, terminal=terminal[j])`
     with L = lengths[j].
 
@@ -479,6 +489,8 @@ def save_flat(demos: Demonstrations, path: str | Path) -> Path:
         "lengths": np.array([len(t["acts"]) for t in trajectories], dtype=np.int64),
         "terminal": np.array([t["terminal"] for t in trajectories]),
         "goals": np.stack([_unpad(t["goals"], demos.goals.shape[1]) for t in trajectories])}
+    if demos.present is not None:
+        arrays["present"] = np.stack([_unpad(t["present"], h) for t in trajectories])
     path = Path(path)
     with atomic_write(path) as f:
         np.savez_compressed(f, **arrays)

@@ -107,7 +107,7 @@ def ghost_rollouts(result: dict[str, Any], path: Path) -> Path:
         ax.plot(paths["constant velocity"][s, i, :, 0], paths["constant velocity"][s, i, :, 1],
                 color="#7f7f7f", lw=1, ls="--", zorder=2)
     ax.plot([], [], color="black", label="real path")
-    ax.plot([], [], color="#d62728", label="lga ghost (own slot, others replayed)")
+    ax.plot([], [], color="#d62728", label="lga ghost (its predicted slots, others replayed)")
     ax.plot([], [], color="#7f7f7f", ls="--", label="constant velocity")
     ax.legend(fontsize=7, loc="lower left")
     ax.set_title(f"{result['team']}: 8 s open-loop rollouts on half {result['test']} (trained on half "

@@ -1,7 +1,7 @@
 """The measurement of docs/real-match.md on one match of kloppy tracking data.
 
     python -m lga.sports.match --out runs/match            # SkillCorner's Bayern - Dortmund
-    python -m lga.sports.match --out runs/match --seeds 1 --quick   # a few minutes, fewer steps
+    python -m lga.sports.match --out runs/match --seeds 1   # a few minutes
 
 For each team and half (the player-halves of the table): the identity template, the label-free
 formation EM of each seed (one k-means start: the baseline), the proposer (the best of
@@ -9,9 +9,9 @@ formation EM of each seed (one k-means start: the baseline), the proposer (the b
 `--actions-only` adds the paper's emission alone, seed 0), each read as every column's most
 frequent slot (lga.sports.roles). Then every team-half's models predict the other half's
 movement (train on one half, test on the other): next-step error and NLL and ghost rollouts of
-2, 4 and 8 s, for lga, bc, the oracle on the lineup roles and constant velocity. Writes
-records.json and table.md to --out and prints the table; `--figures` draws docs/real-match's
-figures from the same run.
+2, 4 and 8 s, for lga, bc (a random slot map, as trained; and averaged over the slots), the
+oracle on the lineup roles and constant velocity. Writes records.json and table.md to --out and
+prints the table; `--figures` draws docs/real-match's figures from the same run.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from lga.sports.tracks import MatchTracks, load_tracks
 from lga.trainer import train
 
 ROLLOUT_EVERY = 4  # rollout starts every this many steps of a test episode
+BC_AVERAGED = "bc, averaged over slots"
 
 
 def skillcorner_match(rate: float) -> MatchTracks:
@@ -106,7 +107,7 @@ def fit_lga(demos: Demonstrations, formation: Formation, cfg: TrainConfig,
 
 
 def random_maps(m: int, n: int, k: int, seed: int) -> np.ndarray:
-    """bc's goals at test time: a uniformly random injective map per episode  [M, N]."""
+    """bc's goals at test time, as the paper gives them: a random injective map per episode  [M, N]."""
     rng = np.random.default_rng(seed)
     return np.stack([rng.permutation(k)[:n] for _ in range(m)])
 
@@ -118,6 +119,15 @@ def bc_weights(demos: Demonstrations, seed: int) -> np.ndarray:
     data = TrainingData.from_demonstrations(demos.unlabeled())
     weights = BehaviourCloning(seed).assign(None, data, 0).weights  # type: ignore[arg-type]
     return weights.view(demos.n_episodes, demos.horizon, demos.n_agents, -1).numpy().astype(np.float64)
+
+
+def uniform_weights(demos: Demonstrations) -> np.ndarray:
+    """Uniform goal weights  [M, H, N, K]: bc's prediction averaged over the slots. bc trained on
+    a random map per episode, so its goal input carries no information and the average over
+    that map's distribution is its best guess: a stronger, role-free baseline than one random
+    map, which adds the spread of a goal it cannot read.
+    """
+    return np.full((demos.n_episodes, demos.horizon, demos.n_agents, demos.n_goals), 1.0 / demos.n_goals)
 
 
 def _one_hot(z: np.ndarray, h: int, k: int) -> np.ndarray:
@@ -192,7 +202,7 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         weights_np = weights.view(m, h, n, k).numpy()
         mean, log_mix, act = model_step_predictions(row["model"], test, weights_np)
         scores["lga"] = step_scores(mean, act, cluster, log_lik=log_mix)
-        lga_slot = weights_np.argmax(-1)  # [M, H, N]
+        lga_slot = weights_np.argmax(-1)  # [M, H, N] (the figures' slots)
         # bc and the oracle, trained by squared error: their NLL uses the training residuals
         bc = train(row["demos"].unlabeled(), baseline_config("bc", seed, args.hidden, args.threads)).model
         bc_train = bc_weights(row["demos"], seed)
@@ -200,6 +210,10 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         bc_maps = random_maps(m, n, k, 10_000 + seed)
         mean, _, _ = model_step_predictions(bc, test, _one_hot(bc_maps, h, k))
         scores["bc"] = step_scores(mean, act, cluster, variance=bc_var)
+        averaged_var = residual_variance(*model_step_predictions(bc, row["demos"],
+                                                                 uniform_weights(row["demos"]))[::2])
+        mean, _, _ = model_step_predictions(bc, test, uniform_weights(test))
+        scores[BC_AVERAGED] = step_scores(mean, act, cluster, variance=averaged_var)
         oracle_cfg = baseline_config("oracle", seed, args.hidden, args.threads)
         oracle = train(train_half["roles_demos"], oracle_cfg).model
         ident = _one_hot(np.tile(np.arange(n), (train_half["roles_demos"].n_episodes, 1)),
@@ -218,14 +232,17 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         goals = test_formation.goals()
         ade: dict[str, dict[float, np.ndarray]] = {}
         paths_by: dict[str, np.ndarray] = {}
-        for name, model, slot, goal_set in (
-                ("lga", row["model"], lga_slot[starts.episode, starts.step], goals),
-                ("bc", bc, bc_maps[starts.episode], goals),
-                ("oracle", oracle, np.tile(np.arange(n), (len(starts.frame), 1)),
+        s_count = len(starts.frame)
+        for name, model, start_weights, switch_rate, goal_set in (
+                ("lga", row["model"], weights_np[starts.episode, starts.step], method.eps, goals),
+                ("bc", bc, np.eye(k)[bc_maps[starts.episode]], 0.0, goals),
+                (BC_AVERAGED, bc, np.full((s_count, n, k), 1.0 / k), 0.0, goals),
+                ("oracle", oracle, np.broadcast_to(np.eye(k)[:n], (s_count, n, k)), 0.0,
                  fit_template(frames.x, rate, slots=train_half["template"].slots).goals()),
-                ("constant velocity", None, None, goals)):
+                ("constant velocity", None, None, 0.0, goals)):
             ref = test_formation.reference
-            paths, real = ghost_rollouts(frames, ref, goal_set, starts, slot, model, steps)
+            paths, real = ghost_rollouts(frames, ref, goal_set, starts, start_weights, model, steps,
+                                         switch_rate)
             ade[name] = {s: average_displacement(paths, real, int(round(s * rate))).reshape(-1)
                          for s in HORIZONS}
             paths_by[name] = paths
@@ -238,7 +255,7 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
     return results
 
 
-METHODS = ("lga", "bc", "oracle", "constant velocity")
+METHODS = ("lga", "bc", BC_AVERAGED, "oracle", "constant velocity")
 
 
 def movement_table(results: list[dict[str, Any]]) -> tuple[list[str], dict[str, Any]]:

@@ -11,9 +11,13 @@ constant velocity).
 
 Ghost rollouts (Le et al. 2017's "ghosting"): from a start step, one player's own position and
 velocity are rolled out open loop with the method's mean action for 2, 4 or 8 s, everything else
-(team-mates, opponents, ball, the team reference and so the goals) replayed from the data; the
-goal weights are those at the start. The error is the average displacement over the rollout's
-frames where the real player is seen. Constant velocity extrapolates the start velocity.
+(team-mates, opponents, ball, the team reference and so the goals) replayed from the data. The
+action is the mixture mean under the goal weights the method predicts for each rollout step:
+those at the start, carried forward by the chain's switch rate (after j steps a player is still
+in his start slot with probability (1 - eps)^j, else in one drawn from the chain's jump, uniform
+over the slots per player), so a method is not made to hold a slot it would itself expect the
+player to leave. The error is the average displacement over the rollout's frames where the real
+player is seen. Constant velocity extrapolates the start velocity.
 """
 
 from __future__ import annotations
@@ -123,8 +127,8 @@ def rollout_starts(demos: Demonstrations, frames: TeamFrames, every: int) -> Sta
 
 @torch.no_grad()
 def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray, starts: Starts,
-                   slot: np.ndarray | None, model: GaussianPolicy | None, steps: int
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   weights: np.ndarray | None, model: GaussianPolicy | None, steps: int,
+                   switch_rate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Open-loop rollouts of each column from each start  (paths [S, N, steps, 2], real [S, N,
     steps, 2] with NaN where the real player is unseen or the period ends).
 
@@ -133,9 +137,11 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
         reference: [F, 2] the team reference.
         goals: [F, K, 2] the slots' positions.
         starts: S start frames.
-        slot: [S, N] the goal of each rolled-out player (None with model None).
+        weights: [S, N, K] each rolled-out player's goal weights at the start (None with model
+            None).
         model: the decoder, or None for constant velocity.
         steps: rollout steps.
+        switch_rate: the chain's eps per step, which carries the weights forward (0: held).
 
     Returns:
         (rolled-out positions, the real positions) at frames start + 1 .. start + steps; rows
@@ -156,6 +162,8 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
     team_velocity = np.zeros_like(reference)
     team_velocity[1:] = np.diff(reference, axis=0)
     rows = np.arange(s_count * n)
+    k = goals.shape[1]
+    start_weights = None if weights is None else weights.reshape(s_count * n, k)
     for j in range(steps):
         t = np.minimum(start + j, f - 1)
         t_next = np.minimum(start + j + 1, f - 1)
@@ -163,14 +171,17 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
         if model is None:
             action = vel
         else:
-            assert slot is not None
+            assert start_weights is not None
             mates = x[t].copy()  # [B, N, 2]: the others as they were, the player himself left out
             mates[rows, column] = np.nan
             obs = observe(pos[:, None], np.nan_to_num(vel)[:, None], reference[t], team_velocity[t],
                           mates, frames.opponents[t], frames.ball[t], mates_include_self=False)[:, 0]
-            goal = goals[t, slot.reshape(-1)] - pos
-            action = model.mean_action(Inputs(torch.from_numpy(obs).float(), None,
-                                              torch.from_numpy(goal).float())).double().numpy()
+            stay = (1.0 - switch_rate) ** j
+            w = stay * start_weights + (1.0 - stay) / k  # [B, K]
+            goal = goals[t] - pos[:, None, :]  # [B, K, 2]
+            o = torch.from_numpy(obs).float().repeat_interleave(k, 0)
+            mean = model.mean_action(Inputs(o, None, torch.from_numpy(goal.reshape(-1, 2)).float()))
+            action = (w[..., None] * mean.double().numpy().reshape(-1, k, 2)).sum(1)
         pos = pos + action
         vel = action
         paths[:, j] = np.where(alive[:, None], pos, np.nan)
