@@ -18,7 +18,7 @@ import torch
 from lga.config import preset_config
 from lga.errors import InputError
 from lga.methods.base import TrainingData
-from lga.sports.formation import assign_slots, fit_formation
+from lga.sports.formation import assign_slots, fit_formation, reference_without
 from lga.sports.importer import TeamFrames, build_demonstrations, movement, team_frames
 from lga.sports.method import FormationLGA
 from lga.sports.movement import average_displacement, ghost_rollouts, paired_ci, rollout_starts
@@ -285,10 +285,23 @@ def test_constant_velocity_ghosts_follow_a_straight_line_exactly():
     formation = fit_formation(x, frames.rate, seed=0)
     demos = build_demonstrations(frames, formation, horizon=20)
     starts = rollout_starts(demos, frames, 5)
-    paths, real = ghost_rollouts(frames, formation.reference, formation.goals(), starts, None, None, 8)
+    reference = np.broadcast_to(formation.reference, (4, *formation.reference.shape))  # [N, F, 2]
+    goals = np.broadcast_to(formation.goals(), (4, *formation.goals().shape))
+    paths, real = ghost_rollouts(frames, reference, goals, starts, None, None, 8)
     err = average_displacement(paths, real, 8)
     assert np.isnan(err[0]).all()  # the first frame has no velocity to roll out from
     assert np.isfinite(err[1:]).all() and np.abs(err[1:]).max() < 1e-9
+
+
+def test_a_ghost_reads_a_team_reference_its_own_real_path_never_enters():
+    frames, _, _ = planted_formation(hide=0.2)
+    formation = fit_formation(frames.x, frames.rate, seed=0)
+    base = reference_without(formation, frames.x, frames.rate)  # [N, F, 2]
+    moved = frames.x.copy()
+    moved[:, 2] += [30.0, -20.0]  # player 2 somewhere else entirely
+    other = reference_without(formation, moved, frames.rate)
+    assert np.array_equal(base[2], other[2])
+    assert np.abs(base[[0, 1, 3]] - other[[0, 1, 3]]).max() > 1.0
 
 
 class HeadForTheGoal:
@@ -303,8 +316,8 @@ def test_ghosts_head_for_the_slots_the_chain_expects_after_j_steps(switch_rate):
     frames, _, _ = planted_formation(hide=0.0)
     f = frames.x.shape[0]
     slots = np.array([[-15.0, 10.0], [-15.0, -10.0], [10.0, 10.0], [10.0, -10.0]])
-    goals = np.broadcast_to(slots, (f, 4, 2)).copy()
-    reference = np.zeros((f, 2))
+    goals = np.broadcast_to(slots, (4, f, 4, 2)).copy()  # [N, F, K, 2]
+    reference = np.zeros((4, f, 2))
     demos = build_demonstrations(frames, fit_formation(frames.x, frames.rate, seed=0), horizon=20)
     starts = rollout_starts(demos, frames, 5)
     start_slot = np.tile([2, 3, 0, 1], (len(starts.frame), 1))  # [S, N]

@@ -180,6 +180,28 @@ def fit_formation(x: np.ndarray, rate: float, k: int | None = None, seed: int = 
                      tuple(f.objective for f in fits))
 
 
+def reference_without(formation: Formation, x: np.ndarray, rate: float) -> np.ndarray:
+    """The team reference refitted once per column with that column's detections left out
+    [N, F, 2] (the others keep their slots): what a ghost rollout of that player may read, since
+    the reference averages the players seen and would carry his real path into his own goals.
+
+    Args:
+        formation: the fit whose slots and assignment are kept.
+        x: [F, N, 2] the positions it was fitted on, NaN where unseen.
+        rate: frames per second.
+
+    Returns:
+        [N, F, 2] float64.
+    """
+    seen = ~np.isnan(x[..., 0])  # [F, N]
+    out = np.empty((x.shape[1], *formation.reference.shape))
+    for column in range(x.shape[1]):
+        others = seen.copy()
+        others[:, column] = False
+        out[column] = _update(x, others, formation.assignment, formation.slots, rate, fit_slots=False)[0]
+    return out
+
+
 def fit_template(x: np.ndarray, rate: float, iterations: int = 10,
                  slots: np.ndarray | None = None) -> Formation:
     """The identity template: each column i in slot i, so slots are the columns' mean

@@ -31,7 +31,7 @@ from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.io import atomic_write
 from lga.methods.base import TrainingData
-from lga.sports.formation import Formation, fit_formation, fit_template
+from lga.sports.formation import Formation, fit_formation, fit_template, reference_without
 from lga.sports.importer import TeamFrames, build_demonstrations, team_frames
 from lga.sports.method import FormationLGA
 from lga.sports.movement import (
@@ -182,9 +182,9 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
     rate = test_half["frames"].rate
     frames: TeamFrames = test_half["frames"]
     steps = int(round(max(HORIZONS) * rate))
-    oracle_test = build_demonstrations(frames, fit_template(frames.x, rate,
-                                                            slots=train_half["template"].slots),
-                                       args.horizon, goal_kind="roles")
+    template = fit_template(frames.x, rate, slots=train_half["template"].slots)  # the roles on this half
+    oracle_test = build_demonstrations(frames, template, args.horizon, goal_kind="roles")
+    roles_ref = reference_without(template, frames.x, rate)  # [N, F, 2]
     results = []
     for row in train_half["seeds"]:
         seed = row["seed"]
@@ -229,18 +229,19 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
                                                   variance=residual_variance(cv_train, train_act))
         # ghost rollouts
         starts = rollout_starts(test, frames, ROLLOUT_EVERY)
-        goals = test_formation.goals()
         ade: dict[str, dict[float, np.ndarray]] = {}
         paths_by: dict[str, np.ndarray] = {}
         s_count = len(starts.frame)
-        for name, model, start_weights, switch_rate, goal_set in (
-                ("lga", row["model"], weights_np[starts.episode, starts.step], method.eps, goals),
-                ("bc", bc, np.eye(k)[bc_maps[starts.episode]], 0.0, goals),
-                (BC_AVERAGED, bc, np.full((s_count, n, k), 1.0 / k), 0.0, goals),
-                ("oracle", oracle, np.broadcast_to(np.eye(k)[:n], (s_count, n, k)), 0.0,
-                 fit_template(frames.x, rate, slots=train_half["template"].slots).goals()),
-                ("constant velocity", None, None, 0.0, goals)):
-            ref = test_formation.reference
+        # each ghost reads a reference refitted without him: the slots' (and the oracle's roles')
+        slots_ref = reference_without(test_formation, frames.x, rate)  # [N, F, 2]
+        on_slots = (slots_ref, slots_ref[:, :, None, :] + test_formation.slots[None, None])  # [N, F, K, 2]
+        on_roles = (roles_ref, roles_ref[:, :, None, :] + template.slots[None, None])
+        for name, model, start_weights, switch_rate, (ref, goal_set) in (
+                ("lga", row["model"], weights_np[starts.episode, starts.step], method.eps, on_slots),
+                ("bc", bc, np.eye(k)[bc_maps[starts.episode]], 0.0, on_slots),
+                (BC_AVERAGED, bc, np.full((s_count, n, k), 1.0 / k), 0.0, on_slots),
+                ("oracle", oracle, np.broadcast_to(np.eye(k)[:n], (s_count, n, k)), 0.0, on_roles),
+                ("constant velocity", None, None, 0.0, on_slots)):
             paths, real = ghost_rollouts(frames, ref, goal_set, starts, start_weights, model, steps,
                                          switch_rate)
             ade[name] = {s: average_displacement(paths, real, int(round(s * rate))).reshape(-1)

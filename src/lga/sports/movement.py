@@ -11,7 +11,9 @@ constant velocity).
 
 Ghost rollouts (Le et al. 2017's "ghosting"): from a start step, one player's own position and
 velocity are rolled out open loop with the method's mean action for 2, 4 or 8 s, everything else
-(team-mates, opponents, ball, the team reference and so the goals) replayed from the data. The
+(team-mates, opponents, ball) replayed from the data, and the team reference and so the goals
+refitted without the rolled-out player (`reference_without`: the reference averages the players
+seen, so the replayed one would carry the real player's path into his own ghost's goals). The
 action is the mixture mean under the goal weights the method predicts for each rollout step:
 those at the start, carried forward by the chain's switch rate (after j steps a player is still
 in his start slot with probability (1 - eps)^j, else in one drawn from the chain's jump, uniform
@@ -134,8 +136,9 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
 
     Args:
         frames: the test half (positions, team-mates, opponents, ball, periods).
-        reference: [F, 2] the team reference.
-        goals: [F, K, 2] the slots' positions.
+        reference: [N, F, 2] the team reference each column's ghost reads (refitted without
+            that player: `reference_without`).
+        goals: [N, F, K, 2] the slots' positions on that reference.
         starts: S start frames.
         weights: [S, N, K] each rolled-out player's goal weights at the start (None with model
             None).
@@ -159,10 +162,10 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
     period = frames.period
     paths = np.full((s_count * n, steps, 2), np.nan)
     real = np.full((s_count * n, steps, 2), np.nan)
-    team_velocity = np.zeros_like(reference)
-    team_velocity[1:] = np.diff(reference, axis=0)
+    team_velocity = np.zeros_like(reference)  # [N, F, 2]
+    team_velocity[:, 1:] = np.diff(reference, axis=1)
     rows = np.arange(s_count * n)
-    k = goals.shape[1]
+    k = goals.shape[2]
     start_weights = None if weights is None else weights.reshape(s_count * n, k)
     for j in range(steps):
         t = np.minimum(start + j, f - 1)
@@ -174,11 +177,12 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
             assert start_weights is not None
             mates = x[t].copy()  # [B, N, 2]: the others as they were, the player himself left out
             mates[rows, column] = np.nan
-            obs = observe(pos[:, None], np.nan_to_num(vel)[:, None], reference[t], team_velocity[t],
-                          mates, frames.opponents[t], frames.ball[t], mates_include_self=False)[:, 0]
+            obs = observe(pos[:, None], np.nan_to_num(vel)[:, None], reference[column, t],
+                          team_velocity[column, t], mates, frames.opponents[t], frames.ball[t],
+                          mates_include_self=False)[:, 0]
             stay = (1.0 - switch_rate) ** j
             w = stay * start_weights + (1.0 - stay) / k  # [B, K]
-            goal = goals[t] - pos[:, None, :]  # [B, K, 2]
+            goal = goals[column, t] - pos[:, None, :]  # [B, K, 2]
             o = torch.from_numpy(obs).float().repeat_interleave(k, 0)
             mean = model.mean_action(Inputs(o, None, torch.from_numpy(goal.reshape(-1, 2)).float()))
             action = (w[..., None] * mean.double().numpy().reshape(-1, k, 2)).sum(1)
