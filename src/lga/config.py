@@ -220,7 +220,7 @@ def default_threads() -> int:
 SCORE_ALL_GOALS_UP_TO = 8
 # EM restarts by default on data this small (50 demonstrations of 3 agents over 25 steps: 3 750).
 SMALL_DATA_AGENT_STEPS = 5_000
-SMALL_DATA_RESTARTS = 3
+SMALL_DATA_RESTARTS = 6
 
 
 @dataclass(frozen=True)
