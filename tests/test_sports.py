@@ -286,8 +286,7 @@ def test_constant_velocity_ghosts_follow_a_straight_line_exactly():
     demos = build_demonstrations(frames, formation, horizon=20)
     starts = rollout_starts(demos, frames, 5)
     reference = np.broadcast_to(formation.reference, (4, *formation.reference.shape))  # [N, F, 2]
-    goals = np.broadcast_to(formation.goals(), (4, *formation.goals().shape))
-    paths, real = ghost_rollouts(frames, reference, goals, starts, None, None, 8)
+    paths, real = ghost_rollouts(frames, reference, formation.slots, starts, None, None, 8)
     err = average_displacement(paths, real, 8)
     assert np.isnan(err[0]).all()  # the first frame has no velocity to roll out from
     assert np.isfinite(err[1:]).all() and np.abs(err[1:]).max() < 1e-9
@@ -316,12 +315,11 @@ def test_ghosts_head_for_the_slots_the_chain_expects_after_j_steps(switch_rate):
     frames, _, _ = planted_formation(hide=0.0)
     f = frames.x.shape[0]
     slots = np.array([[-15.0, 10.0], [-15.0, -10.0], [10.0, 10.0], [10.0, -10.0]])
-    goals = np.broadcast_to(slots, (4, f, 4, 2)).copy()  # [N, F, K, 2]
-    reference = np.zeros((4, f, 2))
+    reference = np.zeros((4, f, 2))  # [N, F, 2]: the slots are the goals
     demos = build_demonstrations(frames, fit_formation(frames.x, frames.rate, seed=0), horizon=20)
     starts = rollout_starts(demos, frames, 5)
     start_slot = np.tile([2, 3, 0, 1], (len(starts.frame), 1))  # [S, N]
-    paths, _ = ghost_rollouts(frames, reference, goals, starts, np.eye(4)[start_slot],
+    paths, _ = ghost_rollouts(frames, reference, slots, starts, np.eye(4)[start_slot],
                               HeadForTheGoal(), 8, switch_rate)  # type: ignore[arg-type]
     pos = frames.x[starts.frame]  # [S, N, 2]
     for j in range(8):  # after j steps: in the start slot w.p. (1 - eps)^j, else one of the K at random

@@ -202,7 +202,6 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         weights_np = weights.view(m, h, n, k).numpy()
         mean, log_mix, act = model_step_predictions(row["model"], test, weights_np)
         scores["lga"] = step_scores(mean, act, cluster, log_lik=log_mix)
-        lga_slot = weights_np.argmax(-1)  # [M, H, N] (the figures' slots)
         # bc and the oracle, trained by squared error: their NLL uses the training residuals
         bc = train(row["demos"].unlabeled(), baseline_config("bc", seed, args.hidden, args.threads)).model
         bc_train = bc_weights(row["demos"], seed)
@@ -234,15 +233,14 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         s_count = len(starts.frame)
         # each ghost reads a reference refitted without him: the slots' (and the oracle's roles')
         slots_ref = reference_without(test_formation, frames.x, rate)  # [N, F, 2]
-        on_slots = (slots_ref, slots_ref[:, :, None, :] + test_formation.slots[None, None])  # [N, F, K, 2]
-        on_roles = (roles_ref, roles_ref[:, :, None, :] + template.slots[None, None])
-        for name, model, start_weights, switch_rate, (ref, goal_set) in (
+        on_slots, on_roles = (slots_ref, test_formation.slots), (roles_ref, template.slots)
+        for name, model, start_weights, switch_rate, (ref, slots) in (
                 ("lga", row["model"], weights_np[starts.episode, starts.step], method.eps, on_slots),
                 ("bc", bc, np.eye(k)[bc_maps[starts.episode]], 0.0, on_slots),
                 (BC_AVERAGED, bc, np.full((s_count, n, k), 1.0 / k), 0.0, on_slots),
                 ("oracle", oracle, np.broadcast_to(np.eye(k)[:n], (s_count, n, k)), 0.0, on_roles),
                 ("constant velocity", None, None, 0.0, on_slots)):
-            paths, real = ghost_rollouts(frames, ref, goal_set, starts, start_weights, model, steps,
+            paths, real = ghost_rollouts(frames, ref, slots, starts, start_weights, model, steps,
                                          switch_rate)
             ade[name] = {s: average_displacement(paths, real, int(round(s * rate))).reshape(-1)
                          for s in HORIZONS}
@@ -252,7 +250,7 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         results.append({"seed": seed, "team": train_half["team"], "train": train_half["period"],
                         "test": test_half["period"], "steps": scores, "ade": ade,
                         "rollout_cluster": rollout_cluster, "paths": paths_by, "real": real,
-                        "starts": starts, "test_demos": test, "lga_slot": lga_slot})
+                        "starts": starts, "test_demos": test})
     return results
 
 

@@ -128,7 +128,7 @@ def rollout_starts(demos: Demonstrations, frames: TeamFrames, every: int) -> Sta
 
 
 @torch.no_grad()
-def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray, starts: Starts,
+def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, slots: np.ndarray, starts: Starts,
                    weights: np.ndarray | None, model: GaussianPolicy | None, steps: int,
                    switch_rate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Open-loop rollouts of each column from each start  (paths [S, N, steps, 2], real [S, N,
@@ -138,7 +138,8 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
         frames: the test half (positions, team-mates, opponents, ball, periods).
         reference: [N, F, 2] the team reference each column's ghost reads (refitted without
             that player: `reference_without`).
-        goals: [N, F, K, 2] the slots' positions on that reference.
+        slots: [K, 2] the slots' offsets from the reference (goal k of column i at frame t:
+            reference[i, t] + slots[k]).
         starts: S start frames.
         weights: [S, N, K] each rolled-out player's goal weights at the start (None with model
             None).
@@ -165,7 +166,7 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
     team_velocity = np.zeros_like(reference)  # [N, F, 2]
     team_velocity[:, 1:] = np.diff(reference, axis=1)
     rows = np.arange(s_count * n)
-    k = goals.shape[2]
+    k = len(slots)
     start_weights = None if weights is None else weights.reshape(s_count * n, k)
     for j in range(steps):
         t = np.minimum(start + j, f - 1)
@@ -182,7 +183,7 @@ def ghost_rollouts(frames: TeamFrames, reference: np.ndarray, goals: np.ndarray,
                           mates_include_self=False)[:, 0]
             stay = (1.0 - switch_rate) ** j
             w = stay * start_weights + (1.0 - stay) / k  # [B, K]
-            goal = goals[column, t] - pos[:, None, :]  # [B, K, 2]
+            goal = reference[column, t][:, None, :] + slots[None] - pos[:, None, :]  # [B, K, 2]
             o = torch.from_numpy(obs).float().repeat_interleave(k, 0)
             mean = model.mean_action(Inputs(o, None, torch.from_numpy(goal.reshape(-1, 2)).float()))
             action = (w[..., None] * mean.double().numpy().reshape(-1, k, 2)).sum(1)
