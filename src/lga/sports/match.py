@@ -204,42 +204,39 @@ def movement_scores(train_half: dict[str, Any], test_half: dict[str, Any], args:
         scores["lga"] = step_scores(mean, act, cluster, log_lik=log_mix)
         # bc and the oracle, trained by squared error: their NLL uses the training residuals
         bc = train(row["demos"].unlabeled(), baseline_config("bc", seed, args.hidden, args.threads)).model
-        bc_train = bc_weights(row["demos"], seed)
-        bc_var = residual_variance(*model_step_predictions(bc, row["demos"], bc_train)[::2])
-        bc_maps = random_maps(m, n, k, 10_000 + seed)
-        mean, _, _ = model_step_predictions(bc, test, _one_hot(bc_maps, h, k))
-        scores["bc"] = step_scores(mean, act, cluster, variance=bc_var)
-        averaged_var = residual_variance(*model_step_predictions(bc, row["demos"],
-                                                                 uniform_weights(row["demos"]))[::2])
-        mean, _, _ = model_step_predictions(bc, test, uniform_weights(test))
-        scores[BC_AVERAGED] = step_scores(mean, act, cluster, variance=averaged_var)
+        bc_fit, _, train_act = model_step_predictions(bc, row["demos"], bc_weights(row["demos"], seed))
+        averaged_fit = model_step_predictions(bc, row["demos"], uniform_weights(row["demos"]))[0]
+        # each method's goal weights on the test half [M, H, N, K]: its next steps and its ghosts'
+        # starts read the same ones
+        test_weights = {"lga": weights_np, "bc": _one_hot(random_maps(m, n, k, 10_000 + seed), h, k),
+                        BC_AVERAGED: uniform_weights(test),
+                        "oracle": _one_hot(np.tile(np.arange(n), (m, 1)), h, k)}
+        for name, fit in (("bc", bc_fit), (BC_AVERAGED, averaged_fit)):
+            mean, _, _ = model_step_predictions(bc, test, test_weights[name])
+            scores[name] = step_scores(mean, act, cluster, variance=residual_variance(fit, train_act))
         oracle_cfg = baseline_config("oracle", seed, args.hidden, args.threads)
         oracle = train(train_half["roles_demos"], oracle_cfg).model
         ident = _one_hot(np.tile(np.arange(n), (train_half["roles_demos"].n_episodes, 1)),
                          train_half["roles_demos"].horizon, k)
         oracle_var = residual_variance(*model_step_predictions(oracle, train_half["roles_demos"], ident)[::2])
-        mean_o, _, act_o = model_step_predictions(oracle, oracle_test, _one_hot(
-            np.tile(np.arange(n), (oracle_test.n_episodes, 1)), oracle_test.horizon, k))
+        mean_o, _, act_o = model_step_predictions(oracle, oracle_test, test_weights["oracle"])
         assert np.array_equal(act_o, act), "the oracle's test rows must be lga's"
         scores["oracle"] = step_scores(mean_o, act, cluster, variance=oracle_var)
         cv_train = constant_velocity(row["demos"])
-        _, _, train_act = model_step_predictions(bc, row["demos"], bc_train)
         scores["constant velocity"] = step_scores(constant_velocity(test), act, cluster,
                                                   variance=residual_variance(cv_train, train_act))
         # ghost rollouts
         starts = rollout_starts(test, frames, ROLLOUT_EVERY)
         ade: dict[str, dict[float, np.ndarray]] = {}
         paths_by: dict[str, np.ndarray] = {}
-        s_count = len(starts.frame)
         # each ghost reads a reference refitted without him: the slots' (and the oracle's roles')
         slots_ref = reference_without(test_formation, frames.x, rate)  # [N, F, 2]
         on_slots, on_roles = (slots_ref, test_formation.slots), (roles_ref, template.slots)
-        for name, model, start_weights, switch_rate, (ref, slots) in (
-                ("lga", row["model"], weights_np[starts.episode, starts.step], method.eps, on_slots),
-                ("bc", bc, np.eye(k)[bc_maps[starts.episode]], 0.0, on_slots),
-                (BC_AVERAGED, bc, np.full((s_count, n, k), 1.0 / k), 0.0, on_slots),
-                ("oracle", oracle, np.broadcast_to(np.eye(k)[:n], (s_count, n, k)), 0.0, on_roles),
-                ("constant velocity", None, None, 0.0, on_slots)):
+        for name, model, switch_rate, (ref, slots) in (
+                ("lga", row["model"], method.eps, on_slots), ("bc", bc, 0.0, on_slots),
+                (BC_AVERAGED, bc, 0.0, on_slots), ("oracle", oracle, 0.0, on_roles),
+                ("constant velocity", None, 0.0, on_slots)):
+            start_weights = test_weights[name][starts.episode, starts.step] if model is not None else None
             paths, real = ghost_rollouts(frames, ref, slots, starts, start_weights, model, steps,
                                          switch_rate)
             ade[name] = {s: average_displacement(paths, real, int(round(s * rate))).reshape(-1)
