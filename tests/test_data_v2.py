@@ -35,10 +35,10 @@ def weights(model: torch.nn.Module) -> torch.Tensor:
 def reference_config(method: str):
     """The configuration the reference was trained with: the default preset of its day, which
     later defaults do not change (posterior tied over the episode, no epoch cap, the decoder's
-    own likelihood in the E-step)."""
+    own likelihood in the E-step, a Gaussian not censored at clipped actions)."""
     return replace(preset_config(method), iterations=3, max_iterations=None, steps_per_iteration=20,
                    posterior="episode", one_goal_per_agent=True, step_epochs=None, outlier_rate=0.0,
-                   uncommitted=False, switch_prior=0.0, model=ModelConfig(hidden=32))
+                   uncommitted=False, switch_prior=0.0, model=ModelConfig(hidden=32, censored=False))
 
 
 # ----------------------------------------------------------------------------- format 1

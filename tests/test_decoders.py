@@ -29,10 +29,14 @@ def small(method: str = "lga", iterations: int = 8, seed: int = 0):
 
 
 def test_spec_from_each_kind_of_data():
-    assert DecoderSpec.from_demonstrations(generate_demonstrations(2, seed=0)) == DecoderSpec.lga_layout(10)
+    # lga's expert clips its actions at +-1: the spec reads those bounds off the data
+    clipped = ((-1.0, 1.0), (-1.0, 1.0))
+    assert DecoderSpec.from_demonstrations(generate_demonstrations(2, seed=0)) == \
+        replace(DecoderSpec.lga_layout(10), clipped=clipped)
     d = planted(4, image=True)
     spec = DecoderSpec.from_demonstrations(d)
     assert spec.image and spec.goal_dim == 3 and spec.action_dim == 3 and not spec.discrete
+    assert spec.clipped == ()  # Gaussian actions: no value is held twice
     assert DecoderSpec.from_dict(spec.to_dict()) == spec
 
 

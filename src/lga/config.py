@@ -201,6 +201,9 @@ class ModelConfig:
     covariance: Covariance = opt("diag", "decoder: diagonal or full action covariance")
     min_std: float = opt(0.05, "decoder: floor on the action std, so the likelihood stays bounded",
                          bounds=Range(0, 10, low_open=True))
+    censored: bool = opt(True, "decoder: where the data's actions are clipped, an action on a bound "
+                               "scores the probability of reaching it, not a density, and the mean "
+                               "action is clipped (the paper preset: off)")
 
     def __post_init__(self) -> None:
         check_ranges(self)
@@ -384,11 +387,13 @@ def preset_config(method: MethodName, preset: PresetName = "default", **override
     default (the chain over one-goal-per-agent maps, ONE_GOAL); episode / step: that one's
     ablations, lga's one-goal-per-agent posterior tied over the episode or per step; paper:
     Appendix C verbatim (200 EM steps, the per-step mean-field E-step (7), M-step (8) with Adam
-    at 5e-4 repeated until the improvement drops below 1e-4). An invalid value is a ValueError.
+    at 5e-4 repeated until the improvement drops below 1e-4, a Gaussian that is not censored at
+    clipped actions). An invalid value is a ValueError.
     """
     if preset == "paper":
         base: dict[str, Any] = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
-                                    one_goal_per_agent=False, outlier_rate=0.0, uncommitted=False)
+                                    one_goal_per_agent=False, outlier_rate=0.0, uncommitted=False,
+                                    model=ModelConfig(censored=False))
     else:
         base = dict(EM_DEFAULTS) if method in EM_METHODS else {}
         if preset in ("episode", "step", "one-goal"):

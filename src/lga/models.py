@@ -21,6 +21,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 from torch.distributions import MultivariateNormal
@@ -45,6 +46,38 @@ class Inputs(NamedTuple):
     goal: torch.Tensor
 
 
+CLIPPED_SHARE = 0.01  # a bound holds at least this share of a dimension's actions
+CLIPPED_OVER_INSIDE = 10  # and this many times as many as any value inside the range
+
+
+def clipping_bounds(demos: Demonstrations) -> tuple[tuple[float | None, float | None], ...]:
+    """Per action dimension, the (low, high) the actions are clipped at, read off the data: an
+    extreme held by at least CLIPPED_SHARE of the observed actions (and by two), and where values
+    inside repeat, by CLIPPED_OVER_INSIDE times as many as any of them, is a point mass at the edge, which a
+    clipped action has and a continuous or merely rounded one does not (lga's expert saturates
+    at +-1 on 11 % of its actions); None where the extreme is not one.
+
+    Args:
+        demos: continuous actions [M, H, N, A] (padding and unseen agent-steps not read).
+
+    Returns:
+        A (low, high) pair per dimension, () when no dimension is clipped.
+    """
+    keep = demos.agent_mask()
+    actions = demos.actions.reshape(-1, demos.actions.shape[-1]) if keep is None else demos.actions[keep]
+    bounds: list[tuple[float | None, float | None]] = []
+    for column in np.asarray(actions, dtype=np.float64).T:
+        values, counts = np.unique(column, return_counts=True)
+        if len(values) < 3:  # no inside to compare with
+            bounds.append((None, None))
+            continue
+        inside = int(counts[1:-1].max())  # above 1 where values repeat anyway (rounded data)
+        enough = max(2.0, CLIPPED_SHARE * len(column), CLIPPED_OVER_INSIDE * inside if inside > 1 else 0)
+        bounds.append((float(values[0]) if counts[0] >= enough else None,
+                       float(values[-1]) if counts[-1] >= enough else None))
+    return tuple(bounds) if any(b is not None for pair in bounds for b in pair) else ()
+
+
 @dataclass(frozen=True)
 class DecoderSpec:
     """The kind of data a decoder reads and writes, taken from a dataset."""
@@ -60,6 +93,9 @@ class DecoderSpec:
     # the goal input is g - p (the data had positions) rather than g; model.pt files from before
     # this was saved were all of the relative kind
     relative_goal: bool = True
+    # per action dimension (low, high): the bounds the data's actions are clipped at (None: not
+    # clipped there), read off the data by `clipping_bounds`; () for none or discrete actions
+    clipped: tuple[tuple[float | None, float | None], ...] = ()
 
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations) -> DecoderSpec:
@@ -80,7 +116,8 @@ class DecoderSpec:
                    feature_dim=0 if feats is None else int(feats.shape[-1]),
                    action_dim=0 if demos.discrete else int(demos.actions.shape[-1]),
                    n_actions=demos.n_actions if demos.discrete else None, render=render,
-                   relative_goal=demos.positions is not None)
+                   relative_goal=demos.positions is not None,
+                   clipped=() if demos.discrete else clipping_bounds(demos))
 
     @classmethod
     def lga_layout(cls, in_dim: int) -> DecoderSpec:
@@ -122,7 +159,8 @@ class DecoderSpec:
         Returns:
             The spec; an unknown field is a TypeError, as for the dataclass itself.
         """
-        return cls(**{**d, "obs_shape": tuple(int(x) for x in d["obs_shape"])})
+        clipped = tuple(tuple(None if b is None else float(b) for b in pair) for pair in d.get("clipped", ()))
+        return cls(**{**d, "obs_shape": tuple(int(x) for x in d["obs_shape"]), "clipped": clipped})
 
 
 class ConvEncoder(nn.Module):
@@ -160,7 +198,11 @@ class GaussianPolicy(nn.Module):
     Built from an input width (lga's own layout, the paper's MLP) or a `DecoderSpec`. The
     Gaussian's standard deviations are softplus(raw) + min_std, a floor that keeps the
     likelihood bounded: without it one (o, g) could claim a near-zero variance and dominate
-    eq. (7).
+    eq. (7). Where the data's actions are clipped (`DecoderSpec.clipped`) and config.censored,
+    the diagonal Gaussian is censored there: an action on a bound scores the probability of reaching it,
+    Phi((mu - high) / std), not a density at it, so saturated actions (which any goal far enough
+    in their direction explains) do not tell goals apart by the decoder's guess of how far past
+    the bound it would have pushed; the deterministic action is the mean clipped to the bounds.
     """
 
     def __init__(self, spec: int | DecoderSpec, config: ModelConfig | None = None) -> None:
@@ -184,6 +226,10 @@ class GaussianPolicy(nn.Module):
             width = c.hidden
         layers.append(nn.Linear(width, n_out))
         self.net = nn.Sequential(*layers)
+        # the clipping bounds per dimension (+-inf: none), not parameters, so not in state_dict
+        bounds = s.clipped if c.censored and s.clipped and not s.discrete else ()
+        self.low = torch.tensor([-math.inf if b[0] is None else b[0] for b in bounds])
+        self.high = torch.tensor([math.inf if b[1] is None else b[1] for b in bounds])
 
     # ------------------------------------------------------------------ inputs
 
@@ -311,8 +357,24 @@ class GaussianPolicy(nn.Module):
         if self.config.covariance == "diag":
             std = self._std(out)
             var = std ** 2
-            return (-((action - mu) ** 2) / (2 * var) - std.log() - LOG_SQRT_2PI).sum(-1)
+            density = -((action - mu) ** 2) / (2 * var) - std.log() - LOG_SQRT_2PI  # [..., A]
+            if len(self.low):
+                density = self._censored(density, mu, std, action)
+            return density.sum(-1)
         return MultivariateNormal(mu, scale_tril=self._tril(out)).log_prob(action)
+
+    def _censored(self, density: torch.Tensor, mu: torch.Tensor, std: torch.Tensor,
+                  action: torch.Tensor) -> torch.Tensor:
+        """Per dimension: log Phi((mu - high) / std) where the action is on its upper bound,
+        log Phi((low - mu) / std) on its lower one, the density elsewhere  [..., A].
+        """
+        low, high = self.low.to(mu), self.high.to(mu)
+        # a finite stand-in where a side is unbounded, so no branch carries inf into a gradient
+        at_high = action >= high
+        at_low = action <= low
+        up = torch.special.log_ndtr((mu - torch.where(torch.isfinite(high), high, mu.detach())) / std)
+        down = torch.special.log_ndtr((torch.where(torch.isfinite(low), low, mu.detach()) - mu) / std)
+        return torch.where(at_high, up, torch.where(at_low, down, density))
 
     def log_prob_joined(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | x) for MLP inputs x [..., in_dim]: actions [..., A] or indices [...] -> [...].
@@ -385,7 +447,8 @@ class GaussianPolicy(nn.Module):
         return self.log_prob_raw(out, act)
 
     def mean_action(self, x: torch.Tensor | Inputs) -> torch.Tensor:
-        """The deterministic action: the Gaussian's mean, or the most likely discrete action.
+        """The deterministic action: the Gaussian's mean (clipped to the data's bounds, where it has
+        them), or the most likely discrete action.
 
         Args:
             x: ready MLP inputs [..., in_dim], or Inputs (encoded and concatenated by `join`).
@@ -396,7 +459,11 @@ class GaussianPolicy(nn.Module):
         out = self.raw(self.join(x))
         if self.spec.discrete:
             return out.argmax(-1)
-        return out[..., :self.act_dim]
+        return self._clip(out[..., :self.act_dim])
+
+    def _clip(self, mu: torch.Tensor) -> torch.Tensor:
+        """Means [..., A] clipped to the data's bounds (unchanged where there are none)."""
+        return torch.clamp(mu, self.low.to(mu), self.high.to(mu)) if len(self.low) else mu
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

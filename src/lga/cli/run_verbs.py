@@ -194,8 +194,13 @@ def training_report(result: Any, cfg: TrainConfig, out: Path) -> list[str]:
     parts = []
     if math.isfinite(last.get("log_evidence", math.nan)):
         parts.append(f"log evidence {last['log_evidence']:.6g}")
-    parts.append(f"objective {last['objective']:.4g} (the decoder's negative log-likelihood)"
-                 if cfg.method != "bc" else f"objective {last['objective']:.4g}")
+    if result.model.spec.discrete:
+        loss = "the decoder's cross-entropy"
+    elif cfg.method in ("bc", "oracle"):
+        loss = "the mean action's squared error"
+    else:
+        loss = "the decoder's negative log-likelihood"
+    parts.append(f"objective {last['objective']:.4g} ({loss})")
     if math.isfinite(last.get("switch_rate", math.nan)):
         parts.append(f"goal switch rate {last['switch_rate']:.2g} per step")
     lines = [f"trained {cfg.method} ({cfg.preset} preset) into {out} in {how}, "
