@@ -289,6 +289,47 @@ def test_final_fit_tops_capped_m_steps_up_to_the_oracles_budget_and_resumes_exac
     assert len((tmp_path / "full" / "metrics.csv").read_text().splitlines()) == 1 + 4
 
 
+def test_the_final_fit_fits_the_mean_by_squared_error_and_the_std_by_the_likelihood(demos, monkeypatch):
+    """The gradient reaching the last layer's bias is d loss / d raw output: on the mean's part
+    the final fit's loss must be squared error's alone, on the std's part the likelihood's
+    alone; EM's M-steps keep the likelihood (eq. 8) and bc's keep squared error."""
+    from lga import m_step as m_step_module
+    from lga import trainer as trainer_module
+    from lga.models import GaussianPolicy, Inputs
+
+    torch.manual_seed(0)
+    model = GaussianPolicy(10)
+    x = Inputs(torch.randn(64, 8), None, torch.randn(64, 2))
+    a = torch.randn(64, 2)
+    w = torch.rand(64)
+
+    def bias_grad(kind: str) -> torch.Tensor:
+        model.zero_grad()
+        m_step_module._loss(model, kind, x, a, w).backward()
+        return model.net[-1].bias.grad.clone()
+
+    final, squared, likelihood = bias_grad("mean-mse"), bias_grad("mse"), bias_grad("nll")
+    torch.testing.assert_close(final[:2], squared[:2])
+    torch.testing.assert_close(final[2:], likelihood[2:])
+    assert not torch.allclose(likelihood[:2], squared[:2])  # the two fits do differ here
+
+    kinds: list[str] = []
+
+    def spy(model, opt, weights, data, kind, cfg, generator):
+        kinds.append(kind)
+        return m_step_module.m_step(model, opt, weights, data, kind, cfg, generator)
+
+    monkeypatch.setattr(trainer_module, "m_step", spy)
+    few = demos.subset(20)
+    losses = (("lga", "nll", "mean-mse"), ("hard-em", "nll", "mean-mse"), ("bc", "mse", "mse"))
+    for method, em, last in losses:
+        kinds.clear()
+        rows = train(few, tiny(method, iterations=3, step_epochs=7.0, final_fit=True)).metrics
+        # every M-step of every restart with the method's loss, then the final fit's
+        assert kinds == [em] * (len(kinds) - 1) + [last], method
+        assert rows[-1].get("final_fit") == 1, method
+
+
 def test_final_fit_changes_nothing_where_the_cap_did_not_bind(demos):
     cfg = tiny("hard-em", iterations=2, step_epochs=7.0)  # 80 demos: 164 updates allowed, 80 made
     a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))

@@ -17,11 +17,14 @@ MIN_WEIGHT = 1e-3  # (step, agent, goal) rows lighter than this are left out of 
 
 
 def _loss(model: GaussianPolicy, kind: Loss, x: Inputs, a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Weighted mean loss of rows: -log pi(a | o, g) (eq. 8), or behaviour cloning's squared
-    error of the mean action (its cross-entropy, -log pi, for discrete actions).
+    """Weighted mean loss of rows: -log pi(a | o, g) (eq. 8), behaviour cloning's squared error
+    of the mean action, or "mean-mse", the two split (GaussianPolicy.mean_then_spread_loss);
+    cross-entropy, -log pi, for discrete actions whatever the kind.
     """
     if kind == "nll" or model.spec.discrete:
         per_row = -model.log_prob(x, a)
+    elif kind == "mean-mse":
+        per_row = model.mean_then_spread_loss(x, a)
     else:
         per_row = ((model.mean_action(x) - a) ** 2).sum(-1)
     return (w * per_row).sum() / w.sum()
@@ -94,7 +97,8 @@ def m_step(model: GaussianPolicy, opt: torch.optim.Optimizer, weights: torch.Ten
         weights: [T, N, K] goal weights of the rows; padded steps, agent-steps not observed
             (data.present) and rows below MIN_WEIGHT are left out.
         data: the training data.
-        kind: "nll" (eq. 8) or "mse" (behaviour cloning; -log pi for discrete actions).
+        kind: "nll" (eq. 8), "mse" (behaviour cloning) or "mean-mse" (the mean by squared error,
+            the spread by the likelihood; lga.trainer's final fit); -log pi for discrete actions.
         cfg: batch_size, and steps_per_iteration / step_epochs (fixed length) or tol and
             max_epochs_per_iteration.
         generator: the CPU generator of the minibatch order.

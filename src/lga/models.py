@@ -465,6 +465,16 @@ class GaussianPolicy(nn.Module):
         """Means [..., A] clipped to the data's bounds (unchanged where there are none)."""
         return torch.clamp(mu, self.low.to(mu), self.high.to(mu)) if len(self.low) else mu
 
+    def mean_then_spread_loss(self, x: torch.Tensor | Inputs, action: torch.Tensor) -> torch.Tensor:
+        """A per-row loss for continuous actions [..., A] -> [...]: the squared error of the
+        (clipped) mean action plus -log pi(a) with the mean held fixed, so the mean is fitted as
+        behaviour cloning fits it and the std by the likelihood given that mean.
+        """
+        out = self.raw(self.join(x))
+        mu = out[..., :self.act_dim]
+        held = torch.cat([mu.detach(), out[..., self.act_dim:]], dim=-1)
+        return ((self._clip(mu) - action) ** 2).sum(-1) - self.log_prob_raw(held, action)
+
     @torch.no_grad()
     def act(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """The deterministic policy (mean action) in the rollout signature (obs, goal) -> action,

@@ -29,7 +29,7 @@ from lga.io import sweep_temp
 from lga.lock import hold
 from lga.m_step import fixed_updates, flat_adam, m_step
 from lga.methods import make_method
-from lga.methods.base import Assignment, Method, Monitor, TrainingData
+from lga.methods.base import Assignment, Loss, Method, Monitor, TrainingData
 from lga.models import DecoderSpec, GaussianPolicy
 from lga.runs import CHECKPOINT, METRICS, MODEL, read_run_info, start_run, write_metrics
 
@@ -263,9 +263,13 @@ def _fresh_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, 
 
 
 def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: TrainConfig, it: int,
-               restart: int, t0: float, monitor: Monitor | None) -> dict[str, float]:
-    """The M-step on an E-step's assignment, and the iteration's metrics row (appended to s)."""
-    objective, steps = m_step(s.model, s.opt, assignment.weights, data, s.method.loss, cfg, s.generator)
+               restart: int, t0: float, monitor: Monitor | None,
+               loss: Loss | None = None) -> dict[str, float]:
+    """The M-step on an E-step's assignment (with the method's loss, or `loss`), and the
+    iteration's metrics row (appended to s).
+    """
+    kind = loss or s.method.loss
+    objective, steps = m_step(s.model, s.opt, assignment.weights, data, kind, cfg, s.generator)
     argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
     changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
     s.previous = argmax
@@ -318,10 +322,13 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
                monitor: Monitor | None, bar: Any = None) -> None:
     """After EM stops: one more E-step under the final decoder, and an M-step of the Adam updates
     the run still lacks to iterations x steps_per_iteration (bc's and oracle's budget), so capped
-    M-steps on little data do not leave the final decoder underfitted. Nothing happens when
-    the run already had that many (the cap did not bind) or M-steps run to a tolerance. It
-    starts from the last checkpoint's state, so a resume redoes it to the same bits; its row
-    is not checkpointed.
+    M-steps on little data do not leave the final decoder underfitted. Its mean is fitted by
+    squared error, as bc's and the oracle's are, and its std by the likelihood given that mean
+    ("mean-mse"): on little data a mean fitted by the likelihood, which weighs each row by the
+    decoder's own 1 / std^2, acts worse (docs/decisions/em-schedule.md). Nothing happens when
+    the run already had that many updates (the cap did not bind: 500 demonstrations and more)
+    or M-steps run to a tolerance. It starts from the last checkpoint's state, so a resume
+    redoes it to the same bits; its row is not checkpointed.
     """
     remaining = cfg.iterations * cfg.steps_per_iteration - sum(int(r["m_steps"]) for r in s.metrics)
     if cfg.tol is not None or remaining <= 0:
@@ -330,7 +337,8 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
     if bar is not None:
         bar.set_description(f"{cfg.method} final fit ({remaining} updates)")
     top_up = replace(cfg, steps_per_iteration=remaining, step_epochs=None)
-    _iteration(s, s.method.assign(s.model, data, it), data, top_up, it, restart, t0, monitor)
+    loss: Loss = "mean-mse" if s.method.loss == "nll" else s.method.loss
+    _iteration(s, s.method.assign(s.model, data, it), data, top_up, it, restart, t0, monitor, loss)
     s.metrics[-1]["final_fit"] = 1  # marks the row in metrics.csv (and `lga train`'s report)
 
 

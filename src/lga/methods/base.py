@@ -28,7 +28,9 @@ SCORE_ROWS = 2048
 IMAGE_SCORE_ROWS = 8192  # the same for image decoders, whose conv encoder wants larger batches
 IMAGE_ROWS_PER_STEP = 64  # images are encoded once per (step, agent): ~1000 per pass
 
-Loss = Literal["nll", "mse"]  # Gaussian negative log-likelihood (eq. 8), or behaviour cloning
+# Gaussian negative log-likelihood (eq. 8), behaviour cloning's squared error, or the final fit's
+# "mean-mse": the mean by squared error and the spread by -log pi given that mean (lga.trainer)
+Loss = Literal["nll", "mse", "mean-mse"]
 
 
 @dataclass
