@@ -127,6 +127,7 @@ def test_the_progress_bar_counts_what_runs_and_the_report_says_what_was_reached(
     assert n == total == em_steps and "final fit" in last, last
     report = out.strip().splitlines()
     assert f"in {em_steps} EM steps" in report[0] and "then a final fit of" in report[0], report
+    assert "(the final fit's: the mean action's squared error plus the std's" in report[0], report
     assert "nan" not in out and "=" not in out and report[-1].startswith(f"next: lga evaluate {run}")
     assert main(["train", "--method", "bc", "--data", str(data), "--out", str(tmp_path / "bc"), *TINY,
                  "--quiet"]) == 0

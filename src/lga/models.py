@@ -51,11 +51,12 @@ CLIPPED_OVER_INSIDE = 10  # and this many times as many as any value inside the 
 
 
 def clipping_bounds(demos: Demonstrations) -> tuple[tuple[float | None, float | None], ...]:
-    """Per action dimension, the (low, high) the actions are clipped at, read off the data: an
-    extreme held by at least CLIPPED_SHARE of the observed actions (and by two), and where values
-    inside repeat, by CLIPPED_OVER_INSIDE times as many as any of them, is a point mass at the edge, which a
-    clipped action has and a continuous or merely rounded one does not (lga's expert saturates
-    at +-1 on 11 % of its actions); None where the extreme is not one.
+    """Per action dimension, the (low, high) the actions are clipped at, read off the data.
+
+    An extreme held by at least CLIPPED_SHARE of the observed actions (and by two), and, where
+    values inside the range repeat, by CLIPPED_OVER_INSIDE times as many as any of them, is a
+    point mass at the edge: a clipped action has one, a continuous or merely rounded one does
+    not (lga's expert saturates at +-1 on 11 % of its actions). None where the extreme is not one.
 
     Args:
         demos: continuous actions [M, H, N, A] (padding and unseen agent-steps not read).
@@ -199,10 +200,11 @@ class GaussianPolicy(nn.Module):
     Gaussian's standard deviations are softplus(raw) + min_std, a floor that keeps the
     likelihood bounded: without it one (o, g) could claim a near-zero variance and dominate
     eq. (7). Where the data's actions are clipped (`DecoderSpec.clipped`) and config.censored,
-    the diagonal Gaussian is censored there: an action on a bound scores the probability of reaching it,
-    Phi((mu - high) / std), not a density at it, so saturated actions (which any goal far enough
-    in their direction explains) do not tell goals apart by the decoder's guess of how far past
-    the bound it would have pushed; the deterministic action is the mean clipped to the bounds.
+    the diagonal Gaussian is censored there: an action on a bound scores the probability of
+    reaching it, Phi((mu - high) / std), not a density at it, so saturated actions (which any goal
+    far enough in their direction explains) do not tell goals apart by the decoder's guess of how
+    far past the bound it would have pushed; the deterministic action is the mean clipped to the
+    bounds (docs/decisions/clipped-actions.md).
     """
 
     def __init__(self, spec: int | DecoderSpec, config: ModelConfig | None = None) -> None:

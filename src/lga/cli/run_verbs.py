@@ -198,6 +198,8 @@ def training_report(result: Any, cfg: TrainConfig, out: Path) -> list[str]:
         loss = "the decoder's cross-entropy"
     elif cfg.method in ("bc", "oracle"):
         loss = "the mean action's squared error"
+    elif final_fit:  # lga.trainer's final fit: "mean-mse"
+        loss = "the final fit's: the mean action's squared error plus the std's negative log-likelihood"
     else:
         loss = "the decoder's negative log-likelihood"
     parts.append(f"objective {last['objective']:.4g} ({loss})")
