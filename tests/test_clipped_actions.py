@@ -12,8 +12,9 @@ import torch
 from scipy.stats import norm
 
 from lga.config import ModelConfig, preset_config
+from lga.data.clipping import clipping_bounds
 from lga.data.generate import generate_demonstrations
-from lga.models import DecoderSpec, GaussianPolicy, Inputs, clipping_bounds
+from lga.models import DecoderSpec, GaussianPolicy, Inputs
 
 # dimension 0 clipped on both sides at +-1, dimension 1 only above, at 2
 SPEC = DecoderSpec(obs_shape=(3,), goal_dim=2, action_dim=2, clipped=((-1.0, 1.0), (None, 2.0)))
