@@ -195,10 +195,15 @@ class GaussianPolicy(nn.Module):
             width = c.hidden
         layers.append(nn.Linear(width, n_out))
         self.net = nn.Sequential(*layers)
-        # the clipping bounds per dimension (+-inf: none), not parameters, so not in state_dict
+        # the clipping bounds per dimension (+-inf: none): buffers, so .to(device) moves them once
+        # instead of every E-step copying them, and not persistent, so not in state_dict
         bounds = s.clipped if c.censored and s.clipped and not s.discrete else ()
-        self.low = torch.tensor([-math.inf if b[0] is None else b[0] for b in bounds])
-        self.high = torch.tensor([math.inf if b[1] is None else b[1] for b in bounds])
+        self.low: torch.Tensor
+        self.high: torch.Tensor
+        self.register_buffer("low", torch.tensor([-math.inf if b[0] is None else b[0] for b in bounds]),
+                             persistent=False)
+        self.register_buffer("high", torch.tensor([math.inf if b[1] is None else b[1] for b in bounds]),
+                             persistent=False)
 
     # ------------------------------------------------------------------ inputs
 
