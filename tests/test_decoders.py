@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from lga.api import infer
-from lga.config import ModelConfig, preset_config
+from lga.config import ORACLES, ModelConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.data.generate import generate_demonstrations
 from lga.env.policy_inputs import all_goal_inputs
@@ -188,12 +188,12 @@ def discrete_planted(m: int) -> Demonstrations:
                                       positions=d.positions, n_actions=5)
 
 
-@pytest.mark.parametrize("method", ["bc", "oracle", "lga", "hard-em", "hard-em-viterbi"])
+@pytest.mark.parametrize("method", ["bc", "oracle", "oracle-nll", "lga", "hard-em", "hard-em-viterbi"])
 @pytest.mark.parametrize("kind", ["discrete", "image"])
 def test_every_method_trains_on_every_decoder(method: str, kind: str):
     demos = discrete_planted(6) if kind == "discrete" else planted(6, image=True)
     cfg = replace(small(method, iterations=3), steps_per_iteration=5, model=ModelConfig(hidden=16))
     result = train(demos, cfg)
     assert len(result.metrics) == 3 and all(np.isfinite(r["objective"]) for r in result.metrics)
-    lam = inferred_assignment(result.model, cfg, demos if method == "oracle" else demos.unlabeled())
+    lam = inferred_assignment(result.model, cfg, demos if method in ORACLES else demos.unlabeled())
     assert lam.shape == (6, 10, 2, 3) and np.allclose(lam.sum(-1), 1, atol=1e-5)

@@ -330,6 +330,30 @@ def test_the_final_fit_fits_the_mean_by_squared_error_and_the_std_by_the_likelih
         assert rows[-1].get("final_fit") == 1, method
 
 
+def test_the_oracles_fit_the_hidden_labels_one_by_squared_error_one_by_the_likelihood(demos, monkeypatch):
+    """oracle and oracle-nll train on the same one-hot hidden labels at every M-step; oracle's
+    loss is squared error (the paper's BC), oracle-nll's lga's own, eq. (8)'s likelihood."""
+    from lga import trainer as trainer_module
+    from lga.m_step import m_step
+
+    seen: list[tuple[str, torch.Tensor]] = []
+
+    def spy(model, opt, weights, data, kind, cfg, generator):
+        seen.append((kind, weights.clone()))
+        return m_step(model, opt, weights, data, kind, cfg, generator)
+
+    monkeypatch.setattr(trainer_module, "m_step", spy)
+    few = demos.subset(20)
+    labels = torch.nn.functional.one_hot(torch.from_numpy(few.hidden_assignments).flatten(0, 1), 3).float()
+    for method, loss in (("oracle", "mse"), ("oracle-nll", "nll")):
+        seen.clear()
+        train(few, tiny(method, iterations=3))
+        assert [kind for kind, _ in seen] == [loss] * 3, method
+        assert all(torch.equal(w, labels) for _, w in seen), method
+        with pytest.raises(InputError, match="no assignments"):
+            train(few.unlabeled(), tiny(method, iterations=3))
+
+
 def test_final_fit_changes_nothing_where_the_cap_did_not_bind(demos):
     cfg = tiny("hard-em", iterations=2, step_epochs=7.0)  # 80 demos: 164 updates allowed, 80 made
     a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))

@@ -12,14 +12,15 @@ import os
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
-MethodName = Literal["bc", "oracle", "lga", "hard-em", "hard-em-viterbi"]
+MethodName = Literal["bc", "oracle", "oracle-nll", "lga", "hard-em", "hard-em-viterbi"]
 PresetName = Literal["default", "paper", "episode", "step", "one-goal"]
 Posterior = Literal["step", "episode", "chain"]
 Covariance = Literal["diag", "full"]
 Device = Literal["cpu", "cuda"]
 Scenario = Literal["static", "swap", "moving", "relay", "gather", "handoff", "late"]
 
-METHODS: tuple[MethodName, ...] = ("bc", "oracle", "lga", "hard-em", "hard-em-viterbi")
+METHODS: tuple[MethodName, ...] = ("bc", "oracle", "oracle-nll", "lga", "hard-em", "hard-em-viterbi")
+ORACLES: tuple[MethodName, ...] = ("oracle", "oracle-nll")  # the methods that read the hidden labels
 PRESETS: tuple[PresetName, ...] = ("default", "paper", "episode", "step", "one-goal")
 LGA_ONLY_PRESETS: tuple[PresetName, ...] = ("paper", "episode", "step", "one-goal")  # lga's ablations
 SCENARIOS: tuple[Scenario, ...] = ("static", "swap", "moving", "relay", "gather", "handoff", "late")

@@ -315,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--suite", choices=("dynamic", "sharing"), default=None,
                    help="dynamic: every scenario x oracle, bc, hard-em (per step and Viterbi), lga with "
                         "each posterior at 500 demonstrations, and 20 / 50 on the static task; sharing: "
-                        "gather, handoff and late x oracle, bc, lga at 500")
+                        "gather, handoff and late x oracle, oracle-nll, bc, lga at 500")
     r.add_argument("--backend", default="local", choices=("local", "ray"), help="(default: local)")
     r.add_argument("--workers", type=_int_at_least("--workers", 1, MAX_WORKERS), default=1,
                    help="parallel cells, local processes or ray CPUs (default: 1)")

@@ -185,8 +185,10 @@ _DYNAMIC = GridConfig(methods=("oracle", "bc", "hard-em", "hard-em-viterbi", "lg
                       scenarios=("static", "swap", "moving", "relay"))
 
 
-# Goals that agents share and agents that commit late (docs/environment.md), at 500 demonstrations.
-_SHARING = GridConfig(methods=("oracle", "bc", "lga"), demos=(500,), scenarios=("gather", "handoff", "late"))
+# Goals that agents share and agents that commit late (docs/environment.md), at 500 demonstrations;
+# with the oracle fitted by lga's own loss too, which tells what the labels cost from what the loss does.
+_SHARING = GridConfig(methods=("oracle", "oracle-nll", "bc", "lga"), demos=(500,),
+                      scenarios=("gather", "handoff", "late"))
 
 
 SUITES: dict[str, tuple[GridConfig, ...]] = {

@@ -12,19 +12,20 @@ from typing import Any
 
 import numpy as np
 
-from lga.config import TrainConfig
+from lga.config import ORACLES, TrainConfig
 from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.methods.base import Method, TrainingData
 from lga.methods.bc import BehaviourCloning
 from lga.methods.hard_em import HardEM, HardEMViterbi
 from lga.methods.lga import LatentGoalAllocation
-from lga.methods.oracle import OracleBC
+from lga.methods.oracle import OracleBC, OracleLikelihood
 from lga.models import GaussianPolicy
 
 REGISTRY: dict[str, Callable[[TrainConfig, Demonstrations], Method]] = {
     "bc": BehaviourCloning.from_config,
     "oracle": OracleBC.from_config,
+    "oracle-nll": OracleLikelihood.from_config,
     "lga": LatentGoalAllocation.from_config,
     "hard-em": HardEM.from_config,
     "hard-em-viterbi": HardEMViterbi.from_config,
@@ -32,17 +33,17 @@ REGISTRY: dict[str, Callable[[TrainConfig, Demonstrations], Method]] = {
 
 
 def make_method(cfg: TrainConfig, demos: Demonstrations) -> Method:
-    """The method object named by `cfg.method`; only `oracle` is handed the hidden assignment.
+    """The method object named by `cfg.method`; only the oracles are handed the hidden assignment.
 
     Args:
         cfg: the training configuration; cfg.method is a REGISTRY name.
-        demos: the dataset (its labels are read by oracle alone).
+        demos: the dataset (its labels are read by the oracles alone).
 
     Returns:
         A fresh method object in its starting state.
 
     Raises:
-        InputError: an unknown method name, or oracle on data without labels.
+        InputError: an unknown method name, or an oracle on data without labels.
     """
     if cfg.method not in REGISTRY:
         raise InputError(f"method={cfg.method!r}: choose one of {', '.join(REGISTRY)}")
@@ -53,7 +54,7 @@ def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstr
                         method_state: dict[str, Any] | None = None) -> np.ndarray:
     """The goal weights a trained method gives a dataset, in its own way  [M, H, N, K]:
     lga's posterior, hard-em's hard assignment (or Viterbi path), bc's random permutation
-    (drawn from its seed), oracle's hidden labels (the one that reads them). `method_state` is
+    (drawn from its seed), the oracles' hidden labels (the ones that read them). `method_state` is
     what training learned (lga's switch rate, exclusivity and uncommitted shares;
     lga.runs.Run.method_state); without it the configuration's starting values are used.
 
@@ -65,14 +66,14 @@ def inferred_assignment(model: GaussianPolicy, cfg: TrainConfig, demos: Demonstr
 
     Returns:
         [M, H, N, K] float weights, each (episode, step, agent) row summing to one (one-hot
-        for hard-em, bc and oracle).
+        for hard-em, bc and the oracles).
 
     Raises:
-        InputError: oracle on data without labels.
+        InputError: an oracle on data without labels.
     """
-    if cfg.method == "oracle" and demos.hidden_assignments is None:
-        raise InputError("--data: oracle's assignment is the dataset's hidden labels, and this dataset "
-                         "has none; use a generated dataset or a run of another method")
+    if cfg.method in ORACLES and demos.hidden_assignments is None:
+        raise InputError(f"--data: {cfg.method}'s assignment is the dataset's hidden labels, and this "
+                         "dataset has none; use a generated dataset or a run of another method")
     data = TrainingData.from_demonstrations(demos, next(model.parameters()).device,
                                           cfg.candidate_count(demos.n_goals))
     method = make_method(cfg, demos)

@@ -1,6 +1,9 @@
-"""Oracle: behaviour cloning on the hidden true assignment, the upper reference.
+"""The oracles: the decoder fitted on the hidden true assignment, the upper references.
 
-It is the one method that reads the evaluation-only labels; its name says so.
+They are the only methods that read the evaluation-only labels; their names say so.
+`oracle` is behaviour cloning on the labels (the mean action's squared error, the paper's BC
+loss); `oracle-nll` fits them by lga's own M-step loss, eq. (8)'s likelihood, so that lga minus
+it is what lga's inferred labels cost, the loss set aside (docs/decisions/oracle-loss.md).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from lga.models import GaussianPolicy
 
 
 class OracleBC:
-    """The upper reference: trained on the hidden labels, the one method that reads them."""
+    """The upper reference: behaviour cloning on the hidden labels (read by the oracles alone)."""
 
     loss: Loss = "mse"
 
@@ -30,7 +33,7 @@ class OracleBC:
         """The registry's constructor: the one that reads the dataset's hidden labels.
 
         Args:
-            cfg: not read.
+            cfg: its method name (for the error).
             demos: the dataset, with hidden_assignments [M, H, N].
 
         Returns:
@@ -40,7 +43,7 @@ class OracleBC:
             InputError: the dataset has no labels.
         """
         if demos.hidden_assignments is None:
-            raise InputError("--method oracle: the dataset has no assignments to read; "
+            raise InputError(f"--method {cfg.method}: the dataset has no assignments to read; "
                              "use a generated dataset or another method")
         return cls(demos.hidden_assignments)
 
@@ -73,3 +76,9 @@ class OracleBC:
             state: ignored.
         """
         pass
+
+
+class OracleLikelihood(OracleBC):
+    """The oracle fitted by eq. (8)'s likelihood, lga's M-step loss, instead of squared error."""
+
+    loss: Loss = "nll"

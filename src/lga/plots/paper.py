@@ -54,7 +54,7 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     """Fig. 2 as a Figure: (a) normalised reward and (b) per-step assignment accuracy vs demos.
 
     One line per (method, preset), the mean over seeds with its 95 % Student-t band (no band
-    where a point has a single seed); the oracle, which trains on the hidden labels, is dashed.
+    where a point has a single seed); the oracles, which train on the hidden labels, are dashed.
 
     Args:
         records: cell records (read_results), static ones for the paper's figure.
@@ -72,7 +72,7 @@ def build_fig2(records: Iterable[dict[str, Any]]) -> Figure:
     series: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in rows:  # grids of other settings in the same folder are lines of their own
         series.setdefault((r["method"], r["preset"], r.get("variant", "")), []).append(r)
-    order = {m: i for i, m in enumerate(("lga", "hard-em", "bc", "oracle"))}
+    order = {m: i for i, m in enumerate(("lga", "hard-em", "bc", "oracle", "oracle-nll"))}
     keys = sorted(series, key=lambda mpv: (order.get(mpv[0], len(order)), mpv[0], mpv[1] != "default",
                                            mpv[1], mpv[2]))
     several = len({k[2] for k in keys}) > 1  # name the grid of each line only then

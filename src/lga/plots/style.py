@@ -14,6 +14,7 @@ from matplotlib import patheffects
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from lga.config import ORACLES
 from lga.env.pettingzoo import landmark_color
 from lga.io import atomic_write
 
@@ -29,7 +30,8 @@ STYLE: dict[Any, Any] = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize"
          "axes.spines.top": False, "axes.spines.right": False}
 
 
-METHOD_COLORS = {"lga": "tab:blue", "bc": "tab:orange", "hard-em": "tab:green", "oracle": "black"}
+METHOD_COLORS = {"lga": "tab:blue", "bc": "tab:orange", "hard-em": "tab:green", "oracle": "black",
+                 "oracle-nll": "dimgray"}
 
 
 PRESET_COLORS = {("lga", "paper"): "tab:purple"}
@@ -98,6 +100,6 @@ PRESET_MARKERS = {"default": "o", "episode": "s", "step": "^", "paper": "D"}
 
 def _series_style(method: str, preset: str) -> dict[str, Any]:
     color = PRESET_COLORS.get((method, preset), METHOD_COLORS.get(method, "tab:gray"))
-    dashed = method == "oracle"
+    dashed = method in ORACLES
     return {"color": color, "linestyle": "--" if dashed else "-",
             "marker": PRESET_MARKERS.get(preset, "s")}
