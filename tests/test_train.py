@@ -105,7 +105,8 @@ def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
 
 @pytest.mark.parametrize("method, extra", [("lga", dict(posterior="episode")), ("bc", {}),
                                            ("lga", dict(posterior="chain")), ("hard-em-viterbi", {}),
-                                           ("lga", dict(restarts=2, restart_iterations=1))])
+                                           ("lga", dict(restarts=2, restart_iterations=1)),
+                                           ("lga", dict(commitment=True))])
 def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, extra):
     cfg = tiny(method, iterations=4, **extra)
     full = train(demos, cfg, run_dir=tmp_path / "full")

@@ -283,6 +283,10 @@ class TrainConfig:
                                   "position as its goal (waiting, drifting before it commits); the "
                                   "decoder is fitted to lambda as ever (eq. 8)")
     uncommitted_rate: float = opt(0.01, "lga: that share at every step, to start from", bounds=SHARE)
+    commitment: bool = opt(False, "lga chain: the uncommitted phase comes once per agent, before it "
+                                  "commits for good, and is scored by hindsight goals (the agent's own "
+                                  "later positions): for agents that drift before they head for a "
+                                  "goal; three chain passes per E-step (lga.methods.commitment)")
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from",
                              bounds=SHARE)
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
@@ -309,6 +313,9 @@ class TrainConfig:
                               ("posterior", ("step", "episode", "chain"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {', '.join(allowed)}")
+        if self.commitment and (self.posterior != "chain" or self.one_goal_per_agent or not self.uncommitted):
+            raise ValueError("commitment=True needs posterior='chain', one_goal_per_agent=False and "
+                             "uncommitted=True: drop commitment, or use the default preset")
         if self.max_iterations is not None and self.max_iterations < self.iterations:
             raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
                              "give a cap of at least iterations, or none")

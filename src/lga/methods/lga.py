@@ -35,6 +35,17 @@ from lga.methods.base import (
     uniform_weights,
 )
 from lga.methods.chain import chain_posterior, switch_rate_m_step
+from lga.methods.commitment import (
+    COMMITMENT_SWEEPS,
+    FIRST_START,
+    HAZARD_START,
+    HINDSIGHT_LAGS,
+    CommitmentPosterior,
+    commitment_m_step,
+    commitment_posterior,
+    hindsight_m_step,
+    hindsight_prior,
+)
 from lga.methods.exclusivity import EXCLUSIVITY_CAP, exclusivity_m_step, expected_shared_pairs
 from lga.methods.off_model import (  # noqa: F401 - re-exported: lga's E-step primitives
     mixture_log_likelihood,
@@ -136,6 +147,11 @@ class LatentGoalAllocation:
         self.beta = EXCLUSIVITY_CAP if cfg.one_goal_per_agent else cfg.exclusivity  # pairs' prior cost
         # the share of agents that pursue no goal yet, per step of the episode  [H]
         self.share = torch.full((horizon,), cfg.uncommitted_rate, dtype=torch.float64)
+        # cfg.commitment (lga.methods.commitment): the share uncommitted at the first step, the
+        # hazard of committing per step [H - 1] and the hindsight lags' weights [J]
+        self.first_share = FIRST_START
+        self.hazard = torch.full((max(horizon - 1, 0),), HAZARD_START, dtype=torch.float64)
+        self.hindsight = hindsight_prior()
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
@@ -144,6 +160,9 @@ class LatentGoalAllocation:
             raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents, but "
                              "--one-goal-per-agent needs K >= N; drop it (the default learns how "
                              "often agents share a goal)")
+        if cfg.commitment and (demos.positions is None or len(demos.obs_shape) == 3):
+            raise InputError("--commitment: its hindsight goals need the agents' positions and vector "
+                             "observations, which --data lacks; drop --commitment")
         return cls(cfg, demos.horizon)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
@@ -165,6 +184,8 @@ class LatentGoalAllocation:
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
         cfg = self.cfg
+        if cfg.commitment:
+            return self._assign_committed(model, data)
         emission, parts = self._emission(model, data)  # [T, N, K] the actions' part
         lam, log_evidence, stats = self._infer(self._with_extra(emission, data), data)
         extras = {} if stats is None else self._prior_m_steps(stats, data)
@@ -176,6 +197,71 @@ class LatentGoalAllocation:
                                                      data.mask, data.present)
             self.share = uncommitted_m_step(taken, agent_steps, cfg.outlier_rate)
         return Assignment(lam, log_evidence, extras)
+
+    def _assign_committed(self, model: GaussianPolicy, data: TrainingData) -> Assignment:
+        """assign() with cfg.commitment: the mean-field E-step, then the M-steps of eps and beta,
+        of the commitment's first share and hazard, and of the hindsight lags' weights.
+        """
+        lam, log_evidence, stats, post, log_hindsight, real = self._committed_e_step(model, data)
+        extras = {} if stats is None else self._prior_m_steps(stats, data)
+        self.first_share, self.hazard = commitment_m_step(post)
+        uncommitted = (1.0 - post.committed.reshape(real.shape)) * real  # [T, N]
+        self.hindsight = hindsight_m_step(log_hindsight, self.hindsight.log().to(log_hindsight), uncommitted)
+        extras["uncommitted"] = float(uncommitted.sum() / real.sum().clamp_min(1.0))
+        return Assignment(lam, log_evidence, extras)
+
+    def _committed_e_step(self, model: GaussianPolicy, data: TrainingData
+                          ) -> tuple[torch.Tensor, float, _ChainStats | None, CommitmentPosterior,
+                                     torch.Tensor, torch.Tensor]:
+        """The E-step with agents that commit once (lga.methods.commitment), a structured mean
+        field q(z) prod_i q(c_i), COMMITMENT_SWEEPS passes from the commitment prior's marginals:
+        q(z) from the chain over maps with agent i's step t scored by its goal weighted by
+        q(c_i^t = committed) (uncommitted steps carry no evidence between maps), then each
+        q(c_i) from its commitment chain with the committed step scored under lambda.
+
+        Returns:
+            (lambda [T, N, K] in the decoder's dtype, log evidence of the map chain, its
+            statistics, the last q(c), log pi(a | o, g = p^(t + j)) [T, N, J] and the real,
+            observed agent-steps [T, N] as 0 / 1).
+        """
+        t, n, k = data.shape
+        m, h = data.n_episodes, data.horizon
+        real = data.observed().double()  # [T, N]
+        log_lik = log_likelihood(model, data)
+        dtype = log_lik.dtype
+        log_u = uniform_action_log_density(model, data)
+        # committed: the goal's emission with the off-model share  [T, N, K]
+        log_goal = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate).double() * real[..., None]
+        hindsight = self_log_likelihood(model, data, HINDSIGHT_LAGS)
+        assert hindsight is not None, "from_config refuses data without positions, and images"
+        log_hindsight = hindsight.double() * real[..., None]  # [T, N, J]
+        # uncommitted: the mixture over hindsight lags  [T, N]
+        log_free = torch.logsumexp(log_hindsight + self.hindsight.log().to(log_hindsight), -1)
+        hazard = self._hazard(h)
+        # the prior's marginal q(c^t = committed): 1 - u prod_(s < t) (1 - h_s)  [T, N]
+        stays = torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1.0 - hazard, 0)])  # [H]
+        still = self.first_share * stays
+        committed = (1.0 - still).repeat(m)[:, None].expand(t, n)
+        shared = self.extra_log_lik(data)
+        for _ in range(COMMITMENT_SWEEPS):
+            scored = committed[..., None] * log_goal + ((1.0 - committed) * log_free)[..., None]
+            if shared is not None:
+                scored = scored + shared
+            lam, log_evidence, stats = self._infer(scored.to(dtype), data)
+            lam = lam.double()
+            log_committed = (lam * log_goal).sum(-1)  # [T, N] the committed step under lambda
+            post = commitment_posterior(log_committed.view(m, h, n), log_free.view(m, h, n), self.first_share,
+                                        hazard)
+            committed = post.committed.reshape(t, n)
+        return lam.to(dtype), log_evidence, stats, post, log_hindsight, real
+
+    def _hazard(self, horizon: int) -> torch.Tensor:
+        """h_t for the H - 1 transitions of this data: the learned ones, the last repeated past them."""
+        need = max(horizon - 1, 0)
+        if len(self.hazard) >= need:
+            return self.hazard[:need]
+        last = self.hazard[-1:] if len(self.hazard) else torch.full((1,), HAZARD_START, dtype=torch.float64)
+        return torch.cat([self.hazard, last.expand(need - len(self.hazard))])
 
     def _infer(self, scored: torch.Tensor, data: TrainingData
                ) -> tuple[torch.Tensor, float, _ChainStats | None]:
@@ -239,6 +325,8 @@ class LatentGoalAllocation:
         log_u = uniform_action_log_density(model, data)
         log_lik = log_likelihood(model, data)
         log_self = self_log_likelihood(model, data) if self.cfg.uncommitted else None
+        if log_self is not None:
+            log_self = log_self[..., 0]  # lag 0: the agent's own position  [T, N]
         if log_self is None:
             robust = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate, data.mask)
             # an agent-step nobody observed says nothing (robust is a new tensor unless rate is 0,
@@ -266,21 +354,26 @@ class LatentGoalAllocation:
         return self._with_extra(self._emission(model, data)[0], data)
 
     def state_dict(self) -> dict[str, Any]:
-        """What the next E-step uses beyond the decoder: the switch rate, the exclusivity and
-        the uncommitted shares.
+        """What the next E-step uses beyond the decoder: the switch rate, the exclusivity, the
+        uncommitted shares and, for cfg.commitment, the commitment chain's prior and lag weights.
         """
-        return {"eps": self.eps, "beta": self.beta, "share": self.share}
+        return {"eps": self.eps, "beta": self.beta, "share": self.share, "first_share": self.first_share,
+                "hazard": self.hazard, "hindsight": self.hindsight}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the switch rate, the exclusivity and the uncommitted shares (what `state`
-        leaves out keeps its starting value).
-        """
+        """Restore what state_dict saved (what `state` leaves out keeps its starting value)."""
         self.eps, self.beta = float(state.get("eps", self.eps)), float(state.get("beta", self.beta))
         self.share = torch.as_tensor(state.get("share", self.share), dtype=torch.float64).clone()
+        self.first_share = float(state.get("first_share", self.first_share))
+        self.hazard = torch.as_tensor(state.get("hazard", self.hazard), dtype=torch.float64).clone()
+        self.hindsight = torch.as_tensor(state.get("hindsight", self.hindsight), dtype=torch.float64).clone()
 
     def posterior(self, model: GaussianPolicy, data: TrainingData) -> tuple[torch.Tensor, float]:
         """The E-step under the current decoder, eps, beta and r, without updating anything:
         (lambda [T, N, K], log evidence) under cfg.posterior with a uniform prior theta.
         """
+        if self.cfg.commitment:
+            lam, log_evidence = self._committed_e_step(model, data)[:2]
+            return lam, log_evidence
         lam, log_evidence, _ = self._infer(self.log_lik(model, data), data)
         return lam, log_evidence

@@ -89,23 +89,32 @@ def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
 
 
 @torch.no_grad()
-def self_log_likelihood(model: GaussianPolicy, data: TrainingData) -> torch.Tensor | None:
-    """log pi(a_i^t | o_i^t, g = p_i^t), each agent's action with its own position as its goal
-    [T, N] (zero at padded steps); None without positions or for image decoders.
+def self_log_likelihood(model: GaussianPolicy, data: TrainingData, lags: tuple[int, ...] = (0,)
+                        ) -> torch.Tensor | None:
+    """log pi(a_i^t | o_i^t, g = p_i^(t + j)) for each lag j: each agent's action with its own
+    position j steps later as its goal (clamped to the episode's last step), [T, N, J] (zero at
+    padded steps); None without positions or for image decoders. Lag 0, the default, is the
+    agent's own position: what it does with nothing to head for.
     """
     if data.positions is None or model.encoder is not None:
         return None
-    t, n, _ = data.shape
-    out = torch.empty(t, n, dtype=data.obs.dtype, device=data.device)
-    steps = max(1, SCORE_ROWS // n)
-    own = torch.arange(n, device=data.device)[None, :, None]  # agent i's "goal" is its own position
+    t, n, g = data.shape[0], data.shape[1], data.positions.shape[-1]
+    h, j = data.horizon, len(lags)
+    by_episode = data.positions.view(t // h, h, n, g)
+    later = torch.arange(h, device=data.device)
+    goals = torch.stack([by_episode[:, (later + lag).clamp_max(h - 1)] for lag in lags], 3)  # [M, H, N, J, G]
+    goals = goals.view(t, n * j, g)
+    out = torch.empty(t, n, j, dtype=data.obs.dtype, device=data.device)
+    steps = max(1, SCORE_ROWS // (n * j))
+    # agent i's "goals" are its own J later positions, columns i J .. i J + J - 1
+    own = torch.arange(n * j, device=data.device).view(1, n, j)
     for s in range(0, t, steps):
         e = min(s + steps, t)
         pos = data.positions[s:e]
         feats = None if data.features is None else data.features[s:e]
-        out[s:e] = model.score_goals(data.obs[s:e], feats, pos, pos, data.actions[s:e],
-                                     own.expand(e - s, n, 1))[..., 0]
-    return out.mul_(data.observed())
+        out[s:e] = model.score_goals(data.obs[s:e], feats, goals[s:e], pos, data.actions[s:e],
+                                     own.expand(e - s, n, j))
+    return out.mul_(data.observed()[..., None])
 
 
 def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log_self: torch.Tensor,

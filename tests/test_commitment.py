@@ -1,0 +1,136 @@
+"""Agents that commit once (lga.methods.commitment, TrainConfig.commitment): the commitment chain
+against enumeration, its M-step on planted commitment times, hindsight goals against the decoder
+row by row, and on drifting agents the switch rate that the default invents and this does not."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lga.config import ModelConfig, TrainConfig, preset_config, scenario_config
+from lga.data.generate import generate_demonstrations
+from lga.errors import InputError
+from lga.methods import make_method
+from lga.methods.base import TrainingData
+from lga.methods.commitment import commitment_m_step, commitment_posterior
+from lga.methods.off_model import self_log_likelihood
+from lga.models import DecoderSpec, GaussianPolicy, Inputs
+
+
+def brute_force_commitment(e_c: torch.Tensor, e_u: torch.Tensor, first: float, hazard: torch.Tensor):
+    """Every commitment time tau in 0..H (H: never) of one chain [H], uncommitted before tau:
+    (q(committed) [H], expected commits [H - 1], expected waits [H - 1], log p(a))."""
+    h = len(e_c)
+    log_w = []
+    for tau in range(h + 1):
+        if tau == 0:
+            prior = 1 - first
+        else:
+            prior = first * math.prod(1 - float(hazard[s]) for s in range(tau - 1))
+            prior *= float(hazard[tau - 1]) if tau < h else 1.0
+        log_w.append(math.log(prior) + float(e_u[:tau].sum()) + float(e_c[tau:].sum()))
+    log_z = float(np.logaddexp.reduce(log_w))
+    p = np.exp(np.array(log_w) - log_z)  # [H + 1]
+    committed = np.array([p[: t + 1].sum() for t in range(h)])  # committed at t iff tau <= t
+    commits = np.array([p[t + 1] for t in range(h - 1)])  # uncommitted at t, committed at t + 1
+    waits = np.array([p[t + 2:].sum() for t in range(h - 1)])  # uncommitted at t and t + 1
+    return committed, commits, waits, log_z
+
+
+def test_the_commitment_chain_is_exact_against_enumeration_of_commitment_times():
+    m, h, n = 3, 6, 2
+    gen = torch.Generator().manual_seed(0)
+    e_c = 3 * torch.randn(m, h, n, generator=gen, dtype=torch.float64)
+    e_u = 3 * torch.randn(m, h, n, generator=gen, dtype=torch.float64)
+    hazard = torch.tensor([0.1, 0.6, 0.3, 0.9, 0.2], dtype=torch.float64)
+    post = commitment_posterior(e_c, e_u, 0.4, hazard)
+    commits, waits, first = np.zeros(h - 1), np.zeros(h - 1), 0.0
+    for e, i in itertools.product(range(m), range(n)):
+        committed, c, w, _ = brute_force_commitment(e_c[e, :, i], e_u[e, :, i], 0.4, hazard)
+        np.testing.assert_allclose(post.committed[e, :, i].numpy(), committed, atol=1e-12)
+        commits, waits, first = commits + c, waits + w, first + (1 - committed[0]) / (m * n)
+    np.testing.assert_allclose(post.commits.numpy(), commits, atol=1e-12)
+    np.testing.assert_allclose(post.waits.numpy(), waits, atol=1e-12)
+    assert post.first == pytest.approx(first, abs=1e-12)
+
+
+def test_the_m_step_recovers_planted_commitment_times():
+    # 4 000 agents, uncommitted at the first step with probability 0.6, then committing with a
+    # hazard per step; emissions that leave no doubt about the state give the empirical shares
+    h, agents, first = 6, 4000, 0.6
+    hazard = torch.tensor([0.1, 0.5, 0.3, 0.8, 0.4], dtype=torch.float64)
+    gen = torch.Generator().manual_seed(1)
+    tau = torch.zeros(agents, dtype=torch.long)  # the commitment time of each agent (h: never)
+    late = torch.rand(agents, generator=gen) < first
+    for a in torch.nonzero(late).flatten().tolist():
+        t = 1
+        while t < h and not bool(torch.rand(1, generator=gen) < hazard[t - 1]):
+            t += 1
+        tau[a] = t
+    committed = torch.arange(h)[None, :] >= tau[:, None]  # [agents, H]
+    e_c = torch.where(committed, 0.0, -40.0).double().T[None]  # [1, H, agents]
+    e_u = torch.where(committed, -40.0, 0.0).double().T[None]
+    post = commitment_posterior(e_c, e_u, 0.05, torch.full((h - 1,), 0.5, dtype=torch.float64))
+    got_first, got_hazard = commitment_m_step(post)
+    # exactly the empirical shares (up to the Beta prior's 1e-3 pseudo-counts) ...
+    assert got_first == pytest.approx(float(late.double().mean()), abs=1e-9)
+    at_risk = torch.stack([(tau > t).sum() for t in range(h - 1)]).double()
+    commit_now = torch.stack([(tau == t + 1).sum() for t in range(h - 1)]).double()
+    torch.testing.assert_close(got_hazard, commit_now / at_risk, atol=1e-5, rtol=0)
+    # ... and those are the planted ones within sampling error (at least 300 agents at risk)
+    assert got_first == pytest.approx(first, abs=0.03)
+    torch.testing.assert_close(got_hazard, hazard, atol=0.08, rtol=0)
+
+
+def test_hindsight_goals_score_each_agent_heading_for_its_own_later_position():
+    demos = generate_demonstrations(2, seed=3, env_config=scenario_config("late", horizon=10))
+    data = TrainingData.from_demonstrations(demos)
+    torch.manual_seed(0)
+    model = GaussianPolicy(DecoderSpec.from_demonstrations(demos), ModelConfig(hidden=16))
+    lags = (0, 3, 20)
+    got = self_log_likelihood(model, data, lags)  # [T, N, 3]
+    assert got is not None and got.shape == (*data.shape[:2], 3)
+    pos = data.positions.view(2, 10, -1, 2)
+    for j, lag in enumerate(lags):
+        later = pos[:, [min(t + lag, 9) for t in range(10)]].reshape_as(data.positions)  # clamped at the end
+        x = Inputs(data.obs, None, data.goal_input(later, data.positions))
+        want = model.log_prob(x, data.actions).detach()
+        torch.testing.assert_close(got[..., j], want, rtol=0, atol=1e-5)
+    assert not torch.allclose(got[..., 0], got[..., 1])  # the lags are not one goal
+
+
+def _drifting(episodes: int, seed: int):
+    """Agents that drift 6 steps, each toward a random point within 0.3 of it, then head for their
+    landmark (the label of the drift steps: that landmark)."""
+    return generate_demonstrations(episodes, seed=seed, env_config=scenario_config("late", drift_radius=0.3))
+
+
+def test_drifting_agents_need_no_switch_with_commitment_and_the_default_invents_them():
+    from lga.evaluation import label_monitor
+    from lga.trainer import train
+
+    demos = _drifting(150, seed=8)
+    tiny = dict(iterations=12, max_iterations=None, steps_per_iteration=200, batch_size=256,
+                model=ModelConfig(hidden=64))
+    runs = {c: train(demos, preset_config("lga", commitment=c, **tiny), monitor=label_monitor(demos))
+            for c in (False, True)}
+    last = {c: r.metrics[-1] for c, r in runs.items()}  # the last E-step's row: the eps it used, its labels
+    assert last[True]["switch_rate"] < 1e-3 < last[False]["switch_rate"] / 2
+    assert last[True]["acc_step"] > max(0.97, last[False]["acc_step"])
+    assert 0.15 < last[True]["uncommitted"] < 0.35  # 6 steps of 25 drift: 0.24
+
+
+def test_commitment_refuses_what_it_cannot_model():
+    with pytest.raises(ValueError, match="commitment=True needs posterior='chain'"):
+        TrainConfig(commitment=True, posterior="step")
+    with pytest.raises(ValueError, match="commitment=True needs"):
+        preset_config("lga", "one-goal", commitment=True)
+    demos = generate_demonstrations(2, seed=0, env_config=scenario_config("late", horizon=8))
+    blind = dataclasses.replace(demos.unlabeled(), positions=None)
+    with pytest.raises(InputError, match="--commitment: its hindsight goals need the agents' positions"):
+        make_method(preset_config("lga", commitment=True), blind)
