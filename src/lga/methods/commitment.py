@@ -19,9 +19,12 @@ read as uncommitted: it stays a switch of the chain over maps.
 Posterior. A structured mean field q(z) prod_i q(c_i) (lga.methods.lga): q(z) is the chain over
 maps with agent i's step t weighted by q(c_i^t = committed), and each q(c_i) is the exact
 two-state forward-backward here (`commitment_posterior`) with the committed step scored by
-sum_k lambda_ik log p(a | g_k). The M-steps read its expected counts: u and h_t
-(`commitment_m_step`) and the lag weights (`hindsight_m_step`). docs/decisions/sharing.md has
-the design and its measurements.
+sum_k lambda_ik log p(a | g_k). Each E-step starts from the commitment prior's marginals and
+makes COMMITMENT_SWEEPS passes of q(z), then q(c): two, so that q(z) is computed once under each
+agent's own q(c) and not only under the prior's marginals, which on small datasets can mislabel
+whole episodes (each pass is one more run of the chain). The
+M-steps read q(c)'s expected counts: u and h_t (`commitment_m_step`) and the lag weights
+(`hindsight_m_step`). docs/decisions/sharing.md has the design and its measurements.
 """
 
 from __future__ import annotations
@@ -31,8 +34,8 @@ from typing import NamedTuple
 
 import torch
 
-HINDSIGHT_LAGS = (0, 2, 4, 8)  # steps ahead whose own position an uncommitted agent heads for
-COMMITMENT_SWEEPS = 3  # q(z) <-> q(c) passes per E-step
+HINDSIGHT_LAGS = (0, 4)  # steps ahead whose own position an uncommitted agent heads for
+COMMITMENT_SWEEPS = 2  # q(z) <-> q(c) passes per E-step, from the commitment prior's marginals
 FIRST_START = 0.05  # u to start from: few agents uncommitted at the first step
 HAZARD_START = 0.5  # h_t to start from
 HAZARD_PRIOR = 1e-3  # pseudo-counts of each outcome in h_t's M-step (its Beta prior), and u's bounds

@@ -224,19 +224,20 @@ class LatentGoalAllocation:
             statistics, the last q(c), log pi(a | o, g = p^(t + j)) [T, N, J] and the real,
             observed agent-steps [T, N] as 0 / 1).
         """
-        t, n, k = data.shape
+        t, n, _ = data.shape
         m, h = data.n_episodes, data.horizon
-        real = data.observed().double()  # [T, N]
+        real = data.observed()  # [T, N]
         log_lik = log_likelihood(model, data)
         dtype = log_lik.dtype
         log_u = uniform_action_log_density(model, data)
-        # committed: the goal's emission with the off-model share  [T, N, K]
-        log_goal = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate).double() * real[..., None]
+        # committed: the goal's emission with the off-model share [T, N, K], in the decoder's dtype
+        # and in place where it can (at many agents [T, N, K] is the E-step's largest tensor)
+        log_goal = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate).mul_(real[..., None])
         hindsight = self_log_likelihood(model, data, HINDSIGHT_LAGS)
         assert hindsight is not None, "from_config refuses data without positions, and images"
-        log_hindsight = hindsight.double() * real[..., None]  # [T, N, J]
+        log_hindsight = hindsight.double()  # [T, N, J], 0 where unobserved
         # uncommitted: the mixture over hindsight lags  [T, N]
-        log_free = torch.logsumexp(log_hindsight + self.hindsight.log().to(log_hindsight), -1)
+        log_free = torch.logsumexp(log_hindsight + self.hindsight.log().to(log_hindsight), -1) * real
         hazard = self._hazard(h)
         # the prior's marginal q(c^t = committed): 1 - u prod_(s < t) (1 - h_s)  [T, N]
         stays = torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1.0 - hazard, 0)])  # [H]
@@ -244,16 +245,19 @@ class LatentGoalAllocation:
         committed = (1.0 - still).repeat(m)[:, None].expand(t, n)
         shared = self.extra_log_lik(data)
         for _ in range(COMMITMENT_SWEEPS):
-            scored = committed[..., None] * log_goal + ((1.0 - committed) * log_free)[..., None]
+            scored = log_goal * committed.to(dtype)[..., None]  # [T, N, K]
+            scored.add_(((1.0 - committed) * log_free).to(dtype)[..., None])
             if shared is not None:
-                scored = scored + shared
-            lam, log_evidence, stats = self._infer(scored.to(dtype), data)
-            lam = lam.double()
-            log_committed = (lam * log_goal).sum(-1)  # [T, N] the committed step under lambda
+                scored = scored.double() + shared
+            lam, log_evidence, stats = self._infer(scored, data)
+            del scored
+            lam = lam.to(dtype)
+            # the committed step under lambda, sum_k lambda_k log p(a | g_k)  [T, N]
+            log_committed = torch.einsum("tnk,tnk->tn", lam, log_goal).double()
             post = commitment_posterior(log_committed.view(m, h, n), log_free.view(m, h, n), self.first_share,
                                         hazard)
             committed = post.committed.reshape(t, n)
-        return lam.to(dtype), log_evidence, stats, post, log_hindsight, real
+        return lam, log_evidence, stats, post, log_hindsight, real.double()
 
     def _hazard(self, horizon: int) -> torch.Tensor:
         """h_t for the H - 1 transitions of this data: the learned ones, the last repeated past them."""
