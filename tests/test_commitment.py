@@ -102,6 +102,15 @@ def test_hindsight_goals_score_each_agent_heading_for_its_own_later_position():
         want = model.log_prob(x, data.actions).detach()
         torch.testing.assert_close(got[..., j], want, rtol=0, atol=1e-5)
     assert not torch.allclose(got[..., 0], got[..., 1])  # the lags are not one goal
+    # a ragged episode (the second ends after 6 steps): its later positions stop at its last real
+    # step, never in the padding
+    mask = torch.tensor([True] * 10 + [True] * 6 + [False] * 4)
+    ragged = dataclasses.replace(data, mask=mask)
+    got = self_log_likelihood(model, ragged, (3,))[..., 0]  # [T, N]
+    later = torch.cat([pos[e, [min(t + 3, last) for t in range(10)]] for e, last in ((0, 9), (1, 5))])
+    x = Inputs(data.obs, None, data.goal_input(later, data.positions))
+    want = model.log_prob(x, data.actions).detach() * mask[:, None]
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
 
 
 def _drifting(episodes: int, seed: int):

@@ -92,18 +92,21 @@ def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
 def self_log_likelihood(model: GaussianPolicy, data: TrainingData, lags: tuple[int, ...] = (0,)
                         ) -> torch.Tensor | None:
     """log pi(a_i^t | o_i^t, g = p_i^(t + j)) for each lag j: each agent's action with its own
-    position j steps later as its goal (clamped to the episode's last step), [T, N, J] (zero at
-    padded steps); None without positions or for image decoders. Lag 0, the default, is the
+    position j steps later as its goal (clamped to the episode's last real step), [T, N, J] (zero
+    at padded steps); None without positions or for image decoders. Lag 0, the default, is the
     agent's own position: what it does with nothing to head for.
     """
     if data.positions is None or model.encoder is not None:
         return None
     t, n, g = data.shape[0], data.shape[1], data.positions.shape[-1]
-    h, j = data.horizon, len(lags)
-    by_episode = data.positions.view(t // h, h, n, g)
-    later = torch.arange(h, device=data.device)
-    goals = torch.stack([by_episode[:, (later + lag).clamp_max(h - 1)] for lag in lags], 3)  # [M, H, N, J, G]
-    goals = goals.view(t, n * j, g)
+    m, h, j = data.n_episodes, data.horizon, len(lags)
+    by_episode = data.positions.view(m, h, n, g)
+    last = torch.full((m, 1), h - 1, device=data.device) if data.mask is None else \
+        (data.mask.view(m, h).sum(1, keepdim=True) - 1).clamp_min(0)  # [M, 1] each episode's last real step
+    episode = torch.arange(m, device=data.device)[:, None]  # [M, 1]
+    later = torch.arange(h, device=data.device)[None, :]  # [1, H]
+    goals = torch.stack([by_episode[episode, torch.minimum(later + lag, last)] for lag in lags], 3)
+    goals = goals.view(t, n * j, g)  # from [M, H, N, J, G]
     out = torch.empty(t, n, j, dtype=data.obs.dtype, device=data.device)
     steps = max(1, SCORE_ROWS // (n * j))
     # agent i's "goals" are its own J later positions, columns i J .. i J + J - 1
