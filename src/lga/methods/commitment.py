@@ -50,11 +50,10 @@ class CommitmentPosterior(NamedTuple):
     first: float  # the expected share uncommitted at the first step
 
 
-def hindsight_prior(lags: int = len(HINDSIGHT_LAGS)) -> torch.Tensor:
+def hindsight_prior() -> torch.Tensor:
     """The lag weights w to start from [J]: half on waiting (lag 0), the rest spread evenly."""
-    if lags == 1:
-        return torch.ones(1, dtype=torch.float64)
-    return torch.tensor([0.5] + [0.5 / (lags - 1)] * (lags - 1), dtype=torch.float64)
+    rest = len(HINDSIGHT_LAGS) - 1
+    return torch.tensor([0.5] + [0.5 / rest] * rest, dtype=torch.float64)
 
 
 def commitment_posterior(log_committed: torch.Tensor, log_uncommitted: torch.Tensor, first: float,

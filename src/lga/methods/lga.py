@@ -66,6 +66,16 @@ from lga.methods.sharing import sharing_posterior
 from lga.models import GaussianPolicy
 
 
+def _per_episode_step(values: torch.Tensor, length: int, start: float) -> torch.Tensor:
+    """A rate learned per step of the episode, cut or extended to `length` steps: its first
+    `length` values, then its last one repeated (`start` where it has none).
+    """
+    if len(values) >= length:
+        return values[:length]
+    last = values[-1:] if len(values) else torch.full((1,), start, dtype=values.dtype)
+    return torch.cat([values, last.expand(length - len(values))])
+
+
 def e_step(log_lik: torch.Tensor, log_theta: torch.Tensor, horizon: int, posterior: Posterior,
            one_goal_per_agent: bool) -> tuple[torch.Tensor, float]:
     """Posterior lambda [T, N, K] from log_lik [T, N, K]; returns (lambda, log evidence).
@@ -260,12 +270,8 @@ class LatentGoalAllocation:
         return lam, log_evidence, stats, post, log_hindsight, real.double()
 
     def _hazard(self, horizon: int) -> torch.Tensor:
-        """h_t for the H - 1 transitions of this data: the learned ones, the last repeated past them."""
-        need = max(horizon - 1, 0)
-        if len(self.hazard) >= need:
-            return self.hazard[:need]
-        last = self.hazard[-1:] if len(self.hazard) else torch.full((1,), HAZARD_START, dtype=torch.float64)
-        return torch.cat([self.hazard, last.expand(need - len(self.hazard))])
+        """h_t for the H - 1 transitions of this data [H - 1]: as `_shares` does for s_t."""
+        return _per_episode_step(self.hazard, max(horizon - 1, 0), HAZARD_START)
 
     def _infer(self, scored: torch.Tensor, data: TrainingData
                ) -> tuple[torch.Tensor, float, _ChainStats | None]:
@@ -315,10 +321,10 @@ class LatentGoalAllocation:
         return extras
 
     def _shares(self, horizon: int) -> torch.Tensor:
-        """s_t for the H steps of this data [H]: the learned ones, the last repeated past them."""
-        if len(self.share) >= horizon:
-            return self.share[:horizon]
-        return torch.cat([self.share, self.share[-1:].expand(horizon - len(self.share))])
+        """s_t for the H steps of this data [H]: the learned ones, the last repeated past them
+        (data with longer episodes than the run's).
+        """
+        return _per_episode_step(self.share, horizon, self.cfg.uncommitted_rate)
 
     def _emission(self, model: GaussianPolicy, data: TrainingData
                   ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None]:
