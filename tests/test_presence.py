@@ -69,7 +69,8 @@ def _garbage(arrays: dict[str, np.ndarray], present: np.ndarray) -> dict[str, np
     return out
 
 
-def test_masking_an_agent_step_removes_exactly_its_evidence():
+@pytest.mark.parametrize("committing", [False, True], ids=["default", "commitment"])
+def test_masking_an_agent_step_removes_exactly_its_evidence(committing):
     arrays, present = _arrays(), _present()
     demos = Demonstrations.from_arrays(**arrays, present=present)
     model = _model(demos)
@@ -80,7 +81,7 @@ def test_masking_an_agent_step_removes_exactly_its_evidence():
     assert not torch.equal(masked, full)
     # the chain E-step on the masked data is the E-step on the full log-likelihoods with those
     # rows removed (zeroed), whatever the masked placeholders hold
-    cfg = TrainConfig(outlier_rate=0.05)
+    cfg = TrainConfig(outlier_rate=0.05, commitment=committing)  # its hindsight goals read later positions
     lga = LatentGoalAllocation(cfg, demos.horizon)
     other = Demonstrations.from_arrays(**_garbage(arrays, present), present=present)
     lam = lga.posterior(model, TrainingData.from_demonstrations(demos))[0]

@@ -20,10 +20,11 @@ Posterior. A structured mean field q(z) prod_i q(c_i) (lga.methods.lga): q(z) is
 maps with agent i's step t weighted by q(c_i^t = committed), and each q(c_i) is the exact
 two-state forward-backward here (`commitment_posterior`) with the committed step scored by
 sum_k lambda_ik log p(a | g_k). Each E-step starts from the commitment prior's marginals and
-makes COMMITMENT_SWEEPS passes of q(z), then q(c): two, so that q(z) is computed once under each
-agent's own q(c) and not only under the prior's marginals, which on small datasets can mislabel
-whole episodes (each pass is one more run of the chain). The
-M-steps read q(c)'s expected counts: u and h_t (`commitment_m_step`) and the lag weights
+makes passes of q(z), then q(c) (`commitment_sweeps`): one, and two on small data, so that there
+q(z) is computed once under each agent's own q(c) and not only under the prior's marginals,
+which on small datasets can mislabel whole episodes. Each pass is one more run of the chain,
+which at many agents is most of the E-step, and on larger data one pass gave the same labels.
+The M-steps read q(c)'s expected counts: u and h_t (`commitment_m_step`) and the lag weights
 (`hindsight_m_step`). docs/decisions/sharing.md has the design and its measurements.
 """
 
@@ -34,8 +35,11 @@ from typing import NamedTuple
 
 import torch
 
+from lga.config import SMALL_DATA_AGENT_STEPS
+
 HINDSIGHT_LAGS = (0, 4)  # steps ahead whose own position an uncommitted agent heads for
-COMMITMENT_SWEEPS = 2  # q(z) <-> q(c) passes per E-step, from the commitment prior's marginals
+COMMITMENT_SWEEPS = 1  # q(z) -> q(c) passes per E-step, from the commitment prior's marginals
+SMALL_DATA_SWEEPS = 2  # those passes on at most SMALL_DATA_AGENT_STEPS agent-steps
 FIRST_START = 0.05  # u to start from: few agents uncommitted at the first step
 HAZARD_START = 0.5  # h_t to start from
 HAZARD_PRIOR = 1e-3  # pseudo-counts of each outcome in h_t's M-step (its Beta prior), and u's bounds
@@ -48,6 +52,11 @@ class CommitmentPosterior(NamedTuple):
     commits: torch.Tensor  # [H - 1] expected uncommitted -> committed moves at t -> t + 1
     waits: torch.Tensor  # [H - 1] expected uncommitted -> uncommitted stays there
     first: float  # the expected share uncommitted at the first step
+
+
+def commitment_sweeps(agent_steps: int) -> int:
+    """q(z) -> q(c) passes per E-step on data of T N agent-steps (module docstring)."""
+    return SMALL_DATA_SWEEPS if agent_steps <= SMALL_DATA_AGENT_STEPS else COMMITMENT_SWEEPS
 
 
 def hindsight_prior() -> torch.Tensor:

@@ -36,13 +36,13 @@ from lga.methods.base import (
 )
 from lga.methods.chain import chain_posterior, switch_rate_m_step
 from lga.methods.commitment import (
-    COMMITMENT_SWEEPS,
     FIRST_START,
     HAZARD_START,
     HINDSIGHT_LAGS,
     CommitmentPosterior,
     commitment_m_step,
     commitment_posterior,
+    commitment_sweeps,
     hindsight_m_step,
     hindsight_prior,
 )
@@ -224,7 +224,7 @@ class LatentGoalAllocation:
                           ) -> tuple[torch.Tensor, float, _ChainStats | None, CommitmentPosterior,
                                      torch.Tensor, torch.Tensor]:
         """The E-step with agents that commit once (lga.methods.commitment), a structured mean
-        field q(z) prod_i q(c_i), COMMITMENT_SWEEPS passes from the commitment prior's marginals:
+        field q(z) prod_i q(c_i), `commitment_sweeps` passes from the commitment prior's marginals:
         q(z) from the chain over maps with agent i's step t scored by its goal weighted by
         q(c_i^t = committed) (uncommitted steps carry no evidence between maps), then each
         q(c_i) from its commitment chain with the committed step scored under lambda.
@@ -254,7 +254,7 @@ class LatentGoalAllocation:
         still = self.first_share * stays
         committed = (1.0 - still).repeat(m)[:, None].expand(t, n)
         shared = self.extra_log_lik(data)
-        for _ in range(COMMITMENT_SWEEPS):
+        for _ in range(commitment_sweeps(t * n)):
             scored = log_goal * committed.to(dtype)[..., None]  # [T, N, K]
             scored.add_(((1.0 - committed) * log_free).to(dtype)[..., None])
             if shared is not None:

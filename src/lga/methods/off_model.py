@@ -92,32 +92,36 @@ def robust_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float,
 def self_log_likelihood(model: GaussianPolicy, data: TrainingData, lags: tuple[int, ...] = (0,)
                         ) -> torch.Tensor | None:
     """log pi(a_i^t | o_i^t, g = p_i^(t + j)) for each lag j: each agent's action with its own
-    position j steps later as its goal (clamped to the episode's last real step), [T, N, J] (zero
-    at padded steps); None without positions or for image decoders. Lag 0, the default, is the
-    agent's own position: what it does with nothing to head for.
+    position j steps later as its goal (its last observed one up to then: never in the padding of
+    a ragged episode, nor where nobody observed it), [T, N, J] (zero at agent-steps not
+    observed); None without positions or for image decoders. Lag 0, the default, is the agent's
+    own position: what it does with nothing to head for.
     """
     if data.positions is None or model.encoder is not None:
         return None
     t, n, g = data.shape[0], data.shape[1], data.positions.shape[-1]
     m, h, j = data.n_episodes, data.horizon, len(lags)
+    observed = data.observed()  # [T, N]
+    steps = torch.arange(h, device=data.device)[None, :, None]  # [1, H, 1]
+    # each (episode, step, agent)'s last observed step up to it  [M, H, N] (-1: none yet)
+    seen = torch.where(observed.view(m, h, n), steps, -1).cummax(1).values
+    episode = torch.arange(m, device=data.device)[:, None, None]  # [M, 1, 1]
+    agent = torch.arange(n, device=data.device)[None, None, :]  # [1, 1, N]
     by_episode = data.positions.view(m, h, n, g)
-    last = torch.full((m, 1), h - 1, device=data.device) if data.mask is None else \
-        (data.mask.view(m, h).sum(1, keepdim=True) - 1).clamp_min(0)  # [M, 1] each episode's last real step
-    episode = torch.arange(m, device=data.device)[:, None]  # [M, 1]
-    later = torch.arange(h, device=data.device)[None, :]  # [1, H]
-    goals = torch.stack([by_episode[episode, torch.minimum(later + lag, last)] for lag in lags], 3)
-    goals = goals.view(t, n * j, g)  # from [M, H, N, J, G]
+    later = [seen[:, (steps[0, :, 0] + lag).clamp_max(h - 1)].clamp_min(0) for lag in lags]  # [M, H, N] each
+    goals = torch.stack([by_episode[episode, s, agent] for s in later], 3)  # [M, H, N, J, G]
+    goals = goals.view(t, n * j, g)
     out = torch.empty(t, n, j, dtype=data.obs.dtype, device=data.device)
-    steps = max(1, SCORE_ROWS // (n * j))
+    rows = max(1, SCORE_ROWS // (n * j))
     # agent i's "goals" are its own J later positions, columns i J .. i J + J - 1
     own = torch.arange(n * j, device=data.device).view(1, n, j)
-    for s in range(0, t, steps):
-        e = min(s + steps, t)
+    for s in range(0, t, rows):
+        e = min(s + rows, t)
         pos = data.positions[s:e]
         feats = None if data.features is None else data.features[s:e]
         out[s:e] = model.score_goals(data.obs[s:e], feats, goals[s:e], pos, data.actions[s:e],
                                      own.expand(e - s, n, j))
-    return out.mul_(data.observed()[..., None])
+    return out.mul_(observed[..., None])
 
 
 def mixture_log_likelihood(log_lik: torch.Tensor, log_u: float, rate: float, log_self: torch.Tensor,
