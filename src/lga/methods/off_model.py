@@ -102,13 +102,14 @@ def self_log_likelihood(model: GaussianPolicy, data: TrainingData, lags: tuple[i
     t, n, g = data.shape[0], data.shape[1], data.positions.shape[-1]
     m, h, j = data.n_episodes, data.horizon, len(lags)
     observed = data.observed()  # [T, N]
-    steps = torch.arange(h, device=data.device)[None, :, None]  # [1, H, 1]
-    # each (episode, step, agent)'s last observed step up to it  [M, H, N] (-1: none yet)
-    seen = torch.where(observed.view(m, h, n), steps, -1).cummax(1).values
+    step = torch.arange(h, device=data.device)  # [H]
+    # each (episode, step, agent)'s last observed step up to it  [M, H, N]; -1 (read as 0) only
+    # before the agent's first observed step, where its output is zeroed anyway
+    seen = torch.where(observed.view(m, h, n), step[:, None], -1).cummax(1).values
+    later = [seen[:, (step + lag).clamp_max(h - 1)].clamp_min(0) for lag in lags]  # [M, H, N] each
     episode = torch.arange(m, device=data.device)[:, None, None]  # [M, 1, 1]
     agent = torch.arange(n, device=data.device)[None, None, :]  # [1, 1, N]
     by_episode = data.positions.view(m, h, n, g)
-    later = [seen[:, (steps[0, :, 0] + lag).clamp_max(h - 1)].clamp_min(0) for lag in lags]  # [M, H, N] each
     goals = torch.stack([by_episode[episode, s, agent] for s in later], 3)  # [M, H, N, J, G]
     goals = goals.view(t, n * j, g)
     out = torch.empty(t, n, j, dtype=data.obs.dtype, device=data.device)
