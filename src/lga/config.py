@@ -286,8 +286,8 @@ class TrainConfig:
     commitment: bool = opt(False, "lga chain: the uncommitted phase comes once per agent, before it "
                                   "commits for good, and is scored by hindsight goals (the agent's own "
                                   "later positions): for agents that drift before they head for a "
-                                  "goal; one more decoder row per agent-step and two chain passes "
-                                  "per E-step (lga.methods.commitment)")
+                                  "goal; one more decoder row per agent-step and one chain pass "
+                                  "per E-step, two on small data (lga.methods.commitment)")
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from",
                              bounds=SHARE)
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
