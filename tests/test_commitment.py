@@ -16,9 +16,9 @@ from lga.config import ModelConfig, TrainConfig, preset_config, scenario_config
 from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.methods import make_method
-from lga.methods.base import TrainingData
-from lga.methods.commitment import commitment_m_step, commitment_posterior
-from lga.methods.off_model import self_log_likelihood
+from lga.methods.base import TrainingData, log_likelihood
+from lga.methods.commitment import HINDSIGHT_LAGS, commitment_m_step, commitment_posterior
+from lga.methods.off_model import robust_log_likelihood, self_log_likelihood, uniform_action_log_density
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
 
 
@@ -85,6 +85,51 @@ def test_the_m_step_recovers_planted_commitment_times():
     # ... and those are the planted ones within sampling error (at least 300 agents at risk)
     assert got_first == pytest.approx(first, abs=0.03)
     torch.testing.assert_close(got_hazard, hazard, atol=0.08, rtol=0)
+
+
+def _log_path_prior(h: int, n: int, k: int, eps: float, beta: float):
+    """Every path of joint maps of one episode of H steps and its log prior under the chain whose
+    first map and jump targets follow pi_beta (a jump excludes the current map)."""
+    maps = [tuple(m) for m in itertools.product(range(k), repeat=n)]
+    log_pi = np.array([-beta * sum(c * (c - 1) / 2 for c in np.bincount(m, minlength=k)) for m in maps])
+    log_pi -= np.logaddexp.reduce(log_pi)
+    leave = np.log1p(-np.exp(log_pi))
+    for path in itertools.product(range(len(maps)), repeat=h):
+        value = log_pi[path[0]]
+        for t in range(1, h):
+            same = path[t] == path[t - 1]
+            value += math.log1p(-eps) if same else math.log(eps) + log_pi[path[t]] - leave[path[t - 1]]
+        yield [maps[s] for s in path], value
+
+
+def test_the_commitment_e_step_reports_a_lower_bound_on_the_exact_evidence():
+    # one episode of 2 agents, 2 goals and 3 steps: every path of joint maps, and under each path
+    # every agent's commitment time, gives log p(a) exactly; the mean field's bound lies below it,
+    # and above the bound of the map chain scored under the commitment prior's marginals alone
+    demos = generate_demonstrations(1, seed=4, env_config=scenario_config(n_agents=2, n_goals=2, horizon=3))
+    data = TrainingData.from_demonstrations(demos)
+    torch.manual_seed(0)
+    model = GaussianPolicy(DecoderSpec.from_demonstrations(demos), ModelConfig(hidden=16))
+    cfg = preset_config("lga", commitment=True)
+    method = make_method(cfg, demos)
+    method.eps, method.beta, method.first_share = 0.2, 1.0, 0.4
+    method.hazard = torch.tensor([0.3, 0.6], dtype=torch.float64)
+    _, bound = method.posterior(model, data)
+    with torch.no_grad():
+        log_goal = robust_log_likelihood(log_likelihood(model, data), uniform_action_log_density(model, data),
+                                         cfg.outlier_rate).double()  # [H, N, K]
+        log_free = torch.logsumexp(self_log_likelihood(model, data, HINDSIGHT_LAGS).double()
+                                   + method.hindsight.log(), -1)  # [H, N]
+    prior_committed = 1 - 0.4 * torch.tensor([1.0, 0.7, 0.7 * 0.4], dtype=torch.float64)  # [H]
+    exact, under_prior = [], []
+    for path, log_prior in _log_path_prior(3, 2, 2, 0.2, 1.0):
+        e_c = torch.stack([log_goal[t, range(2), list(z)] for t, z in enumerate(path)])  # [H, N]
+        exact.append(log_prior + sum(brute_force_commitment(e_c[:, i], log_free[:, i], 0.4, method.hazard)[3]
+                                     for i in range(2)))
+        scored = prior_committed[:, None] * e_c + (1 - prior_committed[:, None]) * log_free
+        under_prior.append(log_prior + float(scored.sum()))
+    log_p, prior_bound = np.logaddexp.reduce(exact), np.logaddexp.reduce(under_prior)
+    assert prior_bound < bound <= log_p + 1e-9
 
 
 def test_hindsight_goals_score_each_agent_heading_for_its_own_later_position():

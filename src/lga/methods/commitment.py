@@ -52,6 +52,7 @@ class CommitmentPosterior(NamedTuple):
     commits: torch.Tensor  # [H - 1] expected uncommitted -> committed moves at t -> t + 1
     waits: torch.Tensor  # [H - 1] expected uncommitted -> uncommitted stays there
     first: float  # the expected share uncommitted at the first step
+    log_evidence: float  # sum over (episode, agent) of log p(a_i | its scores), the chains' normalisers
 
 
 def commitment_sweeps(agent_steps: int) -> int:
@@ -77,7 +78,7 @@ def commitment_posterior(log_committed: torch.Tensor, log_uncommitted: torch.Ten
         hazard: [H - 1] h_t, each in (0, 1).
 
     Returns:
-        The posterior marginals and expected counts (float64).
+        The posterior marginals, expected counts (float64) and log normaliser.
     """
     e_c, e_u = log_committed.double(), log_uncommitted.double()
     m, h, n = e_c.shape
@@ -101,7 +102,8 @@ def commitment_posterior(log_committed: torch.Tensor, log_uncommitted: torch.Ten
     from_u = alpha_u[:, :-1] - log_z[:, None]  # [M, H - 1, N]
     commits = torch.exp(from_u + log_h[None, :, None] + e_c[:, 1:] + beta_c[:, 1:]).sum((0, 2))
     waits = torch.exp(from_u + log_stay[None, :, None] + e_u[:, 1:] + beta_u[:, 1:]).sum((0, 2))
-    return CommitmentPosterior(1.0 - uncommitted, commits, waits, float(uncommitted[:, 0].mean()))
+    return CommitmentPosterior(1.0 - uncommitted, commits, waits, float(uncommitted[:, 0].mean()),
+                               float(log_z.sum()))
 
 
 def commitment_m_step(post: CommitmentPosterior) -> tuple[float, torch.Tensor]:

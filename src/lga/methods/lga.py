@@ -230,8 +230,8 @@ class LatentGoalAllocation:
         q(c_i) from its commitment chain with the committed step scored under lambda.
 
         Returns:
-            (lambda [T, N, K] in the decoder's dtype, log evidence of the map chain, its
-            statistics, the last q(c), log pi(a | o, g = p^(t + j)) [T, N, J] and the real,
+            (lambda [T, N, K] in the decoder's dtype, the mean field's bound on log p(a), the map
+            chain's statistics, the last q(c), log pi(a | o, g = p^(t + j)) [T, N, J] and the real,
             observed agent-steps [T, N] as 0 / 1).
         """
         t, n, _ = data.shape
@@ -266,6 +266,10 @@ class LatentGoalAllocation:
             log_committed = torch.einsum("tnk,tnk->tn", lam, log_goal).double()
             post = commitment_posterior(log_committed.view(m, h, n), log_free.view(m, h, n), self.first_share,
                                         hazard)
+            # The bound of q(z) q(c) with this pass's q(c): the map chain's evidence holds the
+            # actions' term under the q(c) it was scored with; swap it for q(c)'s own normaliser.
+            scored_under_old = float((committed * log_committed + (1.0 - committed) * log_free).sum())
+            log_evidence += post.log_evidence - scored_under_old
             committed = post.committed.reshape(t, n)
         return lam, log_evidence, stats, post, log_hindsight, real.double()
 
