@@ -1,6 +1,8 @@
-"""Agents that commit once (lga.methods.commitment, TrainConfig.commitment): the commitment chain
-against enumeration, its M-step on planted commitment times, hindsight goals against the decoder
-row by row, and on drifting agents the switch rate that the default invents and this does not."""
+"""Agents that commit once (lga.methods.commitment, the default where it applies): the commitment
+chain against enumeration, the E-step's bound against the exact evidence, its M-step on planted
+commitment times, the per-step share where nobody is uncommitted, hindsight goals against the
+decoder row by row, and on drifting agents the switch rate that the per-step share alone invents
+and the default does not."""
 
 from __future__ import annotations
 
@@ -12,13 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from lga.config import ModelConfig, TrainConfig, preset_config, scenario_config
+from lga.config import ModelConfig, preset_config, scenario_config
 from lga.data.generate import generate_demonstrations
-from lga.errors import InputError
 from lga.methods import make_method
 from lga.methods.base import TrainingData, log_likelihood
 from lga.methods.commitment import HINDSIGHT_LAGS, commitment_m_step, commitment_posterior
-from lga.methods.off_model import robust_log_likelihood, self_log_likelihood, uniform_action_log_density
+from lga.methods.off_model import mixture_log_likelihood, self_log_likelihood, uniform_action_log_density
 from lga.models import DecoderSpec, GaussianPolicy, Inputs
 
 
@@ -114,12 +115,14 @@ def test_the_commitment_e_step_reports_a_lower_bound_on_the_exact_evidence():
     method = make_method(cfg, demos)
     method.eps, method.beta, method.first_share = 0.2, 1.0, 0.4
     method.hazard = torch.tensor([0.3, 0.6], dtype=torch.float64)
+    method.share = torch.tensor([0.2, 0.05, 0.1], dtype=torch.float64)  # committed agents waiting
     _, bound = method.posterior(model, data)
     with torch.no_grad():
-        log_goal = robust_log_likelihood(log_likelihood(model, data), uniform_action_log_density(model, data),
-                                         cfg.outlier_rate).double()  # [H, N, K]
-        log_free = torch.logsumexp(self_log_likelihood(model, data, HINDSIGHT_LAGS).double()
-                                   + method.hindsight.log(), -1)  # [H, N]
+        hindsight = self_log_likelihood(model, data, HINDSIGHT_LAGS).double()  # [H, N, J]
+        log_u = uniform_action_log_density(model, data)
+        log_goal = mixture_log_likelihood(log_likelihood(model, data).double(), log_u, cfg.outlier_rate,
+                                          hindsight[..., 0], method.share)[0]  # [H, N, K]
+        log_free = torch.logsumexp(hindsight + method.hindsight.log(), -1)  # [H, N]
     prior_committed = 1 - 0.4 * torch.tensor([1.0, 0.7, 0.7 * 0.4], dtype=torch.float64)  # [H]
     exact, under_prior = [], []
     for path, log_prior in _log_path_prior(3, 2, 2, 0.2, 1.0):
@@ -130,6 +133,25 @@ def test_the_commitment_e_step_reports_a_lower_bound_on_the_exact_evidence():
         under_prior.append(log_prior + float(scored.sum()))
     log_p, prior_bound = np.logaddexp.reduce(exact), np.logaddexp.reduce(under_prior)
     assert prior_bound < bound <= log_p + 1e-9
+
+
+def test_with_no_agent_uncommitted_the_commitment_chain_is_the_per_step_share():
+    # a committed agent's step is scored as the default's (goal, off-model and waiting shares), so
+    # with nobody uncommitted the commitment chain gives the default's lambda and M-steps
+    demos = generate_demonstrations(3, seed=5, env_config=scenario_config("late", horizon=10))
+    data = TrainingData.from_demonstrations(demos)
+    torch.manual_seed(0)
+    model = GaussianPolicy(DecoderSpec.from_demonstrations(demos), ModelConfig(hidden=16))
+    committing, per_step = (make_method(preset_config("lga", commitment=c), demos) for c in (True, False))
+    for method in (committing, per_step):
+        method.eps, method.beta = 0.1, 2.0
+        method.share = torch.linspace(0.05, 0.3, 10, dtype=torch.float64)
+    committing.first_share = 1e-12
+    got, want = committing.assign(model, data, 1), per_step.assign(model, data, 1)
+    torch.testing.assert_close(got.weights, want.weights, rtol=0, atol=1e-6)
+    torch.testing.assert_close(committing.share, per_step.share, rtol=0, atol=1e-9)
+    assert (committing.eps, committing.beta) == pytest.approx((per_step.eps, per_step.beta), rel=1e-6)
+    assert not torch.allclose(committing.share, torch.linspace(0.05, 0.3, 10, dtype=torch.float64))
 
 
 def test_hindsight_goals_score_each_agent_heading_for_its_own_later_position():
@@ -164,7 +186,7 @@ def _drifting(episodes: int, seed: int):
     return generate_demonstrations(episodes, seed=seed, env_config=scenario_config("late", drift_radius=0.3))
 
 
-def test_drifting_agents_need_no_switch_with_commitment_and_the_default_invents_them():
+def test_drifting_agents_need_no_switch_by_default_and_the_per_step_share_alone_invents_them():
     from lga.evaluation import label_monitor
     from lga.trainer import train
 
@@ -179,12 +201,12 @@ def test_drifting_agents_need_no_switch_with_commitment_and_the_default_invents_
     assert 0.15 < last[True]["uncommitted"] < 0.35  # 6 steps of 25 drift: 0.24
 
 
-def test_commitment_refuses_what_it_cannot_model():
-    with pytest.raises(ValueError, match="commitment=True needs posterior='chain'"):
-        TrainConfig(commitment=True, posterior="step")
-    with pytest.raises(ValueError, match="commitment=True needs"):
-        preset_config("lga", "one-goal", commitment=True)
+def test_the_commitment_chain_runs_where_it_applies_and_the_per_step_share_elsewhere():
     demos = generate_demonstrations(2, seed=0, env_config=scenario_config("late", horizon=8))
-    blind = dataclasses.replace(demos.unlabeled(), positions=None)
-    with pytest.raises(InputError, match="--commitment: its hindsight goals need the agents' positions"):
-        make_method(preset_config("lga", commitment=True), blind)
+    assert make_method(preset_config("lga"), demos).committing  # the default
+    blind = dataclasses.replace(demos.unlabeled(), positions=None)  # hindsight goals need positions
+    assert not make_method(preset_config("lga"), blind).committing
+    for preset in ("one-goal", "episode", "step", "paper"):
+        assert not make_method(preset_config("lga", preset), demos).committing
+    assert not make_method(preset_config("lga", commitment=False), demos).committing
+    assert not make_method(preset_config("lga", posterior="step"), demos).committing

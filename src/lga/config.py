@@ -283,11 +283,12 @@ class TrainConfig:
                                   "position as its goal (waiting, drifting before it commits); the "
                                   "decoder is fitted to lambda as ever (eq. 8)")
     uncommitted_rate: float = opt(0.01, "lga: that share at every step, to start from", bounds=SHARE)
-    commitment: bool = opt(False, "lga chain: the uncommitted phase comes once per agent, before it "
-                                  "commits for good, and is scored by hindsight goals (the agent's own "
-                                  "later positions): for agents that drift before they head for a "
-                                  "goal; one more decoder row per agent-step and one chain pass "
-                                  "per E-step, two on small data (lga.methods.commitment)")
+    commitment: bool = opt(True, "lga chain: agents that wait or drift before they head for a goal: "
+                                 "the uncommitted phase comes once per agent, before it commits for "
+                                 "good, and is scored by hindsight goals (the agent's own later "
+                                 "positions; lga.methods.commitment), beside the per-step share; where "
+                                 "the chain runs with uncommitted agents on vector observations with "
+                                 "positions, else the per-step share alone")
     switch_rate: float = opt(0.05, "lga chain / hard-em-viterbi: switch rate eps per step to start from",
                              bounds=SHARE)
     learn_switch_rate: bool = opt(True, "lga chain / hard-em-viterbi: eps's M-step from the expected "
@@ -314,9 +315,6 @@ class TrainConfig:
                               ("posterior", ("step", "episode", "chain"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {', '.join(allowed)}")
-        if self.commitment and (self.posterior != "chain" or self.one_goal_per_agent or not self.uncommitted):
-            raise ValueError("commitment=True needs posterior='chain', one_goal_per_agent=False and "
-                             "uncommitted=True: drop commitment, or use the default preset")
         if self.max_iterations is not None and self.max_iterations < self.iterations:
             raise ValueError(f"max_iterations={self.max_iterations} < iterations={self.iterations}: "
                              "give a cap of at least iterations, or none")
@@ -385,7 +383,8 @@ EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30, final_fit
 
 # The one-goal-per-agent chain of the previous default: a hard constraint instead of the learned
 # exclusivity, eps by maximum likelihood, a fixed off-model share and the decoder fitted to lambda.
-ONE_GOAL: dict[str, Any] = dict(one_goal_per_agent=True, switch_prior=0.0, uncommitted=False)
+ONE_GOAL: dict[str, Any] = dict(one_goal_per_agent=True, switch_prior=0.0, uncommitted=False,
+                                commitment=False)
 
 
 def preset_config(method: MethodName, preset: PresetName = "default", **overrides: Any) -> TrainConfig:
@@ -402,7 +401,7 @@ def preset_config(method: MethodName, preset: PresetName = "default", **override
     if preset == "paper":
         base: dict[str, Any] = dict(iterations=200, tol=1e-4, lr=5e-4, posterior="step",
                                     one_goal_per_agent=False, outlier_rate=0.0, uncommitted=False,
-                                    model=ModelConfig(censored=False))
+                                    commitment=False, model=ModelConfig(censored=False))
     else:
         base = dict(EM_DEFAULTS) if method in EM_METHODS else {}
         if preset in ("episode", "step", "one-goal"):

@@ -1,4 +1,5 @@
-"""Agents that commit once, late: lga's commitment chain (TrainConfig.commitment).
+"""Agents that commit once, late: lga's commitment chain (TrainConfig.commitment, the default
+where it applies: the chain over maps with uncommitted agents, on vector data with positions).
 
 Model. Beside the chain over goal maps, each agent i of an episode carries c_i^t, uncommitted
 or committed. It is uncommitted at the first step with probability u (`first`), commits between
@@ -6,8 +7,9 @@ steps t and t + 1 with the hazard h_t, and stays committed for good:
 
     p(c^0 = uncommitted) = u,   p(c^(t+1) = committed | c^t = uncommitted) = h_t.
 
-A committed agent's action is scored by its goal (the decoder with the off-model share); an
-uncommitted one's by hindsight goals, the decoder with the agent's own position j steps later as
+A committed agent's action is scored as lga.methods.off_model scores it: its goal, the off-model
+share and a share s_t of steps where it waits where it stands (stopped by another agent, say).
+An uncommitted one's by hindsight goals, the decoder with the agent's own position j steps later as
 its goal, mixed over HINDSIGHT_LAGS with learned weights w_j:
 
     p(a^t | uncommitted) = sum_j w_j pi(a^t | o^t, g = p^(t + j)).
@@ -24,8 +26,10 @@ makes passes of q(z), then q(c) (`commitment_sweeps`): one, and two on small dat
 q(z) is computed once under each agent's own q(c) and not only under the prior's marginals,
 which on small datasets can mislabel whole episodes. Each pass is one more run of the chain,
 which at many agents is most of the E-step, and on larger data one pass gave the same labels.
-The M-steps read q(c)'s expected counts: u and h_t (`commitment_m_step`) and the lag weights
-(`hindsight_m_step`). docs/decisions/sharing.md has the design and its measurements.
+The E-step's evidence is the mean field's bound on log p(a), which the EM restarts compare. The
+M-steps read q(c)'s expected counts: u and h_t (`commitment_m_step`), the lag weights
+(`hindsight_m_step`) and s_t (the committed steps' share, weighted by q(c)).
+docs/decisions/sharing.md has the design and its measurements.
 """
 
 from __future__ import annotations

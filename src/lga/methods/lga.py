@@ -8,9 +8,11 @@ map of agents to goals stays with probability 1 - eps and otherwise jumps to ano
 from an exclusivity prior pi_beta(z) ∝ exp(-beta C(z)), C the pairs of agents sharing a goal
 (lga.methods.sharing). EM learns eps (expected switches, under a Beta prior that does not
 invent switches on little data), beta (large where goals are never shared, small where they
-are) and, per step of the episode, the share of agents that pursue no goal yet
-(lga.methods.off_model: waiting before they commit); the M-step fits the decoder to lambda,
-eq. (8). Kept for comparison: the same chain over
+are) and when agents commit: each agent pursues no goal yet until it commits, once
+(lga.methods.commitment: waiting or drifting first, a structured mean field beside the chain over
+maps), and a committed agent waits where it stands at a share of steps per step of the episode
+(lga.methods.off_model; without positions or vector observations that share alone); the M-step
+fits the decoder to lambda, eq. (8). Kept for comparison: the same chain over
 one-goal-per-agent maps (`one_goal_per_agent=True`, lga.methods.chain), the posterior tied
 over an episode or per step (the paper's mean field), with or without one goal per agent
 (lga.methods.posteriors).
@@ -146,18 +148,32 @@ class _ChainStats(NamedTuple):
     pairs: float  # expected shared pairs over those draws
 
 
+class _CommittedStep(NamedTuple):
+    """What the E-step with the commitment chain hands its M-steps."""
+
+    lam: torch.Tensor  # [T, N, K] in the decoder's dtype
+    log_evidence: float  # the mean field's bound on log p(a)
+    stats: _ChainStats | None  # the map chain's statistics
+    post: CommitmentPosterior  # the last q(c)
+    log_hindsight: torch.Tensor  # [T, N, J] log pi(a | o, g = p^(t + j))
+    real: torch.Tensor  # [T, N] the real, observed agent-steps as 0 / 1
+    waiting: torch.Tensor  # [H] expected waiting committed agent-steps per step of the episode
+    committed_steps: torch.Tensor  # [H] expected committed agent-steps there
+
+
 class LatentGoalAllocation:
     """Variational EM over the latent goal index z_i^t (Section 3, Appendix B)."""
 
     loss: Loss = "nll"
 
-    def __init__(self, cfg: TrainConfig, horizon: int) -> None:
+    def __init__(self, cfg: TrainConfig, horizon: int, committing: bool = False) -> None:
         self.cfg = cfg
+        self.committing = committing  # the E-step with the commitment chain (from_config decides)
         self.eps = cfg.switch_rate  # the chain's switch rate per step
         self.beta = EXCLUSIVITY_CAP if cfg.one_goal_per_agent else cfg.exclusivity  # pairs' prior cost
         # the share of agents that pursue no goal yet, per step of the episode  [H]
         self.share = torch.full((horizon,), cfg.uncommitted_rate, dtype=torch.float64)
-        # cfg.commitment (lga.methods.commitment): the share uncommitted at the first step, the
+        # committing (lga.methods.commitment): the share uncommitted at the first step, the
         # hazard of committing per step [H - 1] and the hindsight lags' weights [J]
         self.first_share = FIRST_START
         self.hazard = torch.full((max(horizon - 1, 0),), HAZARD_START, dtype=torch.float64)
@@ -165,15 +181,17 @@ class LatentGoalAllocation:
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, demos: Demonstrations) -> LatentGoalAllocation:
-        """The registry's constructor; one goal per agent needs K >= N (an InputError otherwise)."""
+        """The registry's constructor; one goal per agent needs K >= N (an InputError otherwise).
+        The commitment chain runs where cfg.commitment asks and it applies: the chain over maps
+        with uncommitted agents, and hindsight goals, which need positions and vector observations.
+        """
         if cfg.one_goal_per_agent and demos.n_goals < demos.n_agents:
             raise InputError(f"--data: K={demos.n_goals} goals for N={demos.n_agents} agents, but "
                              "--one-goal-per-agent needs K >= N; drop it (the default learns how "
                              "often agents share a goal)")
-        if cfg.commitment and (demos.positions is None or len(demos.obs_shape) == 3):
-            raise InputError("--commitment: its hindsight goals need the agents' positions and vector "
-                             "observations, which --data lacks; drop --commitment")
-        return cls(cfg, demos.horizon)
+        committing = (cfg.commitment and cfg.posterior == "chain" and not cfg.one_goal_per_agent
+                      and cfg.uncommitted and demos.positions is not None and len(demos.obs_shape) == 1)
+        return cls(cfg, demos.horizon, committing)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
         """The E-step (eq. 7) under the current decoder, then the M-steps of what the prior and
@@ -194,7 +212,7 @@ class LatentGoalAllocation:
             # would lock onto them: the first M-step fits every goal with equal weight instead.
             return Assignment(uniform_weights(data))
         cfg = self.cfg
-        if cfg.commitment:
+        if self.committing:
             return self._assign_committed(model, data)
         emission, parts = self._emission(model, data)  # [T, N, K] the actions' part
         lam, log_evidence, stats = self._infer(self._with_extra(emission, data), data)
@@ -209,43 +227,45 @@ class LatentGoalAllocation:
         return Assignment(lam, log_evidence, extras)
 
     def _assign_committed(self, model: GaussianPolicy, data: TrainingData) -> Assignment:
-        """assign() with cfg.commitment: the mean-field E-step, then the M-steps of eps and beta,
-        of the commitment's first share and hazard, and of the hindsight lags' weights.
+        """assign() with the commitment chain: the mean-field E-step, then the M-steps of eps and
+        beta, of the commitment's first share and hazard, of the hindsight lags' weights and of the
+        committed agents' per-step waiting share s_t.
         """
-        lam, log_evidence, stats, post, log_hindsight, real = self._committed_e_step(model, data)
-        extras = {} if stats is None else self._prior_m_steps(stats, data)
-        self.first_share, self.hazard = commitment_m_step(post)
-        uncommitted = (1.0 - post.committed.reshape(real.shape)) * real  # [T, N]
-        self.hindsight = hindsight_m_step(log_hindsight, self.hindsight.log().to(log_hindsight), uncommitted)
+        step = self._committed_e_step(model, data)
+        extras = {} if step.stats is None else self._prior_m_steps(step.stats, data)
+        self.first_share, self.hazard = commitment_m_step(step.post)
+        real = step.real
+        uncommitted = (1.0 - step.post.committed.reshape(real.shape)) * real  # [T, N]
+        self.hindsight = hindsight_m_step(step.log_hindsight, self.hindsight.log().to(step.log_hindsight),
+                                          uncommitted)
+        self.share = uncommitted_m_step(step.waiting, step.committed_steps, self.cfg.outlier_rate)
         extras["uncommitted"] = float(uncommitted.sum() / real.sum().clamp_min(1.0))
-        return Assignment(lam, log_evidence, extras)
+        return Assignment(step.lam, step.log_evidence, extras)
 
-    def _committed_e_step(self, model: GaussianPolicy, data: TrainingData
-                          ) -> tuple[torch.Tensor, float, _ChainStats | None, CommitmentPosterior,
-                                     torch.Tensor, torch.Tensor]:
+    def _committed_e_step(self, model: GaussianPolicy, data: TrainingData) -> _CommittedStep:
         """The E-step with agents that commit once (lga.methods.commitment), a structured mean
         field q(z) prod_i q(c_i), `commitment_sweeps` passes from the commitment prior's marginals:
         q(z) from the chain over maps with agent i's step t scored by its goal weighted by
         q(c_i^t = committed) (uncommitted steps carry no evidence between maps), then each
-        q(c_i) from its commitment chain with the committed step scored under lambda.
-
-        Returns:
-            (lambda [T, N, K] in the decoder's dtype, the mean field's bound on log p(a), the map
-            chain's statistics, the last q(c), log pi(a | o, g = p^(t + j)) [T, N, J] and the real,
-            observed agent-steps [T, N] as 0 / 1).
+        q(c_i) from its commitment chain with the committed step scored under lambda. A committed
+        step's emission is the default's (lga.methods.off_model): the goal, the off-model share
+        and the share s_t of steps a committed agent waits where it stands.
         """
         t, n, _ = data.shape
         m, h = data.n_episodes, data.horizon
         real = data.observed()  # [T, N]
-        log_lik = log_likelihood(model, data)
-        dtype = log_lik.dtype
-        log_u = uniform_action_log_density(model, data)
-        # committed: the goal's emission with the off-model share [T, N, K], in the decoder's dtype
-        # and in place where it can (at many agents [T, N, K] is the E-step's largest tensor)
-        log_goal = robust_log_likelihood(log_lik, log_u, self.cfg.outlier_rate).mul_(real[..., None])
         hindsight = self_log_likelihood(model, data, HINDSIGHT_LAGS)
         assert hindsight is not None, "from_config refuses data without positions, and images"
         log_hindsight = hindsight.double()  # [T, N, J], 0 where unobserved
+        log_self = hindsight[..., HINDSIGHT_LAGS.index(0)]  # [T, N] waiting where it stands
+        # committed: the goal's emission with the off-model and waiting shares [T, N, K], in the
+        # decoder's dtype and in log_lik's storage (at many agents [T, N, K] is the E-step's
+        # largest tensor), and its goal-free part [T, N]
+        share = self._shares(h)
+        log_u = uniform_action_log_density(model, data)
+        log_goal, free = mixture_log_likelihood(log_likelihood(model, data), log_u, self.cfg.outlier_rate,
+                                                log_self, share, data.mask, data.present)
+        dtype = log_goal.dtype
         # uncommitted: the mixture over hindsight lags  [T, N]
         log_free = torch.logsumexp(log_hindsight + self.hindsight.log().to(log_hindsight), -1) * real
         hazard = self._hazard(h)
@@ -271,7 +291,11 @@ class LatentGoalAllocation:
             scored_under_old = float((committed * log_committed + (1.0 - committed) * log_free).sum())
             log_evidence += post.log_evidence - scored_under_old
             committed = post.committed.reshape(t, n)
-        return lam, log_evidence, stats, post, log_hindsight, real.double()
+        # s_t's expected waiting steps among the committed agent-steps, each weighted by q(c)
+        _, waiting, committed_steps = on_model_weights(lam, log_goal, free, share, log_self, h, None,
+                                                       real * committed)
+        return _CommittedStep(lam, log_evidence, stats, post, log_hindsight, real.double(), waiting,
+                              committed_steps)
 
     def _hazard(self, horizon: int) -> torch.Tensor:
         """h_t for the H - 1 transitions of this data [H - 1]: as `_shares` does for s_t."""
@@ -386,8 +410,8 @@ class LatentGoalAllocation:
         """The E-step under the current decoder, eps, beta and r, without updating anything:
         (lambda [T, N, K], log evidence) under cfg.posterior with a uniform prior theta.
         """
-        if self.cfg.commitment:
-            lam, log_evidence = self._committed_e_step(model, data)[:2]
-            return lam, log_evidence
+        if self.committing:
+            step = self._committed_e_step(model, data)
+            return step.lam, step.log_evidence
         lam, log_evidence, _ = self._infer(self.log_lik(model, data), data)
         return lam, log_evidence

@@ -180,7 +180,8 @@ def on_model_weights(lam: torch.Tensor, emission: torch.Tensor, free: torch.Tens
         log_self: [T, N] log pi(a | o, g = p).
         horizon: H.
         mask: [T] bool, the real steps (None: all); padded steps get weight 0 and count nothing.
-        present: [T, N] bool, the observed agent-steps (None: all); the others likewise.
+        present: [T, N] bool, the observed agent-steps (None: all); the others likewise. Or
+            each agent-step's weight in [0, 1]: the commitment chain's q(committed) times it.
 
     Returns:
         (weights [T, N, K] in emission's storage; uncommitted agent-steps [H] and real, observed
