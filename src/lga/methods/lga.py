@@ -255,7 +255,7 @@ class LatentGoalAllocation:
         m, h = data.n_episodes, data.horizon
         real = data.observed()  # [T, N]
         hindsight = self_log_likelihood(model, data, HINDSIGHT_LAGS)
-        assert hindsight is not None, "from_config refuses data without positions, and images"
+        assert hindsight is not None, "from_config commits only on vector data with positions"
         log_hindsight = hindsight.double()  # [T, N, J], 0 where unobserved
         log_self = hindsight[..., HINDSIGHT_LAGS.index(0)]  # [T, N] waiting where it stands
         # committed: the goal's emission with the off-model and waiting shares [T, N, K], in the
