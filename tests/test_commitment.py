@@ -111,7 +111,7 @@ def test_the_commitment_e_step_reports_a_lower_bound_on_the_exact_evidence():
     data = TrainingData.from_demonstrations(demos)
     torch.manual_seed(0)
     model = GaussianPolicy(DecoderSpec.from_demonstrations(demos), ModelConfig(hidden=16))
-    cfg = preset_config("lga", commitment=True)
+    cfg = preset_config("lga")  # the commitment chain: the default on this data
     method = make_method(cfg, demos)
     method.eps, method.beta, method.first_share = 0.2, 1.0, 0.4
     method.hazard = torch.tensor([0.3, 0.6], dtype=torch.float64)
