@@ -82,7 +82,8 @@ def test_masking_an_agent_step_removes_exactly_its_evidence(committing):
     # the chain E-step on the masked data is the E-step on the full log-likelihoods with those
     # rows removed (zeroed), whatever the masked placeholders hold
     cfg = TrainConfig(outlier_rate=0.05, commitment=committing)  # its hindsight goals read later positions
-    lga = LatentGoalAllocation(cfg, demos.horizon)
+    lga = LatentGoalAllocation.from_config(cfg, demos)
+    assert lga.committing == committing
     other = Demonstrations.from_arrays(**_garbage(arrays, present), present=present)
     lam = lga.posterior(model, TrainingData.from_demonstrations(demos))[0]
     lam_garbage = lga.posterior(model, TrainingData.from_demonstrations(other))[0]

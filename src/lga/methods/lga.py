@@ -166,7 +166,7 @@ class LatentGoalAllocation:
 
     loss: Loss = "nll"
 
-    def __init__(self, cfg: TrainConfig, horizon: int, committing: bool = False) -> None:
+    def __init__(self, cfg: TrainConfig, horizon: int, *, committing: bool) -> None:
         self.cfg = cfg
         self.committing = committing  # the E-step with the commitment chain (from_config decides)
         self.eps = cfg.switch_rate  # the chain's switch rate per step
@@ -191,7 +191,7 @@ class LatentGoalAllocation:
                              "often agents share a goal)")
         committing = (cfg.commitment and cfg.posterior == "chain" and not cfg.one_goal_per_agent
                       and cfg.uncommitted and demos.positions is not None and len(demos.obs_shape) == 1)
-        return cls(cfg, demos.horizon, committing)
+        return cls(cfg, demos.horizon, committing=committing)
 
     def assign(self, model: GaussianPolicy, data: TrainingData, iteration: int) -> Assignment:
         """The E-step (eq. 7) under the current decoder, then the M-steps of what the prior and

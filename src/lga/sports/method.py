@@ -76,7 +76,7 @@ class FormationLGA(LatentGoalAllocation):
 
     def __init__(self, cfg: TrainConfig, variance: torch.Tensor, positions_weight: float = 1.0,
                  horizon: int = 1) -> None:
-        super().__init__(cfg, horizon)
+        super().__init__(cfg, horizon, committing=False)  # the per-step share, as docs/real-match.md measured
         self.variance = variance.double().clone()  # [K, 2]
         self.positions_weight = positions_weight
 
