@@ -38,8 +38,7 @@ def reference_config(method: str):
     own likelihood in the E-step, a Gaussian not censored at clipped actions)."""
     return replace(preset_config(method), iterations=3, max_iterations=None, steps_per_iteration=20,
                    posterior="episode", one_goal_per_agent=True, step_epochs=None, outlier_rate=0.0,
-                   uncommitted=False, switch_prior=0.0, final_fit=False,
-                   model=ModelConfig(hidden=32, censored=False))
+                   uncommitted=False, switch_prior=0.0, model=ModelConfig(hidden=32, censored=False))
 
 
 # ----------------------------------------------------------------------------- format 1

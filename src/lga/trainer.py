@@ -320,24 +320,23 @@ def _choose_start(first: _Start, demos: Demonstrations, cfg: TrainConfig, device
 
 def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0: float,
                monitor: Monitor | None, bar: Any = None) -> None:
-    """After EM stops, the acting policy: one more E-step under the final decoder, then from that
-    decoder an M-step of iterations x steps_per_iteration Adam updates on its lambda, the oracle's
-    training on lga's labels: bc's and the oracle's budget, the mean fitted by squared error as
-    theirs is and the std by the likelihood given that mean ("mean-mse"). EM's own M-steps keep
-    eq. (8)'s likelihood, whose 1 / std^2 weighting discounts the rows no goal explains well:
-    that tells goals apart, but a policy that acts needs its mean fitted on those rows too
-    (crowds at a shared goal, and little data, where the std is a poor guess;
-    docs/decisions/em-schedule.md, oracle-loss.md). Nothing happens when M-steps run to a
-    tolerance (the paper). It starts from the last checkpoint's state, so a resume redoes it to
-    the same bits; its row is not checkpointed.
+    """After EM stops: one more E-step under the final decoder, and an M-step of the Adam updates
+    the run still lacks to iterations x steps_per_iteration (bc's and oracle's budget), so capped
+    M-steps on little data do not leave the final decoder underfitted. Its mean is fitted by
+    squared error, as bc's and the oracle's are, and its std by the likelihood given that mean
+    ("mean-mse"): on little data a mean fitted by the likelihood, which weighs each row by the
+    decoder's own 1 / std^2, acts worse (docs/decisions/em-schedule.md). Nothing happens when
+    the run already had that many updates (the cap did not bind: 500 demonstrations and more)
+    or M-steps run to a tolerance. It starts from the last checkpoint's state, so a resume
+    redoes it to the same bits; its row is not checkpointed.
     """
-    if cfg.tol is not None:
+    remaining = cfg.iterations * cfg.steps_per_iteration - sum(int(r["m_steps"]) for r in s.metrics)
+    if cfg.tol is not None or remaining <= 0:
         return
-    updates = cfg.iterations * cfg.steps_per_iteration
     it = len(s.metrics)
     if bar is not None:
-        bar.set_description(f"{cfg.method} final fit ({updates} updates)")
-    top_up = replace(cfg, steps_per_iteration=updates, step_epochs=None)
+        bar.set_description(f"{cfg.method} final fit ({remaining} updates)")
+    top_up = replace(cfg, steps_per_iteration=remaining, step_epochs=None)
     loss: Loss = "mean-mse" if s.method.loss == "nll" else s.method.loss
     _iteration(s, s.method.assign(s.model, data, it), data, top_up, it, restart, t0, monitor, loss)
     s.metrics[-1]["final_fit"] = 1  # marks the row in metrics.csv (and `lga train`'s report)
