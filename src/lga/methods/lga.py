@@ -157,8 +157,9 @@ class _CommittedStep(NamedTuple):
     post: CommitmentPosterior  # the last q(c)
     log_hindsight: torch.Tensor  # [T, N, J] log pi(a | o, g = p^(t + j))
     real: torch.Tensor  # [T, N] the real, observed agent-steps as 0 / 1
-    waiting: torch.Tensor  # [H] expected waiting committed agent-steps per step of the episode
-    committed_steps: torch.Tensor  # [H] expected committed agent-steps there
+    log_goal: torch.Tensor  # [T, N, K] the committed steps' emission (mixture_log_likelihood)
+    free: torch.Tensor  # [T, N] its goal-free part
+    share: torch.Tensor  # [H] the waiting share s_t it was scored with
 
 
 class LatentGoalAllocation:
@@ -238,7 +239,12 @@ class LatentGoalAllocation:
         uncommitted = (1.0 - step.post.committed.reshape(real.shape)) * real  # [T, N]
         self.hindsight = hindsight_m_step(step.log_hindsight, self.hindsight.log().to(step.log_hindsight),
                                           uncommitted)
-        self.share = uncommitted_m_step(step.waiting, step.committed_steps, self.cfg.outlier_rate)
+        # s_t's expected waiting steps among the committed agent-steps, each weighted by q(c)
+        log_self = step.log_hindsight[..., HINDSIGHT_LAGS.index(0)].to(step.free)
+        committed = step.post.committed.reshape(real.shape).to(real)
+        _, waiting, committed_steps = on_model_weights(step.lam, step.log_goal, step.free, step.share,
+                                                       log_self, data.horizon, None, real * committed)
+        self.share = uncommitted_m_step(waiting, committed_steps, self.cfg.outlier_rate)
         extras["uncommitted"] = float(uncommitted.sum() / real.sum().clamp_min(1.0))
         return Assignment(step.lam, step.log_evidence, extras)
 
@@ -291,11 +297,8 @@ class LatentGoalAllocation:
             scored_under_old = float((committed * log_committed + (1.0 - committed) * log_free).sum())
             log_evidence += post.log_evidence - scored_under_old
             committed = post.committed.reshape(t, n)
-        # s_t's expected waiting steps among the committed agent-steps, each weighted by q(c)
-        _, waiting, committed_steps = on_model_weights(lam, log_goal, free, share, log_self, h, None,
-                                                       real * committed)
-        return _CommittedStep(lam, log_evidence, stats, post, log_hindsight, real.double(), waiting,
-                              committed_steps)
+        return _CommittedStep(lam, log_evidence, stats, post, log_hindsight, real.double(), log_goal, free,
+                              share)
 
     def _hazard(self, horizon: int) -> torch.Tensor:
         """h_t for the H - 1 transitions of this data [H - 1]: as `_shares` does for s_t."""
