@@ -305,7 +305,7 @@ def test_a_full_disk_inside_torch_save_is_one_line_and_resumes(tmp_path: Path, c
     assert "--resume" in err and "internal error" not in err and not temp_files(tmp_path)
     monkeypatch.setattr(lga.checkpoints, "atomic_write", real)
     assert main(["train", "--out", str(run), "--resume", "--quiet"]) == 0
-    assert len(read_metrics(run)) == 2
+    assert len(read_metrics(run)) == 2 + 1  # its EM steps and the final fit
 
 
 # ------------------------------------------------------------------ item 12: OS errors name --out

@@ -194,6 +194,9 @@ def test_every_method_trains_on_every_decoder(method: str, kind: str):
     demos = discrete_planted(6) if kind == "discrete" else planted(6, image=True)
     cfg = replace(small(method, iterations=3), steps_per_iteration=5, model=ModelConfig(hidden=16))
     result = train(demos, cfg)
-    assert len(result.metrics) == 3 and all(np.isfinite(r["objective"]) for r in result.metrics)
+    # the final fit at every size needs lga's commitment chain: vector observations with positions
+    pursuit = method == "lga" and kind == "discrete"
+    assert len(result.metrics) == 3 + pursuit
+    assert all(np.isfinite(r["objective"]) for r in result.metrics)
     lam = inferred_assignment(result.model, cfg, demos if method in ORACLES else demos.unlabeled())
     assert lam.shape == (6, 10, 2, 3) and np.allclose(lam.sum(-1), 1, atol=1e-5)

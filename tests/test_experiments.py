@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import os
@@ -166,8 +167,11 @@ def test_a_cell_killed_mid_training_resumes_to_the_uninterrupted_record(tmp_path
     assert 3 <= len(before) < 7
     assert lga("reproduce", "--out", str(cut), *TINY_CLI).wait(timeout=300) == 0
     # It resumed from its last EM step: the rows written before the kill (wall seconds
-    # included, which a retraining would not reproduce) are still the first rows.
-    assert metrics.read_text().splitlines()[:len(before)] == before
+    # included, which a retraining would not reproduce) are still the first rows (the final
+    # fit's row adds its own column).
+    after = list(csv.DictReader(metrics.read_text().splitlines()))
+    kept = [{k: v for k, v in row.items() if k != "final_fit"} for row in after[:len(before) - 1]]
+    assert kept == list(csv.DictReader(before)) and after[-1]["final_fit"] == "1"
     a, b = (json.loads(next((d / "cells").glob("*.json")).read_text()) for d in (full, cut))
     assert stable([a]) == stable([b])
     wa, wb = (torch.load(d / "runs" / a["cell"] / "model.pt", weights_only=True)["model"]

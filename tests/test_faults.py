@@ -1252,7 +1252,7 @@ def test_two_trains_on_one_folder(tmp_path: Path, base: Base, capsys):
     assert f"running (PID {a.pid}" in capsys.readouterr().out
     a.join()
     assert a.exitcode == 0
-    assert read_run_info(run)["train"]["iterations"] == 6 and len(read_metrics(run)) == 6
+    assert read_run_info(run)["train"]["iterations"] == 6 and len(read_metrics(run)) == 6 + 1  # + final fit
     assert run_state(run) == FINISHED and owner(run) == (None, "")
 
 
@@ -1274,7 +1274,7 @@ def test_two_trains_started_together(tmp_path: Path, base: Base):
     err = loser.err.read_text().strip()
     assert len(err.splitlines()) == 1 and f"is in use by PID {winner.pid}" in err, err
     seed = read_run_info(run)["train"]["seed"]
-    assert len(read_metrics(run)) == 6 + seed and procs[seed] is winner  # every file is the winner's
+    assert len(read_metrics(run)) == 6 + seed + 1 and procs[seed] is winner  # the winner's, + final fit
 
 
 def test_two_reproduce_share_the_grid_each_cell_trained_once(tmp_path: Path):

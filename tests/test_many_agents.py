@@ -262,5 +262,6 @@ def test_longer_m_steps_spend_the_same_update_budget_in_fewer_em_steps(many):
     assert updates > 10 and most_em_steps(cfg, data) == max(2, math.ceil(30 * 10 / updates)) < 30
     assert most_em_steps(dataclasses.replace(cfg, m_step_balance=None), data) == 30
     result = train(many, cfg)
-    assert len(result.metrics) == most_em_steps(cfg, data)
-    assert all(r["m_steps"] == updates for r in result.metrics)
+    em = [r for r in result.metrics if not r.get("final_fit")]
+    assert len(em) == most_em_steps(cfg, data) and len(result.metrics) == len(em) + 1
+    assert all(r["m_steps"] == updates for r in em)

@@ -173,11 +173,12 @@ def test_infer_reports_the_calibration_and_draws_the_reliability_diagram(tmp_pat
     assert "needs the hidden labels" in capsys.readouterr().err
 
 
-def test_on_a_late_start_lga_labels_the_waiting_steps_and_its_agents_still_set_off():
-    # Agents wait 6 steps before heading to their landmarks. lga's chain carries each agent's goal
-    # over the wait (its uncommitted share takes the standing steps), and its decoder, fitted to
-    # lambda, still sets off from rest in rollouts; fitted to the goal part of the weights alone,
-    # it learned "at rest, stay" and its agents stood still (below bc; docs/decisions/sharing.md).
+def test_on_a_late_start_lga_labels_the_waiting_steps_and_its_agents_set_off_at_once():
+    # Agents wait 6 steps before heading to their landmarks. lga's commitment chain carries each
+    # agent's goal over the wait (the standing steps are uncommitted), and its final fit trains
+    # the acting policy on the committed rows alone (lambda times q(c)): handed its landmark at
+    # rest, an agent sets off as the committed expert does. Fitted to lambda alone, the policy
+    # averaged "stay" (the waiting rows) and "go" at rest, a first step a sixth of the expert's.
     from lga.config import ModelConfig, preset_config
     from lga.evaluation import evaluate, label_monitor
     from lga.trainer import train
@@ -190,3 +191,9 @@ def test_on_a_late_start_lga_labels_the_waiting_steps_and_its_agents_still_set_o
     assert runs["lga"].metrics[-1]["acc_step"] > 0.95
     reward = {m: evaluate(r.model, cfg, episodes=60, seed=1)["normalised_reward"] for m, r in runs.items()}
     assert reward["lga"] > reward["bc"] + 0.1
+    env = NavEnv(cfg, batch_size=60)
+    obs, goals = env.reset(seed=1)  # every agent at rest
+    goal = assigned_goal(goals, env.state.assignment)  # [B, N, 2]
+    first, expert = runs["lga"].model.act(obs, goal), PDExpert()(obs, goal)  # [B, N, 2]
+    assert float(first.norm(dim=-1).mean() / expert.norm(dim=-1).mean()) > 0.5
+    assert float(torch.nn.functional.cosine_similarity(first, expert, dim=-1).mean()) > 0.9

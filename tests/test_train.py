@@ -95,7 +95,7 @@ def test_restarts_go_on_from_the_start_of_highest_log_evidence(demos):
     assert result.restart_evidence == [a.metrics[2]["log_evidence"] for a in alone]
     assert len(set(result.restart_evidence)) == 3 and restart_seed(cfg.seed, 0) == cfg.seed
     best = int(np.argmax(result.restart_evidence))
-    assert result.restart == best and [r["restart"] for r in result.metrics] == [best] * 4
+    assert result.restart == best and [r["restart"] for r in result.metrics] == [best] * (4 + 1)  # final fit
     plain = train(demos, dataclasses.replace(cfg, restarts=1, seed=restart_seed(cfg.seed, best)))
     assert weights_bytes(plain.model) == weights_bytes(result.model)
     assert [r["objective"] for r in plain.metrics] == [r["objective"] for r in result.metrics]
@@ -115,7 +115,10 @@ def test_resume_reaches_the_uninterrupted_result(demos, tmp_path: Path, method, 
     resumed = train(demos, cfg, run_dir=tmp_path / "cut", resume=True)
     assert weights_bytes(full.model) == weights_bytes(resumed.model)
     assert [r["objective"] for r in full.metrics] == [r["objective"] for r in resumed.metrics]
-    assert len((tmp_path / "cut" / "metrics.csv").read_text().splitlines()) == 5
+    # the header, the 4 EM steps, and the final fit where lga's commitment chain runs (the chain
+    # posterior on vector data with positions)
+    rows = 1 + 4 + (method == "lga" and cfg.posterior == "chain")
+    assert len((tmp_path / "cut" / "metrics.csv").read_text().splitlines()) == rows
     with pytest.raises(InputError, match="--data differs"):
         train(demos.subset(M - 1), cfg, run_dir=tmp_path / "cut", resume=True)
 
@@ -258,8 +261,8 @@ def test_hard_em_viterbi_learns_the_switch_rate_and_follows_switches(swap_demos)
 def test_em_goes_on_until_the_assignment_settles(swap_demos, tmp_path: Path):
     cfg = tiny("lga", posterior="chain", iterations=2, max_iterations=12, settle_tol=0.01)
     result = train(swap_demos, cfg)
-    changed = [r["changed"] for r in result.metrics]
-    assert 2 < len(changed) <= 12
+    changed = [r["changed"] for r in result.metrics if not r.get("final_fit")]
+    assert 2 < len(changed) <= 12 and result.metrics[-1]["final_fit"] == 1
     assert all(c > 0.01 for c in changed[2:-1])  # it went on while the assignment moved ...
     assert len(changed) == 12 or changed[-1] <= 0.01  # ... and stopped once it had settled
     bc = train(swap_demos, tiny("bc", iterations=3, max_iterations=12))
@@ -272,15 +275,16 @@ def test_em_goes_on_until_the_assignment_settles(swap_demos, tmp_path: Path):
     assert (tmp_path / "cut" / "model.pt").exists()
 
 
-def test_final_fit_tops_capped_m_steps_up_to_the_oracles_budget_and_resumes_exactly(demos, tmp_path: Path):
-    # 7 passes over 20 demonstrations' 1 500 rows take 42 updates of 256: the cap binds
+def test_final_fit_makes_the_oracles_budget_of_updates_after_em_and_resumes_exactly(demos, tmp_path: Path):
+    # 7 passes over 20 demonstrations' 1 500 rows take 42 updates of 256: the cap binds in EM,
+    # not in the final fit
     few = demos.subset(20)
     cfg = tiny("lga", iterations=3, step_epochs=7.0)
     assert cfg.final_fit  # the default preset's
     full = train(few, cfg, run_dir=tmp_path / "full")
     capped = train(few, dataclasses.replace(cfg, final_fit=False))
     rows = full.metrics
-    assert [r["m_steps"] for r in rows] == [42, 42, 42, 3 * 80 - 3 * 42]
+    assert [r["m_steps"] for r in rows] == [42, 42, 42, 3 * 80]
     assert [r["objective"] for r in rows[:3]] == [r["objective"] for r in capped.metrics]
     assert weights_bytes(full.model) != weights_bytes(capped.model)
     # a kill during the final fit (after the last checkpoint, before model.pt) redoes it exactly
@@ -355,10 +359,22 @@ def test_the_oracles_fit_the_hidden_labels_one_by_squared_error_one_by_the_likel
             train(few.unlabeled(), tiny(method, iterations=3))
 
 
-def test_final_fit_changes_nothing_where_the_cap_did_not_bind(demos):
+def test_final_fit_changes_nothing_where_the_cap_did_not_bind_without_the_commitment_chain(demos):
     cfg = tiny("hard-em", iterations=2, step_epochs=7.0)  # 80 demos: 164 updates allowed, 80 made
     a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))
     assert len(a.metrics) == 2 and weights_bytes(a.model) == weights_bytes(b.model)
+    few = train(demos.subset(20), cfg)  # there the cap binds (42 updates): the fit tops the run up
+    assert [r["m_steps"] for r in few.metrics] == [42, 42, 2 * 80 - 2 * 42]
+
+
+def test_with_the_commitment_chain_the_final_fit_runs_at_every_size_on_the_committed_rows(demos):
+    # lga's final fit trains the acting policy on lambda times q(c = committed) with the oracle's
+    # budget, where the cap did not bind too, and leaves EM as it was
+    cfg = tiny("lga", iterations=2, step_epochs=7.0)
+    a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))
+    assert [r["m_steps"] for r in a.metrics] == [80, 80, 2 * 80] and a.metrics[-1]["final_fit"] == 1
+    assert [r["objective"] for r in a.metrics[:2]] == [r["objective"] for r in b.metrics]
+    assert weights_bytes(a.model) != weights_bytes(b.model)
 
 
 def test_restarts_by_default_only_on_small_data():

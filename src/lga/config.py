@@ -248,9 +248,11 @@ class TrainConfig:
                                           "pairs: on little data a decoder fitted longer memorises each "
                                           "observation's action and stops telling goals apart",
                                     bounds=Range(0, 1e6, low_open=True))
-    final_fit: bool = opt(False, "after EM stops, one more E-step and an M-step that tops the run's "
-                                 "Adam updates up to iterations x steps_per_iteration, what bc and "
-                                 "oracle get (step_epochs guards EM, not the final decoder)")
+    final_fit: bool = opt(False, "after EM stops, the acting policy: one more E-step, then an M-step "
+                                 "with the mean by squared error; with lga's commitment chain "
+                                 "iterations x steps_per_iteration Adam updates (what bc and oracle "
+                                 "get) on the committed rows, else a top-up of the run's updates to "
+                                 "that (step_epochs guards EM, not the final decoder)")
     tol: float | None = opt(None, "paper: repeat M-step epochs until the loss improves by less",
                             bounds=POSITIVE)
     max_epochs_per_iteration: int = opt(20, "cap on a tol-driven M-step, in epochs", bounds=Range(1, 10_000))
@@ -377,7 +379,7 @@ EM_METHODS: tuple[MethodName, ...] = ("lga", "hard-em", "hard-em-viterbi")
 # observation's action and stops telling goals apart), EM that goes on past 10 steps while more
 # than 0.2 % of the assignment still changes, up to 30 (switching goals settle slowly), M-steps
 # at least an eighth of the E-step's rows (many agents), and once EM stops a final fit that
-# gives the decoder the updates bc and oracle get.
+# trains the acting policy on goal pursuit with the updates bc and oracle get.
 EM_DEFAULTS: dict[str, Any] = dict(step_epochs=7.0, max_iterations=30, final_fit=True, m_step_balance=0.125)
 
 

@@ -264,12 +264,13 @@ def _fresh_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, 
 
 def _iteration(s: _Start, assignment: Assignment, data: TrainingData, cfg: TrainConfig, it: int,
                restart: int, t0: float, monitor: Monitor | None,
-               loss: Loss | None = None) -> dict[str, float]:
-    """The M-step on an E-step's assignment (with the method's loss, or `loss`), and the
-    iteration's metrics row (appended to s).
+               loss: Loss | None = None, fit_weights: torch.Tensor | None = None) -> dict[str, float]:
+    """The M-step on an E-step's assignment (with the method's loss, or `loss`; on its weights,
+    or `fit_weights`), and the iteration's metrics row (appended to s), read off the assignment.
     """
     kind = loss or s.method.loss
-    objective, steps = m_step(s.model, s.opt, assignment.weights, data, kind, cfg, s.generator)
+    weights = assignment.weights if fit_weights is None else fit_weights
+    objective, steps = m_step(s.model, s.opt, weights, data, kind, cfg, s.generator)
     argmax = assignment.weights.argmax(-1).cpu()  # [T, N]
     changed = math.nan if s.previous is None or it < 2 else float((argmax != s.previous).float().mean())
     s.previous = argmax
@@ -320,25 +321,36 @@ def _choose_start(first: _Start, demos: Demonstrations, cfg: TrainConfig, device
 
 def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0: float,
                monitor: Monitor | None, bar: Any = None) -> None:
-    """After EM stops: one more E-step under the final decoder, and an M-step of the Adam updates
-    the run still lacks to iterations x steps_per_iteration (bc's and oracle's budget), so capped
-    M-steps on little data do not leave the final decoder underfitted. Its mean is fitted by
-    squared error, as bc's and the oracle's are, and its std by the likelihood given that mean
-    ("mean-mse"): on little data a mean fitted by the likelihood, which weighs each row by the
-    decoder's own 1 / std^2, acts worse (docs/decisions/em-schedule.md). Nothing happens when
-    the run already had that many updates (the cap did not bind: 500 demonstrations and more)
-    or M-steps run to a tolerance. It starts from the last checkpoint's state, so a resume
+    """After EM stops, the acting policy: one more E-step under the final decoder, then an M-step
+    whose mean is fitted by squared error, as bc's and the oracle's are, and its std by the
+    likelihood given that mean ("mean-mse"): a mean fitted by the likelihood weighs each row by
+    the decoder's own 1 / std^2, which acts worse on little data and where the rows no goal
+    explains well are the ones to act on (docs/decisions/em-schedule.md, oracle-loss.md).
+
+    With lga's commitment chain it runs at every data size, iterations x steps_per_iteration
+    updates (bc's and the oracle's budget) on lambda times q(c = committed): the acting policy is
+    fitted to goal pursuit, not to the waiting or drifting of agents that have not committed
+    yet, which EM's M-steps (eq. 8 on lambda alone) fit so that the E-step explains them.
+    Without it, it tops the run's updates up to that budget where capped M-steps on little data
+    left the decoder short, and does nothing where they did not. Nothing happens when M-steps
+    run to a tolerance (the paper). It starts from the last checkpoint's state, so a resume
     redoes it to the same bits; its row is not checkpointed.
     """
-    remaining = cfg.iterations * cfg.steps_per_iteration - sum(int(r["m_steps"]) for r in s.metrics)
-    if cfg.tol is not None or remaining <= 0:
+    budget = cfg.iterations * cfg.steps_per_iteration
+    # lga's commitment chain tells goal pursuit from waiting (Assignment.committed)
+    pursuit = getattr(s.method, "committing", False)
+    updates = budget if pursuit else budget - sum(int(r["m_steps"]) for r in s.metrics)
+    if cfg.tol is not None or updates <= 0:
         return
     it = len(s.metrics)
     if bar is not None:
-        bar.set_description(f"{cfg.method} final fit ({remaining} updates)")
-    top_up = replace(cfg, steps_per_iteration=remaining, step_epochs=None)
+        bar.set_description(f"{cfg.method} final fit ({updates} updates)")
+    fit = replace(cfg, steps_per_iteration=updates, step_epochs=None)
     loss: Loss = "mean-mse" if s.method.loss == "nll" else s.method.loss
-    _iteration(s, s.method.assign(s.model, data, it), data, top_up, it, restart, t0, monitor, loss)
+    assignment = s.method.assign(s.model, data, it)
+    weights = (assignment.weights if assignment.committed is None
+               else assignment.weights * assignment.committed[..., None])  # [T, N, K]
+    _iteration(s, assignment, data, fit, it, restart, t0, monitor, loss, weights)
     s.metrics[-1]["final_fit"] = 1  # marks the row in metrics.csv (and `lga train`'s report)
 
 

@@ -267,6 +267,9 @@ class Assignment:
     weights: torch.Tensor  # [T, N, K], rows sum to one
     log_evidence: float = math.nan  # the E-step's log p(a | o, G), or an ELBO where approximate
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the switch rate used, for metrics
+    # [T, N] q(c = committed), each agent-step's posterior of pursuing a goal, where the method
+    # has a commitment chain (lga's); the final fit trains the acting policy on those rows
+    committed: torch.Tensor | None = None
 
 
 class Method(Protocol):

@@ -230,7 +230,7 @@ class LatentGoalAllocation:
     def _assign_committed(self, model: GaussianPolicy, data: TrainingData) -> Assignment:
         """assign() with the commitment chain: the mean-field E-step, then the M-steps of eps and
         beta, of the commitment's first share and hazard, of the hindsight lags' weights and of the
-        committed agents' per-step waiting share s_t.
+        committed agents' per-step waiting share s_t; lambda goes with q(c = committed).
         """
         step = self._committed_e_step(model, data)
         extras = {} if step.stats is None else self._prior_m_steps(step.stats, data)
@@ -246,7 +246,7 @@ class LatentGoalAllocation:
                                                        log_self, data.horizon, None, real * committed)
         self.share = uncommitted_m_step(waiting, committed_steps, self.cfg.outlier_rate)
         extras["uncommitted"] = float(uncommitted.sum() / real.sum().clamp_min(1.0))
-        return Assignment(step.lam, step.log_evidence, extras)
+        return Assignment(step.lam, step.log_evidence, extras, committed=committed.to(step.lam))
 
     def _committed_e_step(self, model: GaussianPolicy, data: TrainingData) -> _CommittedStep:
         """The E-step with agents that commit once (lga.methods.commitment), a structured mean
