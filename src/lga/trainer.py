@@ -337,7 +337,8 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
     redoes it to the same bits; its row is not checkpointed.
     """
     budget = cfg.iterations * cfg.steps_per_iteration
-    # lga's commitment chain tells goal pursuit from waiting (Assignment.committed)
+    # lga's commitment chain tells goal pursuit from waiting (Assignment.committed); asked before
+    # the E-step, whose prior M-steps would otherwise move a run that gets no final fit
     pursuit = getattr(s.method, "committing", False)
     updates = budget if pursuit else budget - sum(int(r["m_steps"]) for r in s.metrics)
     if cfg.tol is not None or updates <= 0:
