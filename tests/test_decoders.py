@@ -127,11 +127,11 @@ def test_a_run_on_vectors_of_any_width_reopens_and_infers_the_same(positions: bo
                                        rng.normal(size=(m, h, k, 2)).astype(np.float32),
                                        positions=rng.normal(size=(m, h + 1, n, 2)) if positions else None)
     cfg = small(iterations=2)
-    model = train(demos, cfg, run_dir=tmp_path / "run").model
+    result = train(demos, cfg, run_dir=tmp_path / "run")
     run = load_run(tmp_path / "run")
-    assert run.model.spec == model.spec and run.model.in_dim == d + 2
-    np.testing.assert_array_equal(infer(tmp_path / "run", demos),
-                                  inferred_assignment(model, cfg, demos.unlabeled(), run.method_state))
+    assert run.model.spec == result.model.spec and run.model.in_dim == d + 2
+    trained = inferred_assignment(result.scorer, cfg, demos.unlabeled(), run.method_state)  # EM's decoder
+    np.testing.assert_array_equal(infer(tmp_path / "run", demos), trained)
 
 
 def test_lga_recovers_the_assignment_of_mpe2_discrete_spread(tmp_path: Path):

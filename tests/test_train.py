@@ -16,6 +16,7 @@ from lga.data.generate import generate_demonstrations
 from lga.errors import InputError
 from lga.evaluation import assignment_accuracy, evaluate, score_policy
 from lga.methods import inferred_assignment
+from lga.runs import load_run
 from lga.trainer import restart_seed, train
 
 M = 80
@@ -367,14 +368,20 @@ def test_final_fit_changes_nothing_where_the_cap_did_not_bind_without_the_commit
     assert [r["m_steps"] for r in few.metrics] == [42, 42, 2 * 80 - 2 * 42]
 
 
-def test_with_the_commitment_chain_the_final_fit_runs_at_every_size_on_the_committed_rows(demos):
+def test_with_the_commitment_chain_the_final_fit_runs_at_every_size_on_the_committed_rows(demos, tmp_path):
     # lga's final fit trains the acting policy on lambda times q(c = committed) with the oracle's
     # budget, where the cap did not bind too, and leaves EM as it was
     cfg = tiny("lga", iterations=2, step_epochs=7.0)
-    a, b = train(demos, cfg), train(demos, dataclasses.replace(cfg, final_fit=False))
+    a = train(demos, cfg, run_dir=tmp_path / "run")
+    b = train(demos, dataclasses.replace(cfg, final_fit=False))
     assert [r["m_steps"] for r in a.metrics] == [80, 80, 2 * 80] and a.metrics[-1]["final_fit"] == 1
     assert [r["objective"] for r in a.metrics[:2]] == [r["objective"] for r in b.metrics]
     assert weights_bytes(a.model) != weights_bytes(b.model)
+    # lambda is inferred under EM's last decoder, kept beside the acting policy and saved with it
+    run = load_run(tmp_path / "run")
+    assert b.em_decoder is None and weights_bytes(b.scorer) == weights_bytes(b.model)
+    assert weights_bytes(a.scorer) == weights_bytes(b.model) == weights_bytes(run.scorer)
+    assert weights_bytes(run.model) == weights_bytes(a.model)
 
 
 def test_restarts_by_default_only_on_small_data():

@@ -144,6 +144,6 @@ def infer(run: RunLike, data: DataLike, posterior: Posterior | None = None) -> n
         cfg = apply(cfg, {"posterior": posterior})
     check_data_fits(loaded.info, demos, field="data")
     check_decoder_fits(loaded.model.spec, demos, field="data")
-    return inferred_assignment(loaded.model, cfg, demos, loaded.method_state)
+    return inferred_assignment(loaded.scorer, cfg, demos, loaded.method_state)
 
 

@@ -140,16 +140,22 @@ def load_model_state(path: Path) -> dict[str, Any]:
     return state
 
 
-def save_model(path: Path, model: GaussianPolicy, method_state: dict[str, Any] | None = None) -> None:
+def save_model(path: Path, model: GaussianPolicy, method_state: dict[str, Any] | None = None,
+               em_decoder: GaussianPolicy | None = None) -> None:
     """RUN/model.pt: the decoder, and the method's learned state (e.g. lga's switch rate), so
     inference on new data uses what training learned.
 
     Args:
         path: the file (RUN/model.pt).
-        model: the trained decoder, saved with its DecoderSpec (so a run on data of any layout
-            loads; model.pt files from before the spec was saved hold lga's own layout).
+        model: the trained decoder (the acting policy), saved with its DecoderSpec (so a run on
+            data of any layout loads; model.pt files from before the spec was saved hold lga's
+            own layout).
         method_state: the method's state_dict; None: {}.
+        em_decoder: EM's last decoder, where the final fit refitted the acting policy (lambda is
+            inferred under it); None: none saved.
     """
     state: dict[str, Any] = {"model": model.state_dict(), "in_dim": model.in_dim,
                              "method": method_state or {}, "decoder": model.spec.to_dict()}
+    if em_decoder is not None:
+        state["em_decoder"] = em_decoder.state_dict()
     save_checkpoint(path, state)

@@ -243,10 +243,18 @@ class Run:
     """A trained run loaded from disk."""
 
     path: Path
-    model: GaussianPolicy
+    model: GaussianPolicy  # the acting policy
     config: TrainConfig
     info: dict[str, Any]  # config.json: training config, the data it saw, versions
     method_state: dict[str, Any] = field(default_factory=dict)  # e.g. lga's learned switch rate
+    # EM's last decoder where the final fit refitted the acting policy on goal pursuit (lambda is
+    # inferred under it); None where `model` is that decoder
+    em_decoder: GaussianPolicy | None = None
+
+    @property
+    def scorer(self) -> GaussianPolicy:
+        """The decoder lambda is inferred under: EM's last one."""
+        return self.model if self.em_decoder is None else self.em_decoder
 
     @property
     def env(self) -> EnvConfig | None:
@@ -385,20 +393,28 @@ def load_run(run_dir: str | Path) -> Run:
     if state["in_dim"] != want:
         raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but config.json "
                          f"says N={n} agents (width {want}); {RETRAIN}")
-    try:
-        model = GaussianPolicy(spec, cfg.model)
-        model.load_state_dict(state["model"])
-    except (RuntimeError, KeyError, TypeError, ValueError) as e:
-        raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "
-                         f"{RETRAIN}") from None
+    decoders = {}  # the acting policy, and EM's last decoder where the final fit kept it
+    for key in ("model", "em_decoder"):
+        if key not in state:
+            continue
+        try:
+            decoders[key] = GaussianPolicy(spec, cfg.model)
+            decoders[key].load_state_dict(state[key])
+        except (RuntimeError, KeyError, TypeError, ValueError) as e:
+            raise InputError(f"RUN {run}: model.pt does not fit config.json ({type(e).__name__}); "
+                             f"{RETRAIN}") from None
+    model = decoders["model"]
     if model.in_dim != state["in_dim"]:
         raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but its decoder "
                          f"reads {model.in_dim}; {RETRAIN}")
-    check_finite(model, f"RUN {run}: model.pt")
+    for decoder in decoders.values():
+        check_finite(decoder, f"RUN {run}: model.pt")
     method_state = state.get("method", {})
     if not isinstance(method_state, dict):
         raise InputError(f"RUN {run}: model.pt holds no valid method state; {RETRAIN}")
-    return Run(path=run, model=model.eval(), config=cfg, info=info, method_state=method_state)
+    em_decoder = decoders.get("em_decoder")
+    return Run(path=run, model=model.eval(), config=cfg, info=info, method_state=method_state,
+               em_decoder=None if em_decoder is None else em_decoder.eval())
 
 
 def check_finite(model: torch.nn.Module, where: str) -> None:

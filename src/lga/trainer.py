@@ -40,10 +40,18 @@ MetricsLog = Callable[[list[dict[str, float]]], None]  # every metrics row so fa
 class TrainResult:
     """The trained decoder and what training recorded."""
 
-    model: GaussianPolicy
+    model: GaussianPolicy  # the acting policy
     metrics: list[dict[str, float]]
     restart: int = 0  # which EM restart training went on from (TrainConfig.restarts)
     restart_evidence: list[float] = field(default_factory=list)  # each restart's log evidence
+    # EM's last decoder where the final fit refitted the acting policy on goal pursuit (lambda is
+    # scored under it); None where `model` is that decoder
+    em_decoder: GaussianPolicy | None = None
+
+    @property
+    def scorer(self) -> GaussianPolicy:
+        """The decoder lambda is inferred under: EM's last one."""
+        return self.model if self.em_decoder is None else self.em_decoder
 
 
 def resolve_device(device: Device) -> torch.device:
@@ -255,6 +263,7 @@ class _Start:
     method: Method
     metrics: list[dict[str, float]]
     previous: torch.Tensor | None = None  # [T, N] argmax goals of the last E-step
+    em_decoder: GaussianPolicy | None = None  # EM's last decoder, kept by a final fit on goal pursuit
 
 
 def _fresh_start(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method: Method) -> _Start:
@@ -349,8 +358,12 @@ def _final_fit(s: _Start, data: TrainingData, cfg: TrainConfig, restart: int, t0
     fit = replace(cfg, steps_per_iteration=updates, step_epochs=None)
     loss: Loss = "mean-mse" if s.method.loss == "nll" else s.method.loss
     assignment = s.method.assign(s.model, data, it)
-    weights = (assignment.weights if assignment.committed is None
-               else assignment.weights * assignment.committed[..., None])  # [T, N, K]
+    weights = assignment.weights  # [T, N, K]
+    if assignment.committed is not None:
+        weights = weights * assignment.committed[..., None]
+        # lambda on new data stays EM's: the refitted decoder's std, given a squared-error mean,
+        # tells goals apart less well (lga infer on relay and handoff)
+        s.em_decoder = copy.deepcopy(s.model).eval()
     _iteration(s, assignment, data, fit, it, restart, t0, monitor, loss, weights)
     s.metrics[-1]["final_fit"] = 1  # marks the row in metrics.csv (and `lga train`'s report)
 
@@ -442,5 +455,6 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
         if log is not None:
             log(metrics)
     if run is not None and done:
-        save_model(run / MODEL, s.model, s.method.state_dict())
-    return TrainResult(model=s.model, metrics=metrics, restart=restart, restart_evidence=evidence)
+        save_model(run / MODEL, s.model, s.method.state_dict(), s.em_decoder)
+    return TrainResult(model=s.model, metrics=metrics, restart=restart, restart_evidence=evidence,
+                       em_decoder=s.em_decoder)

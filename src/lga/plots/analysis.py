@@ -196,7 +196,7 @@ def switch_accuracy(results_dir: str | Path, scenario: str) -> dict[tuple[str, s
         run = load_run(run_dir)
         demos = Demonstrations.load(results / str(r["dataset"]), field="dataset").subset(int(r["n_demos"]))
         assert demos.hidden_assignments is not None  # generated data: the labels, for measurement
-        lam = inferred_assignment(run.model, run.config, demos, run.method_state)
+        lam = inferred_assignment(run.scorer, run.config, demos, run.method_state)
         correct = lam.argmax(-1) == demos.hidden_assignments  # [M, H, N]
         offset = steps_from_switch(demos.hidden_assignments)
         h = hits.setdefault(key, np.zeros(hi - lo + 1))

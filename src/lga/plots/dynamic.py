@@ -106,8 +106,8 @@ def build_fig_dynamic_assignment(results_dir: str | Path, scenario: str, seed: i
     from lga.methods import inferred_assignment
 
     one = demos.subset(1, start=episode)
-    own = inferred_assignment(run.model, run.config, one, run.method_state)[0]  # [H, N, K]
-    step, _ = assignment_over_time(run.model, one, one_goal_per_agent=False)
+    own = inferred_assignment(run.scorer, run.config, one, run.method_state)[0]  # [H, N, K]
+    step, _ = assignment_over_time(run.scorer, one, one_goal_per_agent=False)
     eps = run.method_state.get("eps")
     name = (f"lga's posterior ({run.config.posterior}" + (f", learned eps = {eps:.3f})" if
                                                          run.config.posterior == "chain" and eps else ")"))

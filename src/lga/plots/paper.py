@@ -293,7 +293,7 @@ def build_fig_assignment(results_dir: str | Path, seed: int = 0, episode: int = 
     results = Path(results_dir)
     n_demos = _largest_count(results, ("lga",), seed, what)
     run = load_cell_run(results, "lga", n_demos, seed, what=what)
-    model, cfg = run.model, run.config
+    model, cfg = run.scorer, run.config
     if one_goal_per_agent is None:
         one_goal_per_agent = cfg.one_goal_per_agent
     path = dataset_path(results, seed)

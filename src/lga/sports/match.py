@@ -102,7 +102,7 @@ def fit_lga(demos: Demonstrations, formation: Formation, cfg: TrainConfig,
                           positions_weight)
     result = train(demos.unlabeled(), cfg, method=method)
     data = TrainingData.from_demonstrations(demos.unlabeled())
-    lam, _ = method.posterior(result.model, data)
+    lam, _ = method.posterior(result.scorer, data)
     return result.model, method, lam.view(demos.n_episodes, demos.horizon, demos.n_agents, -1).numpy()
 
 
