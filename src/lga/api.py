@@ -10,12 +10,13 @@ from typing import Any
 
 import numpy as np
 
+from lga.checkpoints import check_finite
 from lga.config import EnvConfig, ExpertConfig, MethodName, Posterior, TrainConfig, preset_config
 from lga.data.dataset import Demonstrations
 from lga.errors import InputError
 from lga.models import GaussianPolicy
 from lga.options import apply
-from lga.runs import Run, check_data_fits, check_decoder_fits, check_finite, load_run
+from lga.runs import Run, check_data_fits, check_decoder_fits, load_run
 
 RunLike = str | Path | Run
 DataLike = str | Path | Demonstrations

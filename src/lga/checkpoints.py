@@ -159,3 +159,19 @@ def save_model(path: Path, model: GaussianPolicy, method_state: dict[str, Any] |
     if em_decoder is not None:
         state["em_decoder"] = em_decoder.state_dict()
     save_checkpoint(path, state)
+
+
+def check_finite(model: torch.nn.Module, where: str) -> None:
+    """Refuse a decoder with a NaN or infinite weight: every action and score it gives is NaN.
+
+    Args:
+        model: the decoder.
+        where: what it is, for the message ("RUN r: model.pt").
+
+    Raises:
+        InputError: naming the first non-finite parameter.
+    """
+    for name, p in model.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            raise InputError(f"{where}: weight {name} holds NaN or infinite values (training diverged, or "
+                             "the file was damaged); retrain the run, e.g. with a smaller --lr")

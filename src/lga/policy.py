@@ -113,7 +113,7 @@ class Policy:
 
     def __init__(self, model: GaussianPolicy, goal: Reader = info_goal,
                  position: Reader = own_position) -> None:
-        from lga.runs import check_finite
+        from lga.checkpoints import check_finite
 
         check_finite(model, "policy")
         self.deployed = DeployedPolicy(model.eval())

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from lga import __version__
-from lga.checkpoints import RETRAIN, load_model_state
+from lga.checkpoints import RETRAIN, check_finite, load_model_state
 from lga.config import EnvConfig, ExpertConfig, ModelConfig, TrainConfig
 from lga.data.dataset import Demonstrations
 from lga.data.format import checksum
@@ -247,9 +247,7 @@ class Run:
     config: TrainConfig
     info: dict[str, Any]  # config.json: training config, the data it saw, versions
     method_state: dict[str, Any] = field(default_factory=dict)  # e.g. lga's learned switch rate
-    # EM's last decoder where the final fit refitted the acting policy on goal pursuit (lambda is
-    # inferred under it); None where `model` is that decoder
-    em_decoder: GaussianPolicy | None = None
+    em_decoder: GaussianPolicy | None = None  # EM's last one, kept where the final fit refitted it
 
     @property
     def scorer(self) -> GaussianPolicy:
@@ -394,9 +392,7 @@ def load_run(run_dir: str | Path) -> Run:
         raise InputError(f"RUN {run}: model.pt takes inputs of width {state['in_dim']} but config.json "
                          f"says N={n} agents (width {want}); {RETRAIN}")
     decoders = {}  # the acting policy, and EM's last decoder where the final fit kept it
-    for key in ("model", "em_decoder"):
-        if key not in state:
-            continue
+    for key in [k for k in ("model", "em_decoder") if k in state]:
         try:
             decoders[key] = GaussianPolicy(spec, cfg.model)
             decoders[key].load_state_dict(state[key])
@@ -412,25 +408,8 @@ def load_run(run_dir: str | Path) -> Run:
     method_state = state.get("method", {})
     if not isinstance(method_state, dict):
         raise InputError(f"RUN {run}: model.pt holds no valid method state; {RETRAIN}")
-    em_decoder = decoders.get("em_decoder")
     return Run(path=run, model=model.eval(), config=cfg, info=info, method_state=method_state,
-               em_decoder=None if em_decoder is None else em_decoder.eval())
-
-
-def check_finite(model: torch.nn.Module, where: str) -> None:
-    """Refuse a decoder with a NaN or infinite weight: every action and score it gives is NaN.
-
-    Args:
-        model: the decoder.
-        where: what it is, for the message ("RUN r: model.pt").
-
-    Raises:
-        InputError: naming the first non-finite parameter.
-    """
-    for name, p in model.named_parameters():
-        if not bool(torch.isfinite(p).all()):
-            raise InputError(f"{where}: weight {name} holds NaN or infinite values (training diverged, or "
-                             "the file was damaged); retrain the run, e.g. with a smaller --lr")
+               em_decoder=decoders["em_decoder"].eval() if "em_decoder" in decoders else None)
 
 
 def check_data_fits(info: dict[str, Any], demos: Demonstrations, field: str = "--data") -> None:
