@@ -1344,6 +1344,24 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path: Path):
     parent.join()
 
 
+def test_progress_bars_leave_no_thread_for_a_fork_to_catch():
+    """The grid forks its workers from a process that has drawn bars (the datasets', the cells');
+    a thread alive there (tqdm's monitor takes tqdm's lock every few seconds) can be caught
+    holding a lock at the fork, and the worker's first bar then waits forever. A fresh
+    interpreter, so no other test's threads count."""
+    code = ("import threading, torch\n"
+            "from lga.config import ModelConfig, preset_config\n"
+            "from lga.data.generate import generate_demonstrations\n"
+            "from lga.trainer import train\n"
+            "torch.set_num_threads(1)\n"
+            "demos = generate_demonstrations(2, seed=0, progress=True)\n"
+            "train(demos, preset_config('lga', iterations=1, steps_per_iteration=2,\n"
+            "                           model=ModelConfig(hidden=8)), progress=True)\n"
+            "print(sorted(t.name for t in threading.enumerate()))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "['MainThread']"
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_the_watchdog_ends_a_worker_without_prctl(tmp_path: Path):
     pid_file = tmp_path / "grandchild"

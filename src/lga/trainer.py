@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from lga.checkpoints import load_checkpoint, save_checkpoint, save_model
 from lga.config import Device, TrainConfig
@@ -31,6 +30,7 @@ from lga.m_step import fixed_updates, flat_adam, m_step
 from lga.methods import make_method
 from lga.methods.base import Assignment, Loss, Method, Monitor, TrainingData
 from lga.models import DecoderSpec, GaussianPolicy
+from lga.progress import ProgressBar
 from lga.runs import CHECKPOINT, METRICS, MODEL, read_run_info, start_run, write_metrics
 
 MetricsLog = Callable[[list[dict[str, float]]], None]  # every metrics row so far, after each write
@@ -412,7 +412,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     # EM runs until the goals settle (max_iterations: at most): the bar counts to the fewest EM steps
     # and grows one step at a time past them, so it never promises a length it does not know.
     least = cfg.iterations if cfg.max_iterations is not None else cap
-    bar = tqdm(desc=f"{cfg.method} EM", unit="step", disable=not progress, initial=start,
+    bar = ProgressBar(desc=f"{cfg.method} EM", unit="step", disable=not progress, initial=start,
                total=max(least, start + 1 if start < cap else start))
     for it in range(start, cap):
         # E-step (or the fixed assignment of bc / oracle), then M-step.

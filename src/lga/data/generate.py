@@ -6,7 +6,6 @@ from dataclasses import replace
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from lga import __version__
 from lga.config import EnvConfig, ExpertConfig
@@ -17,6 +16,7 @@ from lga.env.navenv import NavEnv
 from lga.env.physics import observe
 from lga.env.rollout import rollout
 from lga.models import EGOCENTRIC
+from lga.progress import ProgressBar
 
 # Episodes per batched rollout. Every chunk is simulated whole, and the last one cut to size,
 # so the first M episodes of a seed are the same whatever M: a dataset of M episodes is the
@@ -71,7 +71,7 @@ def generate_demonstrations(episodes: int, seed: int, env_config: EnvConfig | No
     expert = PDExpert(expert_config)
     n_chunks = -(-episodes // CHUNK)
     parts: dict[str, list[np.ndarray]] = {"obs": [], "act": [], "goals": [], "pos": [], "rew": [], "z": []}
-    with tqdm(total=episodes, desc="generating", unit="ep", disable=not progress) as bar:
+    with ProgressBar(total=episodes, desc="generating", unit="ep", disable=not progress) as bar:
         for c, s in enumerate(chunk_seeds(seed, n_chunks)):
             b = min(CHUNK, episodes - c * CHUNK)
             env = NavEnv(env_config, batch_size=CHUNK, dtype=torch.float32)

@@ -20,10 +20,10 @@ from typing import Any, Protocol
 
 import numpy as np
 from gymnasium import spaces
-from tqdm import tqdm
 
 from lga.data.dataset import Demonstrations
 from lga.errors import InputError
+from lga.progress import ProgressBar
 
 Reader = Callable[[Any, dict[str, Any], dict[str, Any]], Any]  # (env, observations, infos) -> array
 ObservationFn = Callable[[Any], Any]  # one agent's observation -> an array
@@ -136,7 +136,7 @@ def record(env: Any, policy: ParallelPolicy, goals_fn: Reader, episodes: int, *,
     n_actions, act_shape = action_kind(env, agents)
     convert = observation_fn or np.asarray
     recorded: list[_Episode] = []
-    for s in tqdm(episode_seeds(seed, episodes), desc="recording", unit="ep", disable=not progress):
+    for s in ProgressBar(episode_seeds(seed, episodes), desc="recording", unit="ep", disable=not progress):
         recorded.append(_record_episode(env, policy, agents, s, goals_fn, positions_fn, assignments_fn,
                                         convert, n_actions, max_steps))
     return _demonstrations(recorded, n_actions, act_shape, env, seed, metadata)

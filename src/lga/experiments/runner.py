@@ -27,7 +27,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from lga import __version__
 from lga.errors import InputError
@@ -53,6 +52,7 @@ from lga.experiments.records import (
 )
 from lga.io import atomic_write, check_target
 from lga.lock import InUse, hold
+from lga.progress import ProgressBar
 from lga.runs import CHECKPOINT, is_finished, load_run, read_metrics, run_env
 from lga.trainer import train
 
@@ -263,7 +263,7 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "loc
     sweep_results(results)
     with hold(results, "lga reproduce", wait=True):
         record_invocation(results, grid)
-    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="cells",
+    bar = ProgressBar(total=len(cells), initial=len(cells) - len(todo), desc="cells",
                unit="cell", disable=not progress)
 
     remaining = list(todo)  # in submission order: the first `workers` of them are running
