@@ -413,7 +413,7 @@ def _train(demos: Demonstrations, cfg: TrainConfig, device: torch.device, method
     # and grows one step at a time past them, so it never promises a length it does not know.
     least = cfg.iterations if cfg.max_iterations is not None else cap
     bar = ProgressBar(desc=f"{cfg.method} EM", unit="step", disable=not progress, initial=start,
-               total=max(least, start + 1 if start < cap else start))
+                      total=max(least, start + 1 if start < cap else start))
     for it in range(start, cap):
         # E-step (or the fixed assignment of bc / oracle), then M-step.
         if pending is not None:

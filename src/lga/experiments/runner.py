@@ -264,7 +264,7 @@ def reproduce(results_dir: str | Path, grid: GridConfig, backend: Backend = "loc
     with hold(results, "lga reproduce", wait=True):
         record_invocation(results, grid)
     bar = ProgressBar(total=len(cells), initial=len(cells) - len(todo), desc="cells",
-               unit="cell", disable=not progress)
+                      unit="cell", disable=not progress)
 
     remaining = list(todo)  # in submission order: the first `workers` of them are running
     elsewhere: list[Cell] = []  # cells another process holds
